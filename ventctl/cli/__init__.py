@@ -1,0 +1,37 @@
+"""Command-line interface (thin: parse, call the library, print, exit code).
+
+Exit codes: 0 success, 1 a requirement or check failed, 2 bad input (one line on stderr, no
+traceback, nothing written).
+"""
+
+from __future__ import annotations
+
+import sys
+
+import click
+
+from ventctl.cli.app import cli
+from ventctl.errors import VentctlError
+
+# Each module registers its commands on ``cli``.
+from ventctl.cli import commands  # noqa: F401,E402
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Entry point of the ``ventctl`` console script."""
+    try:
+        rv = cli.main(args=argv, prog_name="ventctl", standalone_mode=False)
+    except click.exceptions.Abort:
+        click.echo("ventctl: aborted", err=True)
+        sys.exit(130)
+    except click.UsageError as e:
+        cmd = e.ctx.command_path if e.ctx is not None else "ventctl"
+        click.echo(f"{cmd}: {e.format_message()}".replace("\n", " "), err=True)
+        sys.exit(2)
+    except click.ClickException as e:
+        click.echo(f"ventctl: {e.format_message()}".replace("\n", " "), err=True)
+        sys.exit(e.exit_code)
+    except VentctlError as e:
+        click.echo(f"ventctl: error: {e}".replace("\n", " "), err=True)
+        sys.exit(2)
+    sys.exit(rv if isinstance(rv, int) else 0)

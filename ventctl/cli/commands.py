@@ -1,0 +1,1 @@
+"""ventctl sub-commands."""

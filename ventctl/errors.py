@@ -1,0 +1,55 @@
+"""Errors a user can cause.
+
+Every such error is a :class:`VentctlError`: its message says what is wrong, where (file, line,
+column or field) and what would be valid. The CLI prints it as one line and exits with code 2;
+library code raises it and never prints or exits.
+"""
+
+from __future__ import annotations
+
+
+class VentctlError(Exception):
+    """Base class of every error that bad user input can cause."""
+
+
+class InputFileError(VentctlError):
+    """A replay or data file that cannot be read as what it claims to be.
+
+    Parameters
+    ----------
+    path : str
+        File the problem is in.
+    message : str
+        What is wrong and what would be valid.
+    line : int, optional
+        1-based line number in the file, when the problem is on one line.
+    column : str, optional
+        Column name, when the problem is in one column.
+    """
+
+    def __init__(self, path: str, message: str, line: int | None = None, column: str | None = None):
+        self.path = str(path)
+        self.line = line
+        self.column = column
+        where = self.path
+        if line is not None:
+            where += f":{line}"
+        if column is not None:
+            where += f": column '{column}'"
+        super().__init__(f"{where}: {message}")
+
+
+class ModelError(VentctlError):
+    """A model description (effect name, parameter value, chain) that is not valid."""
+
+
+class FitError(VentctlError):
+    """Data that cannot support the requested fit (too short, no excitation, ...)."""
+
+
+class SpecError(VentctlError):
+    """A design spec field that is not valid."""
+
+
+class DataNotFoundError(VentctlError):
+    """Real data that were asked for but are not present."""

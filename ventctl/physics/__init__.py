@@ -1,0 +1,1 @@
+"""Lung, valve and plant models, held as python-control systems."""

@@ -1,0 +1,221 @@
+"""The :class:`Replay`: one recording (real or synthetic) of a ventilator driving a lung.
+
+A replay holds uniformly sampled signals in ventctl's units and the metadata that labels them.
+Readers for every file format (:mod:`ventctl.io`) produce one; models, fits and metrics consume it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+#: signal columns a replay may carry besides ``time`` and ``pressure``, with their units
+OPTIONAL_SIGNALS = {
+    "flow": "L/s",
+    "volume": "L",
+    "target": "cmH2O",
+    "u_in": "%",
+    "u_out": "0/1",
+}
+
+
+@dataclass(frozen=True)
+class ReplayMeta:
+    """Labels of a recording.
+
+    Attributes
+    ----------
+    R : float or None
+        Labelled airway resistance, cmH2O/(L/s) (e.g. the QuickLung setting).
+    C : float or None
+        Labelled compliance, mL/cmH2O.
+    PEEP : float or None
+        Positive end-expiratory pressure target, cmH2O.
+    PIP : float or None
+        Peak inspiratory pressure target, cmH2O.
+    dt : float
+        Sample period, s.
+    source : str
+        Free text: where the recording comes from.
+    extra : dict
+        Any other metadata keys found in the file, kept verbatim (strings).
+    """
+
+    dt: float
+    R: float | None = None
+    C: float | None = None
+    PEEP: float | None = None
+    PIP: float | None = None
+    source: str = ""
+    extra: dict = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Breath:
+    """One breath of a replay: indices ``start:stop`` into the replay's arrays."""
+
+    index: int
+    start: int
+    stop: int
+
+    @property
+    def slice(self) -> slice:
+        return slice(self.start, self.stop)
+
+    def __len__(self) -> int:
+        return self.stop - self.start
+
+
+@dataclass(frozen=True, eq=False)
+class Replay:
+    """A uniformly sampled recording of airway pressure and whatever else was measured.
+
+    Attributes
+    ----------
+    time : ndarray
+        Sample times, s (strictly increasing, uniform step ``meta.dt``).
+    pressure : ndarray
+        Airway pressure, cmH2O.
+    flow : ndarray or None
+        Net flow into the patient measured at the ventilator, L/s.
+    volume : ndarray or None
+        Volume delivered, L (offset arbitrary: sensors drift).
+    target : ndarray or None
+        Target (set-point) pressure, cmH2O.
+    u_in : ndarray or None
+        Inspiratory valve command, % (0-100).
+    u_out : ndarray or None
+        Expiratory valve state, 0 closed / 1 open.
+    breath_id : ndarray or None
+        Integer breath label per sample; when absent, breaths are segmented from ``u_out`` or
+        ``target`` (see :meth:`breaths`).
+    extra_columns : dict
+        Other columns found in the file (name -> ndarray), kept and otherwise ignored.
+    meta : ReplayMeta
+        Labels (R, C, PEEP, dt, source, ...).
+    path : str
+        File the replay was read from ("" when made in memory).
+    format : str
+        Name of the file format it came from.
+    """
+
+    time: np.ndarray
+    pressure: np.ndarray
+    meta: ReplayMeta
+    flow: np.ndarray | None = None
+    volume: np.ndarray | None = None
+    target: np.ndarray | None = None
+    u_in: np.ndarray | None = None
+    u_out: np.ndarray | None = None
+    breath_id: np.ndarray | None = None
+    extra_columns: dict = field(default_factory=dict)
+    path: str = ""
+    format: str = "memory"
+
+    # ------------------------------------------------------------------ basics
+    def __len__(self) -> int:
+        return len(self.time)
+
+    @property
+    def dt(self) -> float:
+        """Sample period, s."""
+        return self.meta.dt
+
+    @property
+    def duration(self) -> float:
+        """Length of the recording, s."""
+        return float(len(self.time) * self.dt)
+
+    @property
+    def mode(self) -> str:
+        """``"flow"`` when flow or volume is measured (the lung can be identified directly),
+        ``"command"`` when only the valve command is (the valve model is part of the model)."""
+        return "flow" if (self.flow is not None or self.volume is not None) else "command"
+
+    def columns(self) -> list[str]:
+        """Names of the signals present."""
+        cols = ["time", "pressure"]
+        cols += [c for c in ("flow", "volume", "target", "u_in", "u_out", "breath_id") if getattr(self, c) is not None]
+        return cols
+
+    def with_(self, **changes) -> "Replay":
+        """A copy with some fields replaced (``meta`` fields may be given as ``meta=...``)."""
+        return replace(self, **changes)
+
+    # ------------------------------------------------------------ derived signals
+    def flow_or_derived(self) -> np.ndarray:
+        """Flow, L/s: measured, else the central difference of volume.
+
+        Raises
+        ------
+        ValueError
+            When the replay has neither flow nor volume.
+        """
+        if self.flow is not None:
+            return self.flow
+        if self.volume is not None:
+            return np.gradient(self.volume, self.dt)
+        raise ValueError("replay has neither flow nor volume")
+
+    def inspiration(self) -> np.ndarray:
+        """Boolean mask of the inspiratory phase.
+
+        From ``u_out == 0`` when ``u_out`` exists, else from the target above the midpoint between its
+        lowest and highest values, else from breath onsets to the pressure peak (last resort).
+        """
+        if self.u_out is not None:
+            return self.u_out < 0.5
+        if self.target is not None:
+            lo, hi = np.min(self.target), np.max(self.target)
+            if hi - lo > 1e-9:
+                return self.target > 0.5 * (lo + hi)
+        return self.pressure > 0.5 * (np.min(self.pressure) + np.max(self.pressure))
+
+    def peep(self) -> float:
+        """PEEP, cmH2O: the label, else the lowest target, else the 5th percentile of pressure."""
+        if self.meta.PEEP is not None:
+            return float(self.meta.PEEP)
+        if self.target is not None:
+            return float(np.min(self.target))
+        return float(np.percentile(self.pressure, 5))
+
+    # --------------------------------------------------------------- breaths
+    def breath_starts(self) -> np.ndarray:
+        """Indices where breaths start.
+
+        From changes of ``breath_id`` when present; else the inspiration onsets (the expiratory valve
+        closing, ``u_out`` 1 -> 0, or the target rising above its midpoint). Samples before the first
+        onset form breath 0 only when there are none before it (a recording that starts mid-breath
+        keeps its partial first breath as breath 0).
+        """
+        n = len(self.time)
+        if self.breath_id is not None:
+            starts = np.flatnonzero(np.diff(self.breath_id) != 0) + 1
+        else:
+            insp = self.inspiration().astype(np.int8)
+            starts = np.flatnonzero(np.diff(insp) == 1) + 1
+        return np.concatenate([[0], starts[starts > 0]]).astype(int) if n else np.zeros(0, int)
+
+    def breaths(self) -> list[Breath]:
+        """The breaths, in order, as index ranges."""
+        starts = self.breath_starts()
+        stops = np.append(starts[1:], len(self.time))
+        return [Breath(i, int(a), int(b)) for i, (a, b) in enumerate(zip(starts, stops))]
+
+    def breath_index(self) -> np.ndarray:
+        """Integer breath number (0, 1, ...) of every sample."""
+        idx = np.zeros(len(self.time), dtype=int)
+        starts = self.breath_starts()
+        idx[starts[1:]] = 1
+        return np.cumsum(idx)
+
+    def complete_breaths(self) -> list[Breath]:
+        """Breaths known to be whole.
+
+        With an explicit ``breath_id`` every breath counts. When breaths are segmented from phases, the
+        samples before the first inspiration onset and the last breath (which the recording may cut)
+        are dropped.
+        """
+        b = self.breaths()
+        return b if self.breath_id is not None else b[1:-1]
