@@ -13,6 +13,8 @@ ML_PER_L = 1000.0
 CMH2O_PER_KPA = 10.197162
 #: seconds per minute
 S_PER_MIN = 60.0
+#: percent per unit fraction (a 0-1 valve command -> %)
+PERCENT_PER_FRACTION = 100.0
 
 
 def compliance_to_internal(c_ml_per_cmh2o):
