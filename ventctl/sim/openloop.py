@@ -116,23 +116,37 @@ def simulate_switched(sysd: list[control.StateSpace], phase: np.ndarray, u: np.n
 def command_phase_systems(lung, dt: float, peep: float, r_exhale: float = R_EXHALE_DEFAULT) -> list[control.StateSpace]:
     """Discrete systems (inspiration, expiration) of a linear lung fed by a valve flow.
 
-    Inputs ``[Q_valve (L/s), 1]``, output airway pressure minus ``lung.P0`` (cmH2O). With the
-    expiratory valve open, the flow into the lung is ``Q = Q_valve - (P - PEEP) / r_exhale`` and
-    ``P = P0 + C x + D Q``, solved for Q in closed form.
+    Inputs ``[Q_valve (L/s), 1]``, output airway pressure minus ``lung.P0`` (cmH2O).
+
+    Sampled-data convention, shared by the fit, the open-loop replay and the closed-loop simulator:
+    the net flow into the lung is computed at each sample and held over the sample period, and the
+    lung is discretised exactly for that held flow (``control.c2d``, zoh). With the expiratory valve
+    open, the held flow is ``Q = Q_valve - (P - PEEP) / r_exhale`` with ``P = P0 + C x + D Q``, solved
+    for Q in closed form. (This is the forward-Euler view of the exhalation limb: accurate when the
+    expiratory time constant ``(R + r_exhale) C`` is several samples, and stable while it exceeds dt/2.)
     """
-    lin = lung.to_ss()
-    A, B, Cm, D = (np.asarray(m, dtype=float) for m in (lin.A, lin.B, lin.C, lin.D))
+    lung_d = control.c2d(lung.to_ss(), dt, method="zoh")
+    Ad, Bd, Cm, D = (np.asarray(m, dtype=float) for m in (lung_d.A, lung_d.B, lung_d.C, lung_d.D))
+    d = D[0, 0]
     out = []
     for u_out in (0.0, 1.0):
         g = u_out / r_exhale
-        k = 1.0 / (1.0 + g * D[0, 0])
+        k = 1.0 / (1.0 + g * d)
         offset = lung.P0 - peep
-        Ac = A - k * g * B @ Cm
-        Bc = np.hstack([k * B, -k * g * offset * B])
-        Cc = Cm - (D[0, 0] * k * g) * Cm
-        Dc = np.array([[D[0, 0] * k, -D[0, 0] * k * g * offset]])
-        out.append(control.c2d(control.ss(Ac, Bc, Cc, Dc), dt, method="zoh"))
+        # Q = k Q_valve - k g (C x + offset)
+        Kx = -k * g * Cm                      # (1, nx)
+        Ku = np.array([[k, -k * g * offset]])  # (1, 2)
+        out.append(control.ss(Ad + Bd @ Kx, Bd @ Ku, Cm + d * Kx, d * Ku, dt))
     return out
+
+
+def _initial_state(lung, replay: Replay, idx, systems, phase, u) -> np.ndarray:
+    """Each row's initial state: at rest at the first measured pressure less the part of it that the
+    first sample's flow causes through the model's feed-through (``D``), e.g. ``R Q`` of a single
+    compartment, so that a breath recorded from mid-flow starts at the right volume."""
+    D = np.stack([s.D[0] for s in systems])[phase[:, 0]]
+    p_rest = replay.pressure[idx[:, 0]] - np.einsum("bi,bi->b", D, u[:, 0, :])
+    return np.asarray(lung.state_at_pressure(p_rest))
 
 
 def _score(replay: Replay, y: np.ndarray, idx: np.ndarray, valid: np.ndarray, mode: str) -> OpenLoopResult:
@@ -150,14 +164,15 @@ def _score(replay: Replay, y: np.ndarray, idx: np.ndarray, valid: np.ndarray, mo
 def simulate_flow_driven(lung, replay: Replay, reset: str = "breath") -> OpenLoopResult:
     """Predict pressure from the measured flow (flow-driven open-loop test).
 
-    The flow is treated as piecewise linear between samples (``c2d`` with ``foh``, i.e. trapezoidal
-    volume). Each breath (``reset="breath"``) starts at rest at its measured initial pressure.
+    The flow is held over each sample period (``c2d`` with ``zoh``, the convention of the fit and of
+    the closed-loop simulator). Each breath (``reset="breath"``) starts at rest at its measured initial pressure.
     """
     q = replay.flow_or_derived()
     idx, valid = batch_breaths(replay, reset)
-    sysd = control.c2d(lung.to_ss(), replay.dt, method="foh")
-    x0 = np.asarray(lung.state_at_pressure(replay.pressure[idx[:, 0]]))
-    y = simulate_switched([sysd], np.zeros(idx.shape, int), q[idx][..., None], x0) + lung.P0
+    sysd = control.c2d(lung.to_ss(), replay.dt, method="zoh")
+    u = q[idx][..., None]
+    x0 = _initial_state(lung, replay, idx, [sysd], np.zeros(idx.shape, int), u)
+    y = simulate_switched([sysd], np.zeros(idx.shape, int), u, x0) + lung.P0
     return _score(replay, y, idx, valid, "flow")
 
 
@@ -187,6 +202,7 @@ def simulate_command_driven(lung, replay: Replay, valve=None, r_exhale: float = 
     systems = command_phase_systems(lung, replay.dt, peep, r_exhale)
     qv = valve.flow(replay.u_in)[idx]
     u = np.stack([qv, np.ones_like(qv)], axis=-1)
-    x0 = np.asarray(lung.state_at_pressure(replay.pressure[idx[:, 0]]))
-    y = simulate_switched(systems, (u_out[idx] > 0.5).astype(int), u, x0) + lung.P0
+    phase = (u_out[idx] > 0.5).astype(int)
+    x0 = _initial_state(lung, replay, idx, systems, phase, u)
+    y = simulate_switched(systems, phase, u, x0) + lung.P0
     return _score(replay, y, idx, valid, "command")
