@@ -1,1 +1,2 @@
 """ventctl sub-commands."""
+from ventctl.cli import info, data  # noqa: F401
