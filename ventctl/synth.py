@@ -26,12 +26,12 @@ QUICKLUNG_R = (5.0, 20.0, 50.0)
 QUICKLUNG_C = (10.0, 20.0, 50.0)
 #: resistance that sets how the synthetic PI gains shrink with R, cmH2O/(L/s)
 GAIN_SCALE_R = 5.0
-#: resolution the recorded pressure is rounded to, cmH2O
-PRESSURE_RESOLUTION_CMH2O = 1e-3
-#: resolution the recorded flow is rounded to, L/s
-FLOW_RESOLUTION_LPS = 1e-4
-#: resolution the recorded valve command is rounded to, %
-COMMAND_RESOLUTION_PCT = 1e-3
+#: decimals the recorded pressure is rounded to (sensor resolution 0.001 cmH2O)
+PRESSURE_DECIMALS = 3
+#: decimals the recorded flow is rounded to (sensor resolution 0.0001 L/s)
+FLOW_DECIMALS = 4
+#: decimals the recorded valve command is rounded to (0.001 %)
+COMMAND_DECIMALS = 3
 
 
 @dataclass(frozen=True)
@@ -108,10 +108,6 @@ class SynthConfig:
                 raise ValueError(f"{name}={getattr(self, name)!r} is not valid: must be {valid}")
 
 
-def _quantise(x: np.ndarray, step: float) -> np.ndarray:
-    return np.round(x / step) * step
-
-
 def synthesize(cfg: SynthConfig, lung=None) -> Replay:
     """Synthesise a canonical replay from a reference lung under PI control.
 
@@ -145,11 +141,20 @@ def synthesize(cfg: SynthConfig, lung=None) -> Replay:
                       source=f"ventctl synth R={cfg.R:g} C={cfg.C:g} seed={cfg.seed}")
     return Replay(
         time=np.round(np.arange(total) * cfg.dt, 9),
-        pressure=_quantise(res.measured, PRESSURE_RESOLUTION_CMH2O).ravel(),
-        flow=_quantise(res.flow + flow_noise, FLOW_RESOLUTION_LPS).ravel() if cfg.with_flow else None,
+        pressure=np.round(res.measured, PRESSURE_DECIMALS).ravel(),
+        flow=np.round(res.flow + flow_noise, FLOW_DECIMALS).ravel() if cfg.with_flow else None,
         target=np.round(target, 6).ravel(),
-        u_in=_quantise(res.u_in, COMMAND_RESOLUTION_PCT).ravel(),
+        u_in=np.round(res.u_in, COMMAND_DECIMALS).ravel(),
         u_out=u_out.ravel(),
         breath_id=np.repeat(np.arange(nb), n),
         meta=meta, format="canonical",
     )
+
+
+def bundled_configs() -> list[tuple[str, SynthConfig]]:
+    """The bundled data set: the 9 QuickLung settings, one seeded recording each (file name, config)."""
+    out = []
+    for i, R in enumerate(QUICKLUNG_R):
+        for j, C in enumerate(QUICKLUNG_C):
+            out.append((f"quicklung_R{R:02.0f}_C{C:02.0f}.csv", SynthConfig(R=R, C=C, seed=100 + 3 * i + j)))
+    return out

@@ -1,2 +1,3 @@
 """ventctl sub-commands."""
 from ventctl.cli import info, data  # noqa: F401
+from ventctl.cli import evaluate, synth  # noqa: F401

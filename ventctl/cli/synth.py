@@ -1,0 +1,44 @@
+"""``ventctl synth``: write synthetic replays from a reference lung under PI control."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from ventctl.cli.app import cli
+from ventctl.errors import VentctlError
+from ventctl.io import write_replay
+from ventctl.synth import SynthConfig, bundled_configs, synthesize
+
+
+@cli.command("synth")
+@click.option("--R", "R", type=float, help="Reference resistance, cmH2O/(L/s).")
+@click.option("--C", "C", type=float, help="Reference compliance, mL/cmH2O.")
+@click.option("--peep", type=float, default=5.0, show_default=True, help="PEEP, cmH2O.")
+@click.option("--dt", type=float, default=0.03, show_default=True, help="Sample period, s.")
+@click.option("--breaths", type=int, default=30, show_default=True, help="Number of breaths.")
+@click.option("--seed", type=int, default=0, show_default=True, help="Random seed.")
+@click.option("--no-flow", is_flag=True, help="Leave the flow column out (command-driven recording).")
+@click.option("--out", type=click.Path(dir_okay=False), help="Output canonical CSV file.")
+@click.option("--bundled", type=click.Path(file_okay=False),
+              help="Instead: regenerate the bundled set (9 QuickLung settings) into this directory.")
+def synth(R, C, peep, dt, breaths, seed, no_flow, out, bundled) -> None:
+    """Synthesise a replay: a lung (R, C) under per-breath random PI control with command
+    excitation and sensor noise, written as a canonical ventctl CSV."""
+    if bundled:
+        d = Path(bundled)
+        d.mkdir(parents=True, exist_ok=True)
+        for name, cfg in bundled_configs():
+            write_replay(synthesize(cfg), d / name)
+            click.echo(f"wrote {d / name}")
+        return
+    if R is None or C is None or out is None:
+        raise click.UsageError("give --R, --C and --out (or --bundled DIR)")
+    cfg = SynthConfig(R=R, C=C, peep=peep, dt=dt, breaths=breaths, seed=seed, with_flow=not no_flow)
+    try:
+        replay = synthesize(cfg)
+    except ValueError as e:
+        raise VentctlError(f"synth: {e}") from None
+    write_replay(replay, out)
+    click.echo(f"wrote {out}: {len(replay)} samples, {breaths} breaths, dt {dt:g} s")
