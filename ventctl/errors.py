@@ -48,7 +48,11 @@ class FitError(VentctlError):
 
 
 class SpecError(VentctlError):
-    """A design spec field that is not valid."""
+    """A design spec that is not valid; ``messages`` holds one line per bad field."""
+
+    def __init__(self, message: str, messages: list[str] | None = None):
+        super().__init__(message)
+        self.messages = messages or [message]
 
 
 class DataNotFoundError(VentctlError):

@@ -32,6 +32,7 @@ def main(argv: list[str] | None = None) -> None:
         click.echo(f"ventctl: {e.format_message()}".replace("\n", " "), err=True)
         sys.exit(e.exit_code)
     except VentctlError as e:
-        click.echo(f"ventctl: error: {e}".replace("\n", " "), err=True)
+        for line in getattr(e, "messages", None) or [str(e)]:
+            click.echo(f"ventctl: error: {line}".replace("\n", " "), err=True)
         sys.exit(2)
     sys.exit(rv if isinstance(rv, int) else 0)

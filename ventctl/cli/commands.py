@@ -1,3 +1,4 @@
 """ventctl sub-commands."""
 from ventctl.cli import info, data  # noqa: F401
 from ventctl.cli import evaluate, synth  # noqa: F401
+from ventctl.cli import spec  # noqa: F401

@@ -1,0 +1,286 @@
+"""YAML controller design specs (pydantic models).
+
+A design spec holds one whole design: the lung (a model chain with parameters, or ``fit_from`` a
+replay), the valve, the operating points, the target breaths, the controller, the data to compare
+with, and the requirements the design must meet. Every unit is stated in the schema
+(``ventctl spec --schema``).
+
+A spec that is not valid raises :class:`~ventctl.errors.SpecError` with one message per bad field,
+each naming the field's YAML path and line, what is wrong and what would be valid, e.g.
+``design.yaml:14: controller.tuning.method: 'imx' is not one of imc, simc, pole, grid, search``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator, model_validator
+
+from ventctl.errors import ModelError, SpecError
+
+PositiveFloat = Annotated[float, Field(gt=0)]
+NonNegFloat = Annotated[float, Field(ge=0)]
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class LungSpec(_Strict):
+    """The lung: a model chain with parameters, or identified from a replay."""
+
+    model: str = Field("single_compartment", description="Model chain: a base model and effects joined by '+', "
+                       "e.g. 'single_compartment+rohrer_resistance+circuit_compliance'.")
+    params: dict[str, float] = Field(default_factory=dict, description="Parameter values in user units: "
+                                     "R cmH2O/(L/s), C mL/cmH2O, P0 cmH2O, K1 cmH2O/(L/s), K2 cmH2O/(L/s)^2, "
+                                     "E2 cmH2O/L^2, I cmH2O s^2/L, R2 cmH2O/(L/s), C2 mL/cmH2O, Ct mL/cmH2O, "
+                                     "G L/s/cmH2O, delay s.")
+    fit_from: str | None = Field(None, description="Replay file to identify the lung from (path relative to the spec).")
+    diagnose: bool = Field(True, description="With fit_from: run the missing-effect diagnosis and report it.")
+    add: list[str] = Field(default_factory=list, description="Effects to add to the model before fitting "
+                           "(the 'add the missing effect' step).")
+
+    @field_validator("model")
+    @classmethod
+    def _chain_is_known(cls, v: str) -> str:
+        from ventctl.physics.effects import parse_chain
+
+        try:
+            parse_chain(v)
+        except ModelError as e:
+            raise ValueError(str(e)) from None
+        return v
+
+    @field_validator("add")
+    @classmethod
+    def _effects_are_known(cls, v: list[str]) -> list[str]:
+        from ventctl.physics.effects import effect_class
+
+        for name in v:
+            try:
+                effect_class(name)
+            except ModelError as e:
+                raise ValueError(str(e)) from None
+        return v
+
+    @model_validator(mode="after")
+    def _params_in_bounds(self):
+        from ventctl.physics.effects import PARAMS
+
+        for name, value in self.params.items():
+            if name not in PARAMS:
+                raise ValueError(f"params: unknown parameter {name!r}; valid: {', '.join(PARAMS)}")
+            try:
+                PARAMS[name].check(value, "lung.params")
+            except ModelError as e:
+                raise ValueError(str(e).removeprefix("lung.params: ")) from None
+        if self.fit_from is None and not ({"R", "C"} <= set(self.params) or "K1" in self.params):
+            raise ValueError("give the lung's parameters (at least R and C) or fit_from: <replay file>")
+        return self
+
+
+class ValveSpec(_Strict):
+    """The inspiratory valve."""
+
+    type: Literal["tanh", "table"] = Field("tanh", description="'tanh': the field's simulator valve; "
+                                           "'table': the SMC PVQ31 calibration (with hysteresis).")
+    time_constant: NonNegFloat = Field(0.0, description="First-order valve dynamics, s (0: static).")
+    dead_time: NonNegFloat = Field(0.0, description="Valve dead time, s.")
+
+
+class TargetSpec(_Strict):
+    """The target breaths: PEEP -> PIP (held for ti) -> PEEP."""
+
+    peep: NonNegFloat = Field(5.0, description="PEEP, cmH2O.")
+    pip: list[PositiveFloat] = Field(default_factory=lambda: [25.0], description="PIP of the target breaths, cmH2O "
+                                     "(several values: one set of breaths each).")
+    ti: PositiveFloat = Field(1.0, description="Inspiratory time, s.")
+    rr: PositiveFloat = Field(20.0, description="Respiratory rate, breaths/min.")
+    ramp: NonNegFloat = Field(0.0, description="Rise time of the target from PEEP to PIP, s.")
+    breaths: Annotated[int, Field(ge=1, le=10000)] = Field(3, description="Breaths per PIP value.")
+
+    @field_validator("pip", mode="before")
+    @classmethod
+    def _scalar_pip(cls, v):
+        return [v] if isinstance(v, (int, float)) else v
+
+    @model_validator(mode="after")
+    def _consistent(self):
+        if any(p <= self.peep for p in self.pip):
+            raise ValueError(f"pip: every PIP must exceed PEEP ({self.peep:g} cmH2O)")
+        if self.ti >= 60.0 / self.rr:
+            raise ValueError(f"ti: {self.ti:g} s does not fit in a breath of {60.0 / self.rr:g} s at rr {self.rr:g}/min")
+        return self
+
+
+class GainsSpec(_Strict):
+    """PID gains (u_in % per cmH2O of error)."""
+
+    kp: NonNegFloat = Field(description="Proportional gain, %/cmH2O.")
+    ki: NonNegFloat = Field(0.0, description="Integral gain, %/(cmH2O s).")
+    kd: NonNegFloat = Field(0.0, description="Derivative gain, % s/cmH2O.")
+
+
+class TuningSpec(_Strict):
+    """How to tune the controller."""
+
+    method: Literal["imc", "simc", "pole", "grid", "search", "mpc"] = Field(
+        "simc", description="Analytic (imc, simc, pole), search (grid, search), or mpc.")
+    closed_loop_time_constant: PositiveFloat | None = Field(
+        None, description="Desired closed-loop time constant (IMC lambda / SIMC tau_c), s.")
+    operating_point: Annotated[float, Field(ge=0, le=100)] | None = Field(
+        None, description="Valve command u_in to linearise at, % (default: the first of operating_points).")
+
+
+class ControllerSpec(_Strict):
+    """The controller: a PID (given gains or tuned), a gain-scheduled PID, or an MPC."""
+
+    type: Literal["pid", "scheduled_pid", "mpc"] = Field("pid", description="Controller family.")
+    gains: GainsSpec | None = Field(None, description="Fixed PID gains (type pid).")
+    tuning: TuningSpec | None = Field(None, description="Tuning method (when gains are not given).")
+    bias: Annotated[float, Field(ge=0, le=100)] = Field(0.0, description="Constant command feed-forward, %.")
+    feedforward: bool = Field(False, description="Feed-forward through the valve's inverse characteristic.")
+    horizon: Annotated[int, Field(ge=1, le=500)] = Field(30, description="MPC horizon, steps.")
+    weights: dict[str, NonNegFloat] = Field(default_factory=dict, description="MPC weights: 'pressure' "
+                                            "(per cmH2O^2), 'input' (per (L/s)^2), 'rate' (per (L/s)^2 per step).")
+    pressure_limit_margin: NonNegFloat = Field(5.0, description="MPC hard pressure limit above PIP, cmH2O.")
+
+    @model_validator(mode="after")
+    def _complete(self):
+        if self.type == "pid" and self.gains is None and self.tuning is None:
+            raise ValueError("a pid controller needs gains: {kp, ki, kd} or tuning: {method: ...}")
+        if self.gains is not None and self.tuning is not None:
+            raise ValueError("give gains or tuning, not both")
+        return self
+
+
+class RequirementsSpec(_Strict):
+    """What the design must meet (each optional)."""
+
+    max_overshoot_pct: NonNegFloat | None = Field(None, description="Maximum overshoot, % of PIP - PEEP.")
+    max_rise_time_s: PositiveFloat | None = Field(None, description="Maximum 10-90 % rise time, s.")
+    max_settling_time_s: PositiveFloat | None = Field(None, description="Maximum 5 % settling time, s.")
+    max_ringing: NonNegFloat | None = Field(None, description="Maximum ringing: target-band crossings after the first peak.")
+    min_phase_margin_deg: NonNegFloat | None = Field(None, description="Minimum phase margin, degrees.")
+    min_gain_margin_db: NonNegFloat | None = Field(None, description="Minimum gain margin, dB.")
+    max_l1_loss: NonNegFloat | None = Field(None, description="Maximum mean per-breath L1 loss, cmH2O s.")
+    max_open_loop_mae: NonNegFloat | None = Field(None, description="Maximum open-loop MAE of the model, cmH2O.")
+
+
+class DesignSpec(_Strict):
+    """A whole controller design."""
+
+    name: str = Field(description="Name of the design.")
+    description: str = Field("", description="Free text.")
+    dt: PositiveFloat = Field(0.03, description="Control period, s.")
+    r_exhale: PositiveFloat = Field(5.0, description="Open exhalation-limb resistance, cmH2O/(L/s).")
+    lung: LungSpec
+    valve: ValveSpec = Field(default_factory=ValveSpec)
+    operating_points: list[Annotated[float, Field(ge=0, le=100)]] = Field(
+        default_factory=lambda: [35.0, 40.0, 45.0], description="Valve commands u_in to linearise at, %.")
+    target: TargetSpec = Field(default_factory=TargetSpec)
+    controller: ControllerSpec
+    data: list[str] = Field(default_factory=list, description="Replay files or directories to compare with "
+                            "(paths relative to the spec; 'bundled:' prefix: the repository's data/).")
+    requirements: RequirementsSpec = Field(default_factory=RequirementsSpec)
+
+    #: file the spec was read from (set by :func:`load_spec`; not part of the YAML)
+    _path: str = PrivateAttr("")
+
+    @property
+    def path(self) -> str:
+        return self._path
+
+    def resolve(self, p: str) -> Path:
+        """A path in the spec, relative to the spec's directory (``bundled:`` -> the bundled data/)."""
+        from ventctl.datapaths import BUNDLED_DATA
+
+        if p.startswith("bundled:"):
+            return BUNDLED_DATA / p.removeprefix("bundled:").lstrip("/")
+        q = Path(p)
+        return q if q.is_absolute() or not self.path else Path(self.path).parent / q
+
+
+# ------------------------------------------------------------------ loading with line numbers
+def _line_of(node, loc) -> int | None:
+    """1-based line of the YAML node at pydantic location ``loc`` (deepest node found)."""
+    line = node.start_mark.line + 1 if node is not None else None
+    for key in loc:
+        if isinstance(node, yaml.MappingNode):
+            nxt = next((v for k, v in node.value if getattr(k, "value", None) == key), None)
+            if nxt is None:
+                break
+            node = nxt
+        elif isinstance(node, yaml.SequenceNode) and isinstance(key, int) and key < len(node.value):
+            node = node.value[key]
+        else:
+            break
+        line = node.start_mark.line + 1
+    return line
+
+
+def _message(err: dict) -> str:
+    t = err["type"]
+    if t == "literal_error":
+        expected = err.get("ctx", {}).get("expected", "")
+        valid = ", ".join(x.strip().strip("'") for x in expected.replace(" or ", ",").split(","))
+        return f"{err['input']!r} is not one of {valid}"
+    if t == "extra_forbidden":
+        return "unknown key (not part of the schema; see 'ventctl spec --schema')"
+    if t == "missing":
+        return "required field is missing"
+    msg = err["msg"]
+    return msg.removeprefix("Value error, ")
+
+
+def _format_errors(path: str, root, exc: ValidationError) -> list[str]:
+    out = []  # (line, message), sorted by line
+    for err in exc.errors():
+        loc = [k for k in err["loc"] if not (isinstance(k, str) and k.startswith("function-"))]
+        field = ".".join(str(k) for k in loc) or "(top level)"
+        line = _line_of(root, loc)
+        where = f"{path}:{line}" if line else path
+        out.append((line or 0, f"{where}: {field}: {_message(err)}"))
+    return [m for _, m in sorted(out, key=lambda x: x[0])]
+
+
+def load_spec(path: str | Path) -> DesignSpec:
+    """Read and validate a YAML design spec.
+
+    Raises
+    ------
+    SpecError
+        With one line per bad field (``file:line: field.path: what is wrong``) in ``.messages``.
+    """
+    p = str(path)
+    try:
+        text = Path(p).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise SpecError(f"{p}: no such spec file") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise SpecError(f"{p}: cannot read the spec ({e.__class__.__name__}: {e})") from None
+    try:
+        root = yaml.compose(text)
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f"{p}:{mark.line + 1}" if mark is not None else p
+        problem = getattr(e, "problem", None) or str(e)
+        raise SpecError(f"{where}: not valid YAML: {problem}") from None
+    if not isinstance(data, dict):
+        raise SpecError(f"{p}: a design spec is a YAML mapping (name:, lung:, controller:, ...), "
+                        f"not {type(data).__name__}")
+    try:
+        spec = DesignSpec.model_validate(data)
+    except ValidationError as e:
+        messages = _format_errors(p, root, e)
+        raise SpecError("; ".join(messages), messages) from None
+    spec._path = p
+    return spec
+
+
+def json_schema() -> dict:
+    """The JSON schema of a design spec (every unit in the field descriptions)."""
+    return DesignSpec.model_json_schema()
