@@ -8,6 +8,7 @@ to them.
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -133,7 +134,7 @@ def parse(path: str | os.PathLike, text: str, sep: str | None, expected: str) ->
         raise InputFileError(p, f"header only: no data rows after the header on line {hline}")
     lines = np.asarray(linenos, dtype=np.int64)
     try:
-        data = np.loadtxt(rows, delimiter=sep, comments=None, dtype=float, ndmin=2)
+        data = _loadtxt(rows, sep)
     except ValueError:
         _raise_first_bad_row(p, rows, lines, names, sep, hline)
         raise  # pragma: no cover - _raise_first_bad_row always raises
@@ -142,14 +143,20 @@ def parse(path: str | os.PathLike, text: str, sep: str | None, expected: str) ->
     bad = ~np.isfinite(data)
     if bad.any():
         r, c = np.argwhere(bad)[0]
-        raise InputFileError(p, f"value {data[r, c]!r} is not a finite number: NaN and inf are not valid",
+        raise InputFileError(p, f"value {float(data[r, c])!r} is not a finite number: NaN and inf are not valid",
                              line=int(lines[r]), column=names[c])
     return Table(p, comments, names, hline, data, lines)
 
 
+def _loadtxt(rows, sep) -> np.ndarray:
+    with warnings.catch_warnings():  # "input contained no data" for an empty cell: we report it
+        warnings.simplefilter("ignore", UserWarning)
+        return np.loadtxt(rows, delimiter=sep, comments=None, dtype=float, ndmin=2)
+
+
 def _parses(rows, sep, n) -> bool:
     try:
-        a = np.loadtxt(rows, delimiter=sep, comments=None, dtype=float, ndmin=2)
+        a = _loadtxt(rows, sep)
     except ValueError:
         return False
     return a.shape[1] == n

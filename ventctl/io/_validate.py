@@ -41,7 +41,7 @@ def check_time(path: str, t: np.ndarray, lines: np.ndarray, column: str = "time"
     bad = np.flatnonzero(d <= 0)
     if bad.size:
         i = bad[0] + 1
-        raise InputFileError(path, f"time {t[i]!r} s is not after the previous row's {t[i - 1]!r} s: time must "
+        raise InputFileError(path, f"time {float(t[i])!r} s is not after the previous row's {float(t[i - 1])!r} s: time must "
                                    f"be strictly increasing", line=int(lines[i]), column=column)
     step = float(np.median(d))
     dev = np.abs(d - step) / step

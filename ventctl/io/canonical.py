@@ -123,7 +123,7 @@ def _one_line(value) -> str:
 def format_replay(replay: Replay) -> str:
     """The canonical CSV text of ``replay`` (every present column; values exact to the last bit)."""
     m = replay.meta
-    head = [f"# {k}: {getattr(m, k)!r}" for k in ("R", "C", "PEEP", "PIP") if getattr(m, k) is not None]
+    head = [f"# {k}: {float(getattr(m, k))!r}" for k in ("R", "C", "PEEP", "PIP") if getattr(m, k) is not None]
     head.append(f"# dt: {float(m.dt)!r}")
     if m.source:
         head.append(f"# source: {_one_line(m.source)}")

@@ -105,7 +105,7 @@ def _check_time_step(path, ts, bid, lines, within, tol) -> float:
     bad = np.flatnonzero((d <= 0) & within)
     if bad.size:
         i = int(bad[0]) + 1
-        raise InputFileError(path, f"time_step {ts[i]!r} s is not after the previous row's {ts[i - 1]!r} s in "
+        raise InputFileError(path, f"time_step {float(ts[i])!r} s is not after the previous row's {float(ts[i - 1])!r} s in "
                                    f"breath_id {bid[i]}: time_step must increase within a breath",
                              line=int(lines[i]), column="time_step")
     step = float(np.median(d[within]))
