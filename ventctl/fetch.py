@@ -121,7 +121,8 @@ def fetch_respiraworks(dest: str | os.PathLike | None = None, base_url: str = RE
                     tmp.write_bytes(body)
                     read_replay(tmp)
                 except InputFileError as e:
-                    raise FetchError(f"downloaded {url} does not parse: {e}") from None
+                    why = str(e).replace(e.path, name)  # the temporary path means nothing to the user
+                    raise FetchError(f"downloaded {url} does not parse: {why}") from None
                 try:
                     final.parent.mkdir(exist_ok=True)
                     os.replace(tmp, final)
