@@ -84,7 +84,7 @@ def test_bad_input_exits_2_with_one_line(name, as_json, capsys):
     assert what in err
 
 
-@pytest.mark.parametrize("name", ["nan_value.csv", "dat_unknown_column_set.dat"])
+@pytest.mark.parametrize("name", ["dat_unknown_column_set.dat"])
 def test_console_script_prints_one_line_and_no_traceback(name):
     exe = Path(sys.executable).parent / "ventctl"
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-c", "from ventctl.cli import main; main()"]

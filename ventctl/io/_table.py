@@ -165,14 +165,14 @@ def _parses(rows, sep, n) -> bool:
 def _raise_first_bad_row(path, rows, lines, names, sep, hline):
     """Find the first ragged row or non-numeric cell and raise on it.
 
-    Only runs after the fast parse failed: bisects on prefixes (each a fast parse), so finding the
-    row costs a few whole-file parses, not one Python-level parse per row.
+    Only runs after the fast parse failed: bisects (each step a fast parse of the half still in
+    doubt), so finding the row costs about two whole-file parses, not a Python-level parse per row.
     """
     n = len(names)
-    lo, hi = 0, len(rows)  # rows[:lo] parse, rows[:hi] do not
+    lo, hi = 0, len(rows)  # rows[:lo] parse, rows[lo:hi] hold the first row that does not
     while hi - lo > 1:
         mid = (lo + hi) // 2
-        if _parses(rows[:mid], sep, n):
+        if _parses(rows[lo:mid], sep, n):
             lo = mid
         else:
             hi = mid
