@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from ventctl.cli import main
-from ventctl.io import describe, read_replay, write_replay
+from ventctl.io import describe, write_replay
 from ventctl.io.respiraworks import COVENT_TESTS
 from ventctl.replay import Replay, ReplayMeta
 

@@ -56,7 +56,7 @@ def list_cmd(data_dir: str | None, as_json: bool) -> None:
 
 @data.command("fetch")
 @click.argument("dataset", type=click.Choice(["respiraworks"]))
-@click.option("--dest", type=click.Path(file_okay=False), default=None,
+@click.option("--dest", "--data-dir", "dest", type=click.Path(file_okay=False), default=None,
               help=f"Data directory to download into (default: ${DATA_ENV}, else ../shared/data); "
                    "files go to DEST/respiraworks/<folder>/.")
 @click.option("--base-url", default=fetch_mod.RESPIRAWORKS_BASE_URL, show_default=True,
