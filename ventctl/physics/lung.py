@@ -1,24 +1,551 @@
-"""Lung models as python-control systems (flow into the lung, L/s -> airway pressure, cmH2O).
+"""Lung models: a base compartment structure plus physical effects, as CasADi equations and
+python-control systems.
 
-A lung model's linear part is a :class:`control.StateSpace` from flow Q (L/s) to the airway
-pressure *above its resting offset* ``P0`` (cmH2O); the absolute pressure is ``P0 + y``.
+:class:`LungModel` assembles the pieces of :mod:`ventctl.physics.effects` in one fixed topology (see
+there). Its **flow-driven form** is written once, symbolically, in CasADi::
+
+    dx/dt = f(x, Q, dQ/dt)        P = h(x, Q, dQ/dt)
+
+with x the states (compartment volumes in L, the circuit pressure in cmH2O, the airway flow in L/s),
+Q the flow delivered by the ventilator (L/s, what a flow sensor at the ventilator measures) and P the
+airway pressure at the sensor (cmH2O, absolute gauge, before the sensor delay). ``dQ/dt`` only enters
+with an inertance and no circuit compliance. The same expressions give simulation
+(:mod:`ventctl.sim.openloop`), exact Jacobians (:meth:`LungModel.linearize`, :mod:`ventctl.physics.plant`)
+and fitting.
+
+The **linear part** (:meth:`LungModel.to_ss`, :meth:`LungModel.to_tf`) is the exact Jacobian at rest:
+every compartment at P0 (zero volume above FRC), zero airway flow, the ventilator supplying only the leak
+flow ``G·P0``. Input is the flow deviation from that rest flow, output ``P - P0``. For linear effects
+this is the model itself; Rohrer contributes K1 (its slope at zero flow) and the nonlinear elastance E1 =
+1/C (its slope at zero volume); :meth:`LungModel.linearize` gives the Jacobian anywhere else. The
+sensor delay is a Padé approximation in continuous time and an exact sample shift in discrete time
+(:meth:`LungModel.c2d`).
 """
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
+from types import MappingProxyType
 
+import casadi as ca
 import control
 import numpy as np
 
+from ventctl.errors import ModelError
+from ventctl.physics import effects as fx
 from ventctl.units import compliance_to_internal
 
+#: default order of the Padé approximation of the sensor delay in continuous time
+PADE_ORDER_DEFAULT = 3
+#: Newton iterations that solve the flow/pressure loop of the exhalation path (converges quadratically;
+#: exact after one for a linear or circuit-compliance model)
+N_NEWTON = 8
+#: RK4 sub-step size target: |lambda_max| * h (fastest mode times sub-step), dimensionless
+RK4_RHO_H = 0.25
+#: order of the slots when printing a chain
+SLOT_ORDER = ("tissue", "airway_resistance", "elastance", "inertance", "circuit", "leak", "sensor")
 
+
+# ============================================================================ symbolic assembly
 @dataclass(frozen=True)
-class SingleCompartment:
-    """Single-compartment equation of motion ``P = R Q + V / C + P0``.
+class Equations:
+    """CasADi functions of one model structure (parameters are an input, internal units).
 
     Attributes
+    ----------
+    param_names, state_names : tuple of str
+    f : casadi.Function
+        ``f(x, Q, Qdot, p) -> dx/dt``.
+    h : casadi.Function
+        ``h(x, Q, Qdot, p) -> P`` (airway pressure at the sensor, cmH2O, undelayed).
+    q_aw : casadi.Function
+        ``q_aw(x, Q, Qdot, p) -> airway flow`` (into the lung, L/s).
+    jac : casadi.Function
+        ``jac(x, Q, Qdot, p) -> (df/dx, df/dQ, dh/dx, dh/dQ, dh/dQdot)``.
+    f_cmd, h_cmd, q_cmd : casadi.Function
+        Command-driven form, ``(x, Q_valve, g, PEEP, Qdot, p) -> ...``: the flow at the sensor is
+        ``Q = Q_valve - g (P - PEEP)`` (g = u_out / r_exhale, L/s/cmH2O), solved by Newton.
+    resistance : casadi.Function
+        ``resistance(p) -> (k1, k2)``: the airway pressure drop ``k1 q + k2 q|q|`` including the
+        tissue's instantaneous resistance.
+    improper : bool
+        The output depends on dQ/dt (inertance without circuit compliance).
+    """
+
+    param_names: tuple
+    state_names: tuple
+    f: ca.Function
+    h: ca.Function
+    q_aw: ca.Function
+    jac: ca.Function
+    f_cmd: ca.Function
+    h_cmd: ca.Function
+    q_cmd: ca.Function
+    resistance: ca.Function
+    improper: bool
+
+
+def _components(base_name: str, effect_names: tuple[str, ...]):
+    base = fx.BASES[base_name]
+    effs = [fx.EFFECTS[n] for n in effect_names]
+    replaced = {r for e in effs for r in e.replaces}
+    names = [n for n in base.param_names if n not in replaced] + [n for e in effs for n in e.param_names]
+    return base, effs, tuple(names)
+
+
+@functools.lru_cache(maxsize=256)
+def equations(base_name: str, effect_names: tuple[str, ...]) -> Equations:
+    """Assemble the CasADi equations of a structure (cached: parameters are symbolic inputs)."""
+    base, effs, names = _components(base_name, effect_names)
+    P = {n: ca.SX.sym(n) for n in names}
+    pvec = ca.vertcat(*[P[n] for n in names])
+    slots = {e.slot: e for e in effs}
+    tissue = slots.get("tissue", base)
+    k1, k2 = fx.rohrer_resistance.coefficients(P) if "airway_resistance" in slots else (P["R"], 0.0)
+    if "elastance" in slots:
+        def recoil(V):
+            return fx.nonlinear_elastance.recoil(V, 1.0 / P["C"], P)
+    else:
+        def recoil(V):
+            return V / P["C"]
+    G = P["G"] if "leak" in slots else 0.0
+    inert = P["I"] if "inertance" in slots else 0.0
+    P0 = P["P0"]
+    circuit = "circuit" in slots
+    inert_state = circuit and "inertance" in slots
+    nt = len(tissue.states)
+    state_names = tuple(tissue.states) + (("P_c",) if circuit else ()) + (("Q_aw",) if inert_state else ())
+    x = ca.SX.sym("x", len(state_names))
+    q, qd, qs = ca.SX.sym("Q"), ca.SX.sym("Qdot"), ca.SX.sym("q_aw")
+    dxt_s, px_s = tissue.equations(x[:nt], qs, P, recoil)
+    a_t = ca.jacobian(px_s, qs)               # instantaneous (flow-proportional) part of the tissue
+    px0 = ca.substitute(px_s, qs, ca.SX(0.0))
+    kk = k1 + a_t
+    if not circuit:
+        # P = P0 + px0 + kk q_aw + k2 q_aw|q_aw| + I dQ/dt with q_aw = Q - G P: solved in closed form
+        r = q - G * (P0 + px0 + inert * qd)
+        a, b = G * k2, 1.0 + G * kk
+        qaw = 2.0 * r / (b + ca.sqrt(b * b + 4.0 * a * ca.fabs(r)))
+        pout = P0 + px0 + kk * qaw + k2 * qaw * ca.fabs(qaw) + inert * qd
+        dx = ca.substitute(dxt_s, qs, qaw)
+    else:
+        pc, ct = x[nt], P["Ct"]
+        if inert_state:
+            qaw = x[nt + 1]
+            dqaw = (pc - P0 - px0 - kk * qaw - k2 * qaw * ca.fabs(qaw)) / inert
+        else:
+            qaw = fx._q_solve(pc - P0 - px0, kk, k2)
+        dx = ca.vertcat(ca.substitute(dxt_s, qs, qaw), (q - G * pc - qaw) / ct)
+        if inert_state:
+            dx = ca.vertcat(dx, dqaw)
+        pout = pc
+    args = [x, q, qd, pvec]
+    f = ca.Function("f", args, [dx], ["x", "Q", "Qdot", "p"], ["dx"])
+    h = ca.Function("h", args, [pout], ["x", "Q", "Qdot", "p"], ["P"])
+    q_aw = ca.Function("q_aw", args, [qaw])
+    jac = ca.Function("jacobians", args, [ca.jacobian(dx, x), ca.jacobian(dx, q), ca.jacobian(pout, x),
+                                    ca.jacobian(pout, q), ca.jacobian(pout, qd)])
+    # command-driven form: Q = Qv - g (h(x, Q) - PEEP), Newton on the scalar loop (dh/dQ >= 0)
+    qv, g, peep = ca.SX.sym("Qv"), ca.SX.sym("g"), ca.SX.sym("PEEP")
+    hq = ca.Function("hq", args, [pout, ca.jacobian(pout, q)])
+    Q = qv
+    for _ in range(N_NEWTON if not circuit else 1):
+        pq, dpq = hq(x, Q, qd, pvec)
+        Q = Q - (Q - qv + g * (pq - peep)) / (1.0 + g * dpq)
+    cargs = [x, qv, g, peep, qd, pvec]
+    f_cmd = ca.Function("f_cmd", cargs, [f(x, Q, qd, pvec)])
+    h_cmd = ca.Function("h_cmd", cargs, [h(x, Q, qd, pvec)])
+    q_cmd = ca.Function("q_cmd", cargs, [Q])
+    resistance = ca.Function("resistance", [pvec], [kk, k2 + 0.0 * P0])
+    improper = (not circuit) and "inertance" in slots
+    return Equations(names, state_names, f, h, q_aw, jac, f_cmd, h_cmd, q_cmd, resistance, improper)
+
+
+@functools.lru_cache(maxsize=256)
+def rk4_step(base_name: str, effect_names: tuple, mode: str, dt: float, n_sub: int) -> ca.Function:
+    """One sample period of the model as a CasADi function (fixed-step RK4 with ``n_sub`` sub-steps).
+
+    ``mode="flow"``: ``(x, Q_k, Q_k+1, Qdot_k, p) -> (x_k+1, P_k)`` with Q linear within the period (as
+    ``c2d(..., 'foh')`` does for linear models). ``mode="command"``:
+    ``(x, Q_valve, g, PEEP, Qdot, p) -> (x_k+1, P_k)`` with the inputs held (zoh). ``P_k`` is the
+    output at the start of the period.
+    """
+    eq = equations(base_name, effect_names)
+    nx, npar = len(eq.state_names), len(eq.param_names)
+    x, pv = ca.SX.sym("x", nx), ca.SX.sym("p", npar)
+    hstep = dt / n_sub
+    if mode == "flow":
+        q0, q1, qdo = ca.SX.sym("Q0"), ca.SX.sym("Q1"), ca.SX.sym("Qdot")
+        slope = (q1 - q0) / dt
+
+        def rhs(xx, t):
+            return eq.f(xx, q0 + slope * t, slope, pv)
+        ins, y = [x, q0, q1, qdo, pv], eq.h(x, q0, qdo, pv)
+    elif mode == "command":
+        qv, g, peep, qd = ca.SX.sym("Qv"), ca.SX.sym("g"), ca.SX.sym("PEEP"), ca.SX.sym("Qdot")
+
+        def rhs(xx, t):
+            return eq.f_cmd(xx, qv, g, peep, qd, pv)
+        ins, y = [x, qv, g, peep, qd, pv], eq.h_cmd(x, qv, g, peep, qd, pv)
+    else:
+        raise ValueError(f"mode must be 'flow' or 'command', not {mode!r}")
+    xk = x
+    for i in range(n_sub):
+        t = i * hstep
+        k1 = rhs(xk, t)
+        k2 = rhs(xk + 0.5 * hstep * k1, t + 0.5 * hstep)
+        k3 = rhs(xk + 0.5 * hstep * k2, t + 0.5 * hstep)
+        k4 = rhs(xk + hstep * k3, t + hstep)
+        xk = xk + (hstep / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return ca.Function(f"{mode}_step", ins, [xk, y])
+
+
+# ============================================================================ the model
+def _as_component(item, kind: str):
+    table = fx.BASES if kind == "base" else fx.EFFECTS
+    if isinstance(item, fx.Component):
+        return item
+    if isinstance(item, type) and issubclass(item, fx.Component):
+        return item()
+    if isinstance(item, str):
+        cls = fx.base_class(item) if kind == "base" else fx.effect_class(item)
+        return cls()
+    raise ModelError(f"{kind} must be a name ({', '.join(table)}) or a component, not {item!r}")
+
+
+class LungModel:
+    """A lung model: a base compartment structure plus physical effects (immutable).
+
+    Parameters
+    ----------
+    base : str or Base
+        ``single_compartment``, ``parallel_two_compartment``, ``series_two_compartment`` or
+        ``viscoelastic`` (a name, class or instance of :mod:`ventctl.physics.effects`).
+    effects : sequence of str or Effect
+        Effects by name, class or instance (``leak(G=0.02)``); each slot at most once.
+    params : dict, optional
+        Parameter values in user units (R cmH2O/(L/s), C mL/cmH2O, P0 cmH2O, K1, K2, E2, I, R2, C2,
+        Ct, G, delay; see :data:`ventctl.physics.effects.PARAMS`); they override the components' values.
+    pade_order : int
+        Order of the Padé approximation of ``sensor_delay`` in :meth:`to_ss` / :meth:`to_tf`.
+
+    Raises
+    ------
+    ModelError
+        Unknown names, parameters out of bounds, an effect twice, an effect on a base it does not fit.
+
+    Notes
+    -----
+    ``model + effect`` returns a new model with the effect added (``model + "leak"``,
+    ``model + leak(G=0.02)``); :meth:`with_params` a new model with changed values. Parameters are
+    readable as attributes (``model.R``, ``model.C``, ``model.P0``).
+    """
+
+    def __init__(self, base="single_compartment", effects=(), params: dict | None = None, *,
+                 pade_order: int = PADE_ORDER_DEFAULT):
+        base = _as_component(base, "base")
+        effs = [_as_component(e, "effect") for e in effects]
+        params = dict(params or {})
+        seen: dict[str, str] = {}
+        for e in effs:
+            if e.slot in seen:
+                raise ModelError(f"model {self._chain(base, effs)}: {e.name} fills the '{e.slot}' slot "
+                                 f"already taken by {seen[e.slot]}; use each effect at most once")
+            seen[e.slot] = e.name
+            if e.applies_to and base.name not in e.applies_to:
+                raise ModelError(f"model {self._chain(base, effs)}: {e.name} applies only to "
+                                 f"{', '.join(e.applies_to)}, not to {base.name}")
+        replaced = {r: e.name for e in effs for r in e.replaces}
+        owners = {n: c for c in [base] + effs for n in c.param_names if n not in replaced}
+        for n in params:
+            if n in replaced:
+                raise ModelError(f"model {self._chain(base, effs)}: parameter {n} is replaced by "
+                                 f"{replaced[n]} (use {', '.join(fx.EFFECTS[replaced[n]].param_names)})")
+            if n not in owners:
+                raise ModelError(f"model {self._chain(base, effs)}: unknown parameter {n!r}; valid: "
+                                 f"{', '.join(owners)}")
+        comps = []
+        for c in [base] + effs:
+            mine = {n: params[n] for n in c.param_names if n in params}
+            comps.append(c.replace(**mine) if mine else c)
+        self._base, self._effects = comps[0], tuple(comps[1:])
+        self._pade_order = int(pade_order)
+        _, _, names = _components(self._base.name, self.effect_names)
+        vals = {}
+        for c in comps:
+            vals.update({n: v for n, v in c.values.items() if n in names})
+        self._params = MappingProxyType({n: vals[n] for n in names})
+
+    # ------------------------------------------------------------ construction
+    @classmethod
+    def from_chain(cls, chain: str, params: dict | None = None, **kw) -> "LungModel":
+        """Model from a chain string ``single_compartment+rohrer_resistance+leak`` (user-unit params)."""
+        base, effs = fx.parse_chain(chain)
+        return cls(base, effs, params, **kw)
+
+    @staticmethod
+    def _chain(base, effs) -> str:
+        return "+".join([base.name] + [e.name for e in effs])
+
+    def __add__(self, effect) -> "LungModel":
+        e = _as_component(effect, "effect")
+        return LungModel(self._base, self._effects + (e,), dict(self._params), pade_order=self._pade_order)
+
+    def with_params(self, **values) -> "LungModel":
+        """A copy with some parameters changed (user units)."""
+        return LungModel(self._base, self._effects, {**self._params, **values}, pade_order=self._pade_order)
+
+    def without(self, effect_name: str) -> "LungModel":
+        """A copy without the named effect."""
+        effs = [e for e in self._effects if e.name != effect_name]
+        if len(effs) == len(self._effects):
+            raise ModelError(f"model {self.name} has no effect {effect_name!r}")
+        keep = {k: v for k, v in self._params.items() if k not in fx.EFFECTS[effect_name].param_names}
+        return LungModel(self._base, effs, keep, pade_order=self._pade_order)
+
+    # ------------------------------------------------------------ description
+    @property
+    def name(self) -> str:
+        """The chain string, e.g. ``single_compartment+rohrer_resistance+leak``."""
+        return self._chain(self._base, self._effects)
+
+    @property
+    def base(self) -> fx.Base:
+        return self._base
+
+    @property
+    def effects(self) -> tuple:
+        return self._effects
+
+    @property
+    def effect_names(self) -> tuple[str, ...]:
+        return tuple(e.name for e in self._effects)
+
+    @property
+    def params(self):
+        """Parameter values, user units (read-only mapping, in model order)."""
+        return self._params
+
+    def parameters(self) -> tuple[fx.Param, ...]:
+        """The model's parameters (name, unit, bounds, default) in model order."""
+        out = {}
+        for c in (self._base,) + self._effects:
+            for p in c.parameters():
+                if p.name in self._params:
+                    out[p.name] = p
+        return tuple(out[n] for n in self._params)
+
+    def has(self, effect_name: str) -> bool:
+        return effect_name in self.effect_names
+
+    def __getattr__(self, item):
+        params = self.__dict__.get("_params")
+        if params is not None and item in params:
+            return params[item]
+        raise AttributeError(f"{type(self).__name__} {self.__dict__.get('_base', '')!r} has no attribute {item!r}")
+
+    @property
+    def C_L(self) -> float:
+        """Static lung compliance at rest, L/cmH2O (C for one compartment, the sum for two)."""
+        return self.tissue.compliance(self._params)
+
+    @property
+    def tissue(self):
+        """The component that defines the states behind the airway."""
+        for e in self._effects:
+            if e.slot == "tissue":
+                return type(e)
+        return type(self._base)
+
+    @property
+    def delay(self) -> float:
+        """Sensor delay, s (0 without ``sensor_delay``)."""
+        return float(self._params.get("delay", 0.0))
+
+    @property
+    def is_linear(self) -> bool:
+        """True when every component is linear (affine) in the states and flow."""
+        return all(e.linear for e in self._effects)
+
+    @property
+    def equations(self) -> Equations:
+        """The CasADi functions of this structure (parameters as input: :meth:`param_vector`)."""
+        return equations(self._base.name, self.effect_names)
+
+    @property
+    def state_names(self) -> tuple[str, ...]:
+        return self.equations.state_names
+
+    def param_vector(self) -> np.ndarray:
+        """Parameter values in internal units (compliances in L/cmH2O), model order."""
+        scale = {p.name: p.scale for p in self.parameters()}
+        return np.array([v * scale[n] for n, v in self._params.items()])
+
+    def __eq__(self, other):
+        return isinstance(other, LungModel) and self.name == other.name and dict(self._params) == dict(other._params)
+
+    def __hash__(self):
+        return hash((self.name, tuple(self._params.items())))
+
+    def __repr__(self):
+        return f"LungModel({self.name!r}, {dict(self._params)})"
+
+    # ------------------------------------------------------------ rest states
+    def state_at_pressure(self, p) -> np.ndarray:
+        """Resting states with every compartment at pressure ``p`` (cmH2O), no airway flow; (..., nx).
+
+        For one compartment ``V = C (p - P0)`` (inverting the nonlinear elastance when present); the
+        circuit pressure is p; the airway flow state (if any) is 0.
+        """
+        p = np.asarray(p, dtype=float)
+        v = self._params
+        dp = p - v["P0"]
+        e1 = 1.0 / compliance_to_internal(v["C"]) if "C" in v else None
+        if "E2" in v:
+            def volume(d):
+                return fx.nonlinear_elastance.volume(d, e1, v["E2"])
+        else:
+            def volume(d):
+                return d / e1 if e1 is not None else d * 0.0
+        cols = self.tissue.rest(dp, v, volume)
+        names = self.state_names
+        if "P_c" in names:
+            cols.append(p * 1.0)
+        if "Q_aw" in names:
+            cols.append(np.zeros_like(dp))
+        return np.stack(np.broadcast_arrays(*cols), axis=-1)
+
+    def rest_flow(self, p=None):
+        """Ventilator flow (L/s) that holds the model at rest at pressure ``p`` (default P0): ``G p``."""
+        p = self._params["P0"] if p is None else p
+        return self._params.get("G", 0.0) * np.asarray(p, dtype=float)
+
+    def static_compliance(self) -> float:
+        """Total static compliance at rest (lung + circuit), L/cmH2O."""
+        return self.C_L + compliance_to_internal(self._params.get("Ct", 0.0))
+
+    # ------------------------------------------------------------ numeric evaluation
+    def derivative(self, x, Q, Qdot=0.0) -> np.ndarray:
+        """State derivative f(x, Q, Qdot) (numpy, one point)."""
+        return np.asarray(self.equations.f(x, Q, Qdot, self.param_vector())).ravel()
+
+    def pressure(self, x, Q, Qdot=0.0) -> float:
+        """Airway pressure h(x, Q, Qdot), cmH2O, undelayed (one point)."""
+        return float(self.equations.h(x, Q, Qdot, self.param_vector()))
+
+    # ------------------------------------------------------------ linear part
+    def jacobians(self, x=None, Q=None, Qdot=0.0):
+        """Exact Jacobians ``(A, B, C, D, Dqdot)`` of the flow-driven form at (x, Q, Qdot) (default: rest)."""
+        x = self.state_at_pressure(self._params["P0"]) if x is None else np.asarray(x, dtype=float)
+        Q = float(self.rest_flow()) if Q is None else float(Q)
+        out = self.equations.jac(x, Q, Qdot, self.param_vector())
+        return tuple(np.atleast_2d(np.asarray(m, dtype=float)) for m in out)
+
+    def _pade(self):
+        num, den = control.pade(self.delay, self._pade_order)
+        return control.ss(control.tf(num, den))
+
+    def linearize(self, x=None, Q=None, Qdot=0.0, delay: bool = True) -> control.StateSpace:
+        """Exact (CasADi) linearisation at state x and flow Q (default: rest at P0 with flow G·P0).
+
+        Input: flow deviation (L/s); output: pressure deviation (cmH2O). With ``delay`` and a
+        ``sensor_delay``, a Padé approximation is appended to the output.
+
+        Raises
+        ------
+        ModelError
+            For an improper model (inertance without circuit compliance: ``Z(s)`` grows like ``I s``);
+            use :meth:`to_tf`.
+        """
+        A, B, C, D, Dq = self.jacobians(x, Q, Qdot)
+        if self.equations.improper and abs(Dq[0, 0]) > 0.0:
+            raise ModelError(f"model {self.name}: the flow -> pressure impedance is improper (inertance "
+                             f"I·s without circuit_compliance); use to_tf(), or add circuit_compliance")
+        sys = control.ss(A, B, C, D)
+        if delay and self.delay > 0.0:
+            sys = control.series(sys, self._pade())
+        n = sys.nstates
+        states = list(self.state_names) + [f"pade{i}" for i in range(n - len(self.state_names))]
+        return control.ss(sys.A, sys.B, sys.C, sys.D, states=states, inputs=["Q"], outputs=["P"],
+                          name=self.name)
+
+    def to_ss(self) -> control.StateSpace:
+        """Linear part as :class:`control.StateSpace`: input Q (L/s, about the rest flow G·P0), output
+        P - P0 (cmH2O); the sensor delay as a Padé approximation."""
+        return self.linearize()
+
+    def to_tf(self) -> control.TransferFunction:
+        """Impedance ``Z(s)`` (cmH2O per L/s) of the linear part; improper (``+ I s``) with an inertance
+        and no circuit compliance. Padé for the sensor delay."""
+        A, B, C, D, Dq = self.jacobians()
+        z = control.tf(control.ss(A, B, C, D))
+        if abs(Dq[0, 0]) > 0.0:
+            z = z + control.tf([Dq[0, 0], 0.0], [1.0])
+        if self.delay > 0.0:
+            z = z * control.tf(*control.pade(self.delay, self._pade_order))
+        num, den = (_clean(np.asarray(c[0][0], dtype=float)) for c in (z.num, z.den))
+        return control.tf(num, den, inputs="Q", outputs="P", name=self.name)
+
+    def c2d(self, dt: float, method: str = "zoh") -> control.StateSpace:
+        """Discrete linear part with sample time ``dt`` (s): ``control.c2d`` of the delay-free part and an
+        exact delay chain (``delay/dt`` samples; a fractional remainder interpolates linearly)."""
+        sysd = control.c2d(self.linearize(delay=False), dt, method=method)
+        if self.delay > 0.0:
+            sysd = control.series(sysd, control.ss(delay_tf(self.delay, dt)))
+        return control.ss(sysd.A, sysd.B, sysd.C, sysd.D, dt, inputs=["Q"], outputs=["P"], name=self.name)
+
+    # ------------------------------------------------------------ integration
+    def substeps(self, dt: float, g: float = 0.0) -> int:
+        """RK4 sub-steps per sample period ``dt`` so that ``|lambda_max| h <= RK4_RHO_H`` at rest
+        (``g`` = exhalation conductance, L/s/cmH2O, for the command-driven form)."""
+        A, B, C, D, _ = self.jacobians()
+        if g > 0.0:
+            k = 1.0 / (1.0 + g * D[0, 0])
+            A = A - k * g * B @ C
+        rho = float(np.max(np.abs(np.linalg.eigvals(A)))) if A.size else 0.0
+        return max(1, int(np.ceil(dt * rho / RK4_RHO_H)))
+
+
+def _clean(c: np.ndarray, rel: float = 1e-12) -> np.ndarray:
+    """Polynomial coefficients with round-off (below ``rel`` times the largest) set to zero."""
+    c = c.copy()
+    c[np.abs(c) < rel * np.max(np.abs(c))] = 0.0
+    return c
+
+
+def delay_tf(delay: float, dt: float) -> control.TransferFunction:
+    """Discrete delay of ``delay`` seconds at sample time ``dt``: ``z^-n ((1-f) + f z^-1)`` with
+    ``n + f = delay/dt`` (exact for a whole number of samples)."""
+    m = delay / dt
+    n = int(np.floor(m + 1e-9))
+    f = m - n if m - n > 1e-9 else 0.0
+    if f == 0.0:
+        return control.tf([1.0], [1.0] + [0.0] * n, dt)
+    return control.tf([1.0 - f, f], [1.0] + [0.0] * (n + 1), dt)
+
+
+def shift_delay(y: np.ndarray, delay: float, dt: float) -> np.ndarray:
+    """Delay signals ``y`` (..., n_steps) by ``delay`` s along the last axis: whole samples exactly, a
+    fractional remainder by linear interpolation; before the start the first sample is held."""
+    if delay <= 0.0:
+        return y
+    m = delay / dt
+    n = int(np.floor(m + 1e-9))
+    f = m - n if m - n > 1e-9 else 0.0
+    nt = y.shape[-1]
+    t = np.arange(nt)
+    a = y[..., np.clip(t - n, 0, nt - 1)]
+    if f == 0.0:
+        return a
+    b = y[..., np.clip(t - n - 1, 0, nt - 1)]
+    return (1.0 - f) * a + f * b
+
+
+def SingleCompartment(R: float, C: float, P0: float = 0.0) -> LungModel:
+    """The single-compartment equation of motion ``P = R Q + V / C + P0`` as a :class:`LungModel`.
+
+    Parameters
     ----------
     R : float
         Airway resistance, cmH2O/(L/s).
@@ -26,29 +553,5 @@ class SingleCompartment:
         Compliance, mL/cmH2O.
     P0 : float
         Pressure at zero volume above FRC (end-expiratory), cmH2O.
-
-    The state is the volume above FRC, V (L). Transfer function flow -> pressure:
-    ``Z(s) = R + 1 / (C s)`` with C in L/cmH2O.
     """
-
-    R: float
-    C: float
-    P0: float = 0.0
-
-    @property
-    def C_L(self) -> float:
-        """Compliance, L/cmH2O."""
-        return compliance_to_internal(self.C)
-
-    def to_ss(self) -> control.StateSpace:
-        """State space, state V (L), input Q (L/s), output P - P0 (cmH2O)."""
-        return control.ss([[0.0]], [[1.0]], [[1.0 / self.C_L]], [[self.R]],
-                          states=["V"], inputs=["Q"], outputs=["P"], name="single_compartment")
-
-    def to_tf(self) -> control.TransferFunction:
-        """Impedance ``Z(s) = R + 1/(C s) = (R C s + 1) / (C s)``, cmH2O per L/s."""
-        return control.tf([self.R * self.C_L, 1.0], [self.C_L, 0.0], inputs="Q", outputs="P")
-
-    def state_at_pressure(self, p) -> np.ndarray:
-        """Resting state (no flow) at airway pressure ``p`` (cmH2O): V = C (p - P0), shape (..., 1)."""
-        return (self.C_L * (np.asarray(p, dtype=float) - self.P0))[..., None]
+    return LungModel("single_compartment", (), {"R": R, "C": C, "P0": P0})

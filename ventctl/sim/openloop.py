@@ -1,4 +1,4 @@
-"""Open-loop simulation of a lung model over a replay (the thesis's open-loop test).
+"""Open-loop simulation of any lung model over a replay (the thesis's open-loop test).
 
 Two modes:
 
@@ -7,25 +7,43 @@ Two modes:
   while the expiratory valve is open (``u_out = 1``) the lung also empties through the exhalation limb,
   a resistance ``r_exhale`` towards PEEP: ``Q = Q_valve(u_in) - u_out (P - PEEP) / r_exhale``.
 
-Within one phase (``u_out`` fixed) a linear lung plus the exhalation path is an LTI system, so each
-phase is discretised exactly once (``control.c2d``) and breaths are simulated together as a batch:
-one vectorised update per time step over all breaths, not a Python loop per breath and sample.
+Breaths are simulated together as a batch (one row per breath, padded), never one Python loop per
+breath and sample:
+
+- **linear models** (every effect linear): within one phase (``u_out`` fixed) lung plus exhalation path
+  is an LTI system, discretised exactly once per phase (``control.c2d``, zoh for the valve flow held
+  over a sample, foh for a measured flow taken as piecewise linear); one vectorised update per step.
+- **nonlinear models** (Rohrer, nonlinear elastance): the CasADi equations of the model
+  (:func:`ventctl.physics.lung.rk4_step`: fixed-step RK4, sub-steps sized from the fastest mode)
+  accumulated over the steps (``Function.mapaccum``) and mapped over the breath batch
+  (``Function.map``): one CasADi call for the whole replay. In the command-driven form the algebraic
+  loop of the exhalation path, ``Q = Q_valve - u_out (P(Q) - PEEP) / r_exhale``, is solved by Newton
+  inside every RK4 stage.
+
+A ``sensor_delay`` shifts the simulated measurement (whole samples exactly, fractions interpolated).
 Each breath starts at rest at its measured initial pressure (the thesis's per-breath reset), unless
-``reset="none"`` runs the record as one continuous trajectory.
+``reset="none"`` runs the record as one continuous trajectory. Valve state (hysteresis, dynamics,
+dead time) runs over the whole record, not per breath.
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 
 import control
 import numpy as np
+import scipy.linalg
 
-from ventctl.physics.valve import TanhValve
+from ventctl.errors import ModelError
+from ventctl.physics.lung import LungModel, rk4_step, shift_delay
+from ventctl.physics.valve import TanhValve, flow_sequence
 from ventctl.replay import Replay
 
 #: default resistance of the open exhalation limb plus PEEP valve, cmH2O/(L/s)
 R_EXHALE_DEFAULT = 5.0
+#: threads CasADi may use to map the RK4 rollout over the breath batch
+MAP_THREADS = max(1, min(8, os.cpu_count() or 1))
 
 
 @dataclass(frozen=True)
@@ -116,37 +134,111 @@ def simulate_switched(sysd: list[control.StateSpace], phase: np.ndarray, u: np.n
 def command_phase_systems(lung, dt: float, peep: float, r_exhale: float = R_EXHALE_DEFAULT) -> list[control.StateSpace]:
     """Discrete systems (inspiration, expiration) of a linear lung fed by a valve flow.
 
-    Inputs ``[Q_valve (L/s), 1]``, output airway pressure minus ``lung.P0`` (cmH2O).
-
-    Sampled-data convention, shared by the fit, the open-loop replay and the closed-loop simulator:
-    the net flow into the lung is computed at each sample and held over the sample period, and the
-    lung is discretised exactly for that held flow (``control.c2d``, zoh). With the expiratory valve
-    open, the held flow is ``Q = Q_valve - (P - PEEP) / r_exhale`` with ``P = P0 + C x + D Q``, solved
-    for Q in closed form. (This is the forward-Euler view of the exhalation limb: accurate when the
-    expiratory time constant ``(R + r_exhale) C`` is several samples, and stable while it exceeds dt/2.)
+    Inputs ``[Q_valve (L/s), 1]``, output airway pressure minus ``lung.P0`` (cmH2O, undelayed), state
+    the deviation from the rest state at P0 (:meth:`LungModel.state_at_pressure`). With the expiratory
+    valve open, the flow at the sensor is ``Q = Q_valve - (P - PEEP) / r_exhale`` and, from the linear
+    part, ``P = P0 + C dx + D (Q - Q_rest)``: solved for Q in closed form. ``Q_rest = G P0`` is the
+    flow that holds a leaky lung at rest.
     """
-    lung_d = control.c2d(lung.to_ss(), dt, method="zoh")
-    Ad, Bd, Cm, D = (np.asarray(m, dtype=float) for m in (lung_d.A, lung_d.B, lung_d.C, lung_d.D))
-    d = D[0, 0]
+    A, B, Cm, D, Dq = lung.jacobians()
+    if abs(Dq[0, 0]) > 0.0:
+        raise ModelError(f"model {lung.name}: improper flow -> pressure impedance (inertance without "
+                         f"circuit_compliance) has no LTI phase system; it is simulated by the RK4 path")
+    q_rest = float(lung.rest_flow())
     out = []
     for u_out in (0.0, 1.0):
         g = u_out / r_exhale
-        k = 1.0 / (1.0 + g * d)
-        offset = lung.P0 - peep
-        # Q = k Q_valve - k g (C x + offset)
-        Kx = -k * g * Cm                      # (1, nx)
-        Ku = np.array([[k, -k * g * offset]])  # (1, 2)
-        out.append(control.ss(Ad + Bd @ Kx, Bd @ Ku, Cm + d * Kx, d * Ku, dt))
+        k = 1.0 / (1.0 + g * D[0, 0])
+        offset = -q_rest - g * (lung.P0 - peep)          # constant part of the flow deviation
+        Ac = A - k * g * B @ Cm
+        Bc = np.hstack([k * B, k * offset * B])
+        Cc = Cm - (D[0, 0] * k * g) * Cm
+        Dc = np.array([[D[0, 0] * k, D[0, 0] * k * offset]])
+        out.append(control.c2d(control.ss(Ac, Bc, Cc, Dc), dt, method="zoh"))
     return out
 
 
-def _initial_state(lung, replay: Replay, idx, systems, phase, u) -> np.ndarray:
-    """Each row's initial state: at rest at the first measured pressure less the part of it that the
-    first sample's flow causes through the model's feed-through (``D``), e.g. ``R Q`` of a single
-    compartment, so that a breath recorded from mid-flow starts at the right volume."""
-    D = np.stack([s.D[0] for s in systems])[phase[:, 0]]
-    p_rest = replay.pressure[idx[:, 0]] - np.einsum("bi,bi->b", D, u[:, 0, :])
-    return np.asarray(lung.state_at_pressure(p_rest))
+def _foh(A, B, C, D, dt):
+    """First-order-hold discretisation (as scipy's ``cont2discrete(..., 'foh')``) and the matrix M
+    relating its state to the continuous one: ``xi = x - M u``."""
+    n, m = A.shape[0], B.shape[1]
+    em = np.zeros((n + 2 * m, n + 2 * m))
+    em[:n, :n], em[:n, n:n + m], em[n:n + m, n + m:] = A * dt, B * dt, np.eye(m)
+    ms = scipy.linalg.expm(em)
+    m11, m12, m13 = ms[:n, :n], ms[:n, n:n + m], ms[:n, n + m:]
+    return control.ss(m11, m12 - m13 + m11 @ m13, C, D + C @ m13, dt), m13
+
+
+def _linear(lung: LungModel) -> bool:
+    return lung.is_linear
+
+
+def _run_rk4(lung: LungModel, mode: str, dt: float, x0: np.ndarray, inputs: list[np.ndarray],
+             g_max: float = 0.0) -> np.ndarray:
+    """Run the model's RK4 step over a (n_batch, n_steps) batch in one CasADi call; returns P (undelayed)."""
+    nb, nt = inputs[0].shape
+    n_sub = lung.substeps(dt, g_max)
+    step = rk4_step(lung.base.name, lung.effect_names, mode, float(dt), n_sub)
+    sim = step.mapaccum(nt)
+    sim = sim.map(nb, "thread", MAP_THREADS) if nb > 1 else sim
+    args = [np.ascontiguousarray(x0.T)] + [np.reshape(u, (1, nb * nt)) for u in inputs]
+    _, y = sim(*args, lung.param_vector())
+    return np.asarray(y).reshape(nb, nt)
+
+
+def flow_driven_batch(lung: LungModel, q: np.ndarray, p_start: np.ndarray, dt: float,
+                      method: str = "auto") -> np.ndarray:
+    """Measured pressure (cmH2O) of a lung driven by flows ``q`` (n_batch, n_steps, L/s).
+
+    Each row starts at rest at ``p_start`` (cmH2O, one per row). ``method``: ``"exact"`` (linear models:
+    exact foh discretisation), ``"rk4"`` (CasADi RK4), ``"auto"`` (exact when linear).
+    """
+    q = np.atleast_2d(np.asarray(q, dtype=float))
+    nb, nt = q.shape
+    qdot = np.gradient(q, dt, axis=1) if nt > 1 else np.zeros_like(q)
+    x0 = np.asarray(lung.state_at_pressure(np.asarray(p_start, dtype=float)), dtype=float).reshape(nb, -1)
+    use_exact = method == "exact" or (method == "auto" and _linear(lung))
+    if use_exact:
+        if not _linear(lung):
+            raise ModelError(f"model {lung.name} is nonlinear: method='exact' needs a linear model")
+        A, B, C, D, Dq = lung.jacobians()
+        sysd, m13 = _foh(A, B, C, D, dt)
+        q_rest = float(lung.rest_flow())
+        du = (q - q_rest)[..., None]
+        xi0 = x0 - lung.state_at_pressure(lung.P0)[None, :] - du[:, 0, :] @ m13.T
+        y = simulate_switched([sysd], np.zeros((nb, nt), int), du, xi0) + lung.P0 + Dq[0, 0] * qdot
+    elif method in ("rk4", "auto"):
+        q1 = np.concatenate([q[:, 1:], q[:, -1:]], axis=1)
+        y = _run_rk4(lung, "flow", dt, x0, [q, q1, qdot])
+    else:
+        raise ValueError(f"method must be 'auto', 'exact' or 'rk4', not {method!r}")
+    return shift_delay(y, lung.delay, dt)
+
+
+def command_driven_batch(lung: LungModel, q_valve: np.ndarray, u_out: np.ndarray, p_start: np.ndarray,
+                         dt: float, peep: float, r_exhale: float = R_EXHALE_DEFAULT,
+                         method: str = "auto") -> np.ndarray:
+    """Measured pressure (cmH2O) of a lung fed by valve flows ``q_valve`` (n_batch, n_steps, L/s, held
+    over each sample) with the exhalation limb open where ``u_out`` (same shape, 0/1) is 1."""
+    qv = np.atleast_2d(np.asarray(q_valve, dtype=float))
+    nb, nt = qv.shape
+    uo = np.broadcast_to(np.asarray(u_out, dtype=float), qv.shape)
+    x0 = np.asarray(lung.state_at_pressure(np.asarray(p_start, dtype=float)), dtype=float).reshape(nb, -1)
+    improper = lung.equations.improper
+    use_exact = method == "exact" or (method == "auto" and _linear(lung) and not improper)
+    if use_exact:
+        systems = command_phase_systems(lung, dt, peep, r_exhale)
+        u = np.stack([qv, np.ones_like(qv)], axis=-1)
+        xr = lung.state_at_pressure(lung.P0)[None, :]
+        y = simulate_switched(systems, (uo > 0.5).astype(int), u, x0 - xr) + lung.P0
+    elif method in ("rk4", "auto"):
+        qdot = np.gradient(qv, dt, axis=1) if (improper and nt > 1) else np.zeros_like(qv)
+        g = uo / r_exhale
+        y = _run_rk4(lung, "command", dt, x0, [qv, g, np.full_like(qv, peep), qdot],
+                     g_max=1.0 / r_exhale)
+    else:
+        raise ValueError(f"method must be 'auto', 'exact' or 'rk4', not {method!r}")
+    return shift_delay(y, lung.delay, dt)
 
 
 def _score(replay: Replay, y: np.ndarray, idx: np.ndarray, valid: np.ndarray, mode: str) -> OpenLoopResult:
@@ -161,37 +253,40 @@ def _score(replay: Replay, y: np.ndarray, idx: np.ndarray, valid: np.ndarray, mo
                           breath_mae=breath_mae)
 
 
-def simulate_flow_driven(lung, replay: Replay, reset: str = "breath") -> OpenLoopResult:
-    """Predict pressure from the measured flow (flow-driven open-loop test).
+def simulate_flow_driven(lung, replay: Replay, reset: str = "breath", method: str = "auto") -> OpenLoopResult:
+    """Predict pressure from the measured flow (flow-driven open-loop test), any :class:`LungModel`.
 
-    The flow is held over each sample period (``c2d`` with ``zoh``, the convention of the fit and of
-    the closed-loop simulator). Each breath (``reset="breath"``) starts at rest at its measured initial pressure.
+    The flow is treated as piecewise linear between samples (exact ``foh`` discretisation for linear
+    models, RK4 on the linearly interpolated flow otherwise). Each breath (``reset="breath"``) starts at
+    rest at its measured initial pressure. ``method``: ``"auto"``, ``"exact"`` or ``"rk4"``.
     """
     q = replay.flow_or_derived()
     idx, valid = batch_breaths(replay, reset)
-    sysd = control.c2d(lung.to_ss(), replay.dt, method="zoh")
-    u = q[idx][..., None]
-    x0 = _initial_state(lung, replay, idx, [sysd], np.zeros(idx.shape, int), u)
-    y = simulate_switched([sysd], np.zeros(idx.shape, int), u, x0) + lung.P0
+    y = flow_driven_batch(lung, q[idx], replay.pressure[idx[:, 0]], replay.dt, method)
     return _score(replay, y, idx, valid, "flow")
 
 
 def simulate_command_driven(lung, replay: Replay, valve=None, r_exhale: float = R_EXHALE_DEFAULT,
-                            peep: float | None = None, reset: str = "breath") -> OpenLoopResult:
+                            peep: float | None = None, reset: str = "breath",
+                            method: str = "auto") -> OpenLoopResult:
     """Predict pressure from the recorded valve command (the thesis's open-loop test).
 
     Parameters
     ----------
-    lung
-        Linear lung model (``to_ss()``, ``P0``, ``state_at_pressure``).
+    lung : LungModel
+        Any lung model (linear: exact per-phase zoh; nonlinear: CasADi RK4).
     replay : Replay
         Must carry ``u_in``; ``u_out`` is taken from the replay, else from its inspiratory phase.
     valve
-        Inspiratory valve (default :class:`~ventctl.physics.valve.TanhValve`).
+        Inspiratory valve (default :class:`~ventctl.physics.valve.TanhValve`); a valve with state
+        (:class:`~ventctl.physics.valve.TableValve` hysteresis, :class:`~ventctl.physics.valve.ValveDynamics`)
+        runs over the whole record.
     r_exhale : float
         Resistance of the open exhalation limb, cmH2O/(L/s).
     peep : float, optional
         Pressure the exhalation limb empties towards, cmH2O (default: the replay's PEEP).
+    method : str
+        ``"auto"``, ``"exact"`` or ``"rk4"``.
     """
     if replay.u_in is None:
         raise ValueError("command-driven simulation needs u_in")
@@ -199,10 +294,7 @@ def simulate_command_driven(lung, replay: Replay, valve=None, r_exhale: float = 
     peep = replay.peep() if peep is None else peep
     u_out = replay.u_out if replay.u_out is not None else (~replay.inspiration()).astype(float)
     idx, valid = batch_breaths(replay, reset)
-    systems = command_phase_systems(lung, replay.dt, peep, r_exhale)
-    qv = valve.flow(replay.u_in)[idx]
-    u = np.stack([qv, np.ones_like(qv)], axis=-1)
-    phase = (u_out[idx] > 0.5).astype(int)
-    x0 = _initial_state(lung, replay, idx, systems, phase, u)
-    y = simulate_switched(systems, phase, u, x0) + lung.P0
+    qv = flow_sequence(valve, replay.u_in, replay.dt)[idx]
+    y = command_driven_batch(lung, qv, u_out[idx], replay.pressure[idx[:, 0]], replay.dt, peep,
+                             r_exhale, method)
     return _score(replay, y, idx, valid, "command")
