@@ -174,10 +174,10 @@ def _linear(lung: LungModel) -> bool:
 
 
 def _run_rk4(lung: LungModel, mode: str, dt: float, x0: np.ndarray, inputs: list[np.ndarray],
-             g_max: float = 0.0) -> np.ndarray:
+             g_max: float = 0.0, n_sub: int | None = None) -> np.ndarray:
     """Run the model's RK4 step over a (n_batch, n_steps) batch in one CasADi call; returns P (undelayed)."""
     nb, nt = inputs[0].shape
-    n_sub = lung.substeps(dt, g_max)
+    n_sub = n_sub or lung.substeps(dt, g_max)
     step = rk4_step(lung.base.name, lung.effect_names, mode, float(dt), n_sub)
     sim = step.mapaccum(nt)
     sim = sim.map(nb, "thread", MAP_THREADS) if nb > 1 else sim
@@ -187,11 +187,12 @@ def _run_rk4(lung: LungModel, mode: str, dt: float, x0: np.ndarray, inputs: list
 
 
 def flow_driven_batch(lung: LungModel, q: np.ndarray, p_start: np.ndarray, dt: float,
-                      method: str = "auto") -> np.ndarray:
+                      method: str = "auto", n_sub: int | None = None) -> np.ndarray:
     """Measured pressure (cmH2O) of a lung driven by flows ``q`` (n_batch, n_steps, L/s).
 
     Each row starts at rest at ``p_start`` (cmH2O, one per row). ``method``: ``"exact"`` (linear models:
-    exact foh discretisation), ``"rk4"`` (CasADi RK4), ``"auto"`` (exact when linear).
+    exact foh discretisation), ``"rk4"`` (CasADi RK4), ``"auto"`` (exact when linear). ``n_sub``: RK4
+    sub-steps per sample (default from the fastest mode, :meth:`LungModel.substeps`).
     """
     q = np.atleast_2d(np.asarray(q, dtype=float))
     nb, nt = q.shape
@@ -209,7 +210,7 @@ def flow_driven_batch(lung: LungModel, q: np.ndarray, p_start: np.ndarray, dt: f
         y = simulate_switched([sysd], np.zeros((nb, nt), int), du, xi0) + lung.P0 + Dq[0, 0] * qdot
     elif method in ("rk4", "auto"):
         q1 = np.concatenate([q[:, 1:], q[:, -1:]], axis=1)
-        y = _run_rk4(lung, "flow", dt, x0, [q, q1, qdot])
+        y = _run_rk4(lung, "flow", dt, x0, [q, q1, qdot], n_sub=n_sub)
     else:
         raise ValueError(f"method must be 'auto', 'exact' or 'rk4', not {method!r}")
     return shift_delay(y, lung.delay, dt)

@@ -1,0 +1,235 @@
+"""Effects catalogue: names, bounds, chains, and each effect's behaviour derived from its physics."""
+
+import control
+import numpy as np
+import pytest
+
+from ventctl.errors import ModelError
+from ventctl.physics import effects as fx
+from ventctl.physics.lung import LungModel, SingleCompartment
+from ventctl.sim.openloop import flow_driven_batch
+
+DT = 0.01
+ML = 1e-3  # L per mL
+W = np.logspace(-1, 2, 40)  # rad/s
+
+
+def freq(sys, w=W):
+    """Complex frequency response of a SISO system."""
+    return np.asarray(sys(1j * w)).ravel()
+
+
+def z_single(R, C, w=W):
+    s = 1j * w
+    return R + 1.0 / (C * ML * s)
+
+
+# ------------------------------------------------------------------ vocabulary
+def test_registry_has_the_public_names():
+    assert set(fx.EFFECTS) == {"rohrer_resistance", "nonlinear_elastance", "inertance", "viscoelastic",
+                               "circuit_compliance", "leak", "sensor_delay"}
+    assert set(fx.BASES) == {"single_compartment", "parallel_two_compartment", "series_two_compartment",
+                             "viscoelastic"}
+    units = {p.name: p.unit for c in fx.EFFECTS.values() for p in c.parameters()}
+    assert units == {"K1": "cmH2O/(L/s)", "K2": "cmH2O/(L/s)^2", "E2": "cmH2O/L^2", "I": "cmH2O*s^2/L",
+                     "R2": "cmH2O/(L/s)", "C2": "mL/cmH2O", "Ct": "mL/cmH2O", "G": "L/s/cmH2O", "delay": "s"}
+    for c in list(fx.EFFECTS.values()) + list(fx.BASES.values()):
+        assert c.__doc__ and c.physics and c.linear_part
+        for p in c.parameters():
+            assert p.lower <= p.default <= p.upper
+
+
+def test_chain_parsing_and_errors():
+    m = LungModel.from_chain("single_compartment+rohrer_resistance+leak")
+    assert m.name == "single_compartment+rohrer_resistance+leak"
+    assert set(m.params) == {"C", "P0", "K1", "K2", "G"}  # Rohrer's K1 replaces R
+    with pytest.raises(ModelError, match="unknown effect 'lek'.*rohrer_resistance"):
+        LungModel.from_chain("single_compartment+lek")
+    with pytest.raises(ModelError, match="must start with a base model"):
+        LungModel.from_chain("balloon+leak")
+    with pytest.raises(ModelError, match=r"G = 5 L/s/cmH2O is outside its bounds \[0, 0.2\]"):
+        LungModel.from_chain("single_compartment+leak", {"G": 5})
+    with pytest.raises(ModelError, match="parameter R is replaced by rohrer_resistance"):
+        LungModel.from_chain("single_compartment+rohrer_resistance", {"R": 5})
+    with pytest.raises(ModelError, match="unknown parameter 'Ct'"):
+        LungModel.from_chain("single_compartment", {"Ct": 2})
+    with pytest.raises(ModelError, match="at most once"):
+        LungModel.from_chain("single_compartment+leak+leak")
+    with pytest.raises(ModelError, match="applies only to"):
+        LungModel.from_chain("parallel_two_compartment+nonlinear_elastance")
+
+
+def test_models_are_immutable_and_compose():
+    m = SingleCompartment(20, 20, 5)
+    m2 = m + fx.leak(G=0.02)
+    assert m.name == "single_compartment" and m2.name == "single_compartment+leak"
+    assert m2.params["G"] == 0.02 and m2.R == 20 and m2.C == 20
+    with pytest.raises(TypeError):
+        m2.params["G"] = 1.0
+    assert m2.with_params(G=0.03).params["G"] == 0.03 and m2.params["G"] == 0.02
+    assert (m + "leak").without("leak") == m
+
+
+# ------------------------------------------------------------------ Rohrer
+def test_rohrer_constant_flow_is_the_orifice_law_plus_a_ramp():
+    K1, K2, C, P0 = 8.0, 25.0, 20.0, 5.0
+    m = LungModel.from_chain("single_compartment+rohrer_resistance", {"K1": K1, "K2": K2, "C": C, "P0": P0})
+    t = np.arange(150) * DT
+    for q0 in (0.6, -0.4):
+        y = flow_driven_batch(m, np.full((1, t.size), q0), np.array([P0]), DT)[0]
+        expect = P0 + K1 * q0 + K2 * q0 * abs(q0) + q0 * t / (C * ML)
+        np.testing.assert_allclose(y, expect, rtol=0, atol=1e-9)
+    assert m.to_ss().D[0, 0] == pytest.approx(K1)                       # linear part at zero flow
+    assert m.linearize(Q=0.5).D[0, 0] == pytest.approx(K1 + 2 * K2 * 0.5)
+
+
+def test_rohrer_vanishing_limit_is_the_single_compartment():
+    rng = np.random.default_rng(1)
+    q = np.cumsum(rng.normal(0, 0.05, (3, 300)), axis=1)
+    plain = SingleCompartment(12.0, 30.0, 4.0)
+    rohrer = LungModel.from_chain("single_compartment+rohrer_resistance", {"K1": 12.0, "K2": 0.0, "C": 30.0, "P0": 4.0})
+    p0 = np.array([4.0, 6.0, 9.0])
+    np.testing.assert_allclose(flow_driven_batch(rohrer, q, p0, DT), flow_driven_batch(plain, q, p0, DT), atol=1e-9)
+
+
+# ------------------------------------------------------------------ nonlinear elastance
+def test_nonlinear_elastance_quadratic_recoil_under_constant_flow():
+    R, C, E2, P0, q0 = 10.0, 25.0, 40.0, 5.0, 0.5
+    m = LungModel.from_chain("single_compartment+nonlinear_elastance", {"R": R, "C": C, "E2": E2, "P0": P0})
+    t = np.arange(200) * DT
+    y = flow_driven_batch(m, np.full((1, t.size), q0), np.array([P0]), DT)[0]
+    V = q0 * t
+    np.testing.assert_allclose(y, P0 + R * q0 + V / (C * ML) + E2 * V ** 2, atol=1e-9)
+    # the rest state inverts the recoil; the linear part is E1 = 1/C at V = 0, E1 + 2 E2 V0 at V0
+    for p in (7.0, 20.0):
+        assert m.pressure(m.state_at_pressure(p), 0.0) == pytest.approx(p, abs=1e-12)
+    assert m.to_ss().C[0, 0] == pytest.approx(1 / (C * ML))
+    assert m.linearize(x=[0.3]).C[0, 0] == pytest.approx(1 / (C * ML) + 2 * E2 * 0.3)
+    plain = LungModel.from_chain("single_compartment+nonlinear_elastance", {"R": R, "C": C, "E2": 0.0, "P0": P0})
+    np.testing.assert_allclose(flow_driven_batch(plain, np.full((1, t.size), q0), np.array([P0]), DT)[0],
+                               P0 + R * q0 + V / (C * ML), atol=1e-9)
+
+
+# ------------------------------------------------------------------ inertance
+def test_inertance_adds_I_times_flow_acceleration():
+    R, C, I, P0, a = 15.0, 20.0, 0.05, 5.0, 2.0     # flow ramp a L/s^2
+    t = np.arange(100) * DT
+    q = (a * t)[None, :]
+    m = LungModel.from_chain("single_compartment+inertance", {"R": R, "C": C, "I": I, "P0": P0})
+    y = flow_driven_batch(m, q, np.array([P0]), DT)[0]
+    np.testing.assert_allclose(y, P0 + R * a * t + a * t ** 2 / (2 * C * ML) + I * a, atol=1e-9)
+    # improper impedance R + I s + 1/(C s)
+    np.testing.assert_allclose(freq(m.to_tf()), z_single(R, C) + 1j * W * I, rtol=1e-9)
+    with pytest.raises(ModelError, match="improper"):
+        m.to_ss()
+
+
+def test_inertance_with_circuit_compliance_is_the_exact_series_circuit():
+    R, C, I, Ct = 10.0, 20.0, 0.02, 3.0
+    m = LungModel.from_chain("single_compartment+inertance+circuit_compliance", {"R": R, "C": C, "I": I, "Ct": Ct})
+    s = 1j * W
+    z_lung = R + I * s + 1.0 / (C * ML * s)
+    np.testing.assert_allclose(freq(m.to_ss()), 1.0 / (Ct * ML * s + 1.0 / z_lung), rtol=1e-9)
+
+
+# ------------------------------------------------------------------ viscoelastic
+def test_viscoelastic_step_response_and_impedance():
+    R, C, R2, C2, P0, q0 = 5.0, 20.0, 20.0, 10.0, 5.0, 0.5
+    m = LungModel.from_chain("single_compartment+viscoelastic", {"R": R, "C": C, "R2": R2, "C2": C2, "P0": P0})
+    s = 1j * W
+    z = R + 1.0 / (C * ML * s + 1.0 / (R2 + 1.0 / (C2 * ML * s)))
+    np.testing.assert_allclose(freq(m.to_tf()), z, rtol=1e-9)
+    r_inf, A, B, p = fx.viscoelastic_impedance_coefficients(R, C, R2, C2)
+    t = np.arange(300) * DT
+    y = flow_driven_batch(m, np.full((1, t.size), q0), np.array([P0]), DT)[0]
+    np.testing.assert_allclose(y, P0 + q0 * (r_inf + A * t + B / p * (1 - np.exp(-p * t))), atol=1e-9)
+    # the vanishing limit C2 -> 0 is the single compartment
+    tiny = m.with_params(C2=1e-3)
+    np.testing.assert_allclose(freq(tiny.to_tf()), z_single(R, C), rtol=1e-4)
+    # the base model 'viscoelastic' is the same thing
+    base = LungModel.from_chain("viscoelastic", {"R": R, "C": C, "R2": R2, "C2": C2, "P0": P0})
+    np.testing.assert_allclose(freq(base.to_tf()), z, rtol=1e-9)
+
+
+def test_parallel_two_compartment_equals_mapped_viscoelastic():
+    par = dict(R=4.0, R1=3.0, C1=15.0, R2=25.0, C2=8.0)
+    m_par = LungModel.from_chain("parallel_two_compartment", {**par, "P0": 5.0})
+    s = 1j * W
+    z_br = lambda r, c: r + 1.0 / (c * ML * s)  # noqa: E731
+    np.testing.assert_allclose(freq(m_par.to_tf()),
+                               par["R"] + 1.0 / (1.0 / z_br(par["R1"], par["C1"]) + 1.0 / z_br(par["R2"], par["C2"])),
+                               rtol=1e-9)
+    ve = fx.parallel_to_viscoelastic(**par)
+    assert all(v > 0 for v in ve.values())
+    m_ve = LungModel.from_chain("viscoelastic", {**ve, "P0": 5.0})
+    a, b = m_par.to_tf(), m_ve.to_tf()
+    na, da = np.asarray(a.num[0][0]) / a.den[0][0][0], np.asarray(a.den[0][0]) / a.den[0][0][0]
+    nb, db = np.asarray(b.num[0][0]) / b.den[0][0][0], np.asarray(b.den[0][0]) / b.den[0][0][0]
+    np.testing.assert_allclose(na, nb, rtol=1e-9)
+    np.testing.assert_allclose(da, db, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(freq(a), freq(b), rtol=1e-9)
+
+
+def test_series_two_compartment_impedance():
+    R, C1, R2, C2 = 8.0, 2.0, 5.0, 25.0
+    m = LungModel.from_chain("series_two_compartment", {"R": R, "C1": C1, "R2": R2, "C2": C2})
+    s = 1j * W
+    np.testing.assert_allclose(freq(m.to_tf()), R + 1.0 / (C1 * ML * s + 1.0 / (R2 + 1.0 / (C2 * ML * s))), rtol=1e-9)
+    # DC: the compliances add up
+    assert m.C_L == pytest.approx((C1 + C2) * ML)
+
+
+# ------------------------------------------------------------------ circuit compliance
+def test_circuit_compliance_smooths_the_resistive_jump():
+    R, C, Ct, P0, q0 = 20.0, 20.0, 4.0, 5.0, 0.5
+    m = LungModel.from_chain("single_compartment+circuit_compliance", {"R": R, "C": C, "Ct": Ct, "P0": P0})
+    t = np.arange(200) * DT
+    y = flow_driven_batch(m, np.full((1, t.size), q0), np.array([P0]), DT)[0]
+    cl, ct = C * ML, Ct * ML
+    tau = R * cl * ct / (cl + ct)
+    b = R * cl - tau
+    np.testing.assert_allclose(y, P0 + q0 / (cl + ct) * (t + b * (1 - np.exp(-t / tau))), atol=1e-9)
+    assert y[0] == pytest.approx(P0)      # no instantaneous jump (the plain model jumps by R q0)
+    tiny = m.with_params(Ct=1e-3)
+    np.testing.assert_allclose(freq(tiny.to_tf(), W[:20]), z_single(R, C, W[:20]), rtol=1e-4)
+
+
+# ------------------------------------------------------------------ leak
+def test_leak_settles_at_Q_over_G_with_the_leak_time_constant():
+    R, C, G, P0, q1 = 10.0, 30.0, 0.02, 5.0, 0.3
+    m = LungModel.from_chain("single_compartment+leak", {"R": R, "C": C, "G": G, "P0": P0})
+    t = np.arange(800) * DT
+    y = flow_driven_batch(m, np.full((1, t.size), q1), np.array([P0]), DT)[0]
+    p_inf, tau = q1 / G, C * ML * (1 + R * G) / G
+    p_0 = (P0 + R * q1) / (1 + R * G)
+    np.testing.assert_allclose(y, p_inf + (p_0 - p_inf) * np.exp(-t / tau), atol=1e-9)
+    # at rest at P0 the ventilator supplies G P0; DC gain of the linear part is 1/G
+    assert m.rest_flow() == pytest.approx(G * P0)
+    assert m.to_tf()(0.0).real == pytest.approx(1.0 / G)
+    no_leak = m.with_params(G=0.0)
+    np.testing.assert_allclose(freq(no_leak.to_tf()), z_single(R, C), rtol=1e-12)
+
+
+# ------------------------------------------------------------------ sensor delay
+def test_sensor_delay_is_a_sample_shift_and_pade_in_continuous_time():
+    rng = np.random.default_rng(3)
+    q = np.cumsum(rng.normal(0, 0.05, (2, 300)), axis=1)
+    base = SingleCompartment(20.0, 20.0, 5.0)
+    m = base + fx.sensor_delay(delay=0.05)
+    p0 = np.array([5.0, 8.0])
+    y0, y1 = flow_driven_batch(base, q, p0, DT), flow_driven_batch(m, q, p0, DT)
+    np.testing.assert_allclose(y1[:, 5:], y0[:, :-5], atol=1e-12)
+    half = base + fx.sensor_delay(delay=0.055)
+    np.testing.assert_allclose(flow_driven_batch(half, q, p0, DT)[:, 6:],
+                               0.5 * (y0[:, 1:-5] + y0[:, :-6]), atol=1e-12)
+    # Padé keeps the magnitude and has phase -w T at low frequency
+    w = np.array([0.5, 1.0, 2.0])
+    za, zb = freq(base.to_tf(), w), freq(m.to_tf(), w)
+    np.testing.assert_allclose(np.abs(zb), np.abs(za), rtol=1e-9)
+    np.testing.assert_allclose(np.angle(zb / za), -w * 0.05, atol=1e-9)
+    # discrete: exact delay chain of 5 samples
+    u = np.zeros(60)
+    u[3:] = 0.4
+    ra = control.forced_response(base.c2d(DT), U=u).outputs
+    rb = control.forced_response(m.c2d(DT), U=u).outputs
+    np.testing.assert_allclose(rb[5:], ra[:-5], atol=1e-12)
