@@ -13,6 +13,16 @@ Law (parallel form, sample period ``dt``)::
 Derivative acts on the measurement (no derivative kick at the PEEP -> PIP step); ``b`` weights the
 set-point in the proportional term. Off inspiration (expiratory valve open) the output is 0 and the
 state is reset, so every breath starts bumplessly from the same state.
+
+Feed-forward through the valve's inverse characteristic (``valve=`` a valve with ``inverse`` and
+``q_max``): the law above then computes a *flow demand* q (L/s) instead of a command, clamped to
+[0, q_max], and the command is ``u = valve.inverse(q)``. The static valve nonlinearity is cancelled,
+so the loop sees the lung's impedance alone and one set of gains fits every operating point; gains
+are then in (L/s)/cmH2O, (L/s)/(cmH2O·s), (L/s)·s/cmH2O, and ``bias`` in L/s. (The gain of the
+command-domain PID linearised at ``u0`` is the flow-domain gain divided by ``valve.gain(u0)``.)
+
+:class:`LegacyPID` is the field's reference "PID" (People's Ventilator Project -> venti -> deluca),
+kept only to replay old recordings faithfully: it is not a PID (see its docstring).
 """
 
 from __future__ import annotations
@@ -20,6 +30,13 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
+from ventctl.errors import VentctlError
+
+
+class InvalidGainsError(VentctlError, ValueError):
+    """PID gains or timing that are not valid (negative, non-finite, dt <= 0)."""
+
 
 #: valid command range of the inspiratory valve, %
 U_MIN_PCT, U_MAX_PCT = 0.0, 100.0
@@ -53,6 +70,9 @@ class PID:
         Constant feed-forward on the command, % (e.g. the valve's cracking command).
     u_min, u_max : float
         Output clamp, %.
+    valve : optional
+        Valve whose inverse characteristic linearises the loop (see the module docstring); the output
+        clamp is then [0, valve.q_max] L/s on the flow demand.
     """
 
     kp: float | np.ndarray
@@ -64,8 +84,19 @@ class PID:
     bias: float | np.ndarray = 0.0
     u_min: float = U_MIN_PCT
     u_max: float = U_MAX_PCT
+    valve: object | None = None
 
     name = "pid"
+
+    def __post_init__(self):
+        for name in ("kp", "ki", "kd"):
+            g = np.asarray(getattr(self, name), dtype=float)
+            if not np.all(np.isfinite(g)) or np.any(g < 0):
+                raise InvalidGainsError(f"PID gain {name} must be finite and >= 0, got {getattr(self, name)!r}")
+        if not (self.dt > 0):
+            raise InvalidGainsError(f"PID dt must be > 0 s, got {self.dt!r}")
+        if self.tf is not None and not (self.tf >= 0):
+            raise InvalidGainsError(f"PID tf must be >= 0 s, got {self.tf!r}")
 
     def init(self, n: int) -> PIDState:
         """Reset state for ``n`` loops."""
@@ -90,12 +121,97 @@ class PID:
         d = -np.asarray(self.kd) * (y_f - y_f_prev) / self.dt
         e = r - y
         u_raw = self.bias + np.asarray(self.kp) * (self.b * r - y) + state.integral + d
-        u = np.clip(u_raw, self.u_min, self.u_max)
+        lo, hi = (0.0, float(self.valve.q_max)) if self.valve is not None else (self.u_min, self.u_max)
+        u = np.clip(u_raw, lo, hi)
         # conditional integration: do not integrate further into saturation
-        winding = ((u_raw >= self.u_max) & (e > 0)) | ((u_raw <= self.u_min) & (e < 0))
+        winding = ((u_raw >= hi) & (e > 0)) | ((u_raw <= lo) & (e < 0))
         integral = state.integral + np.where(winding, 0.0, np.asarray(self.ki) * self.dt * e)
+        if self.valve is not None:
+            u = np.where(u > 0.0, self.valve.inverse(u), self.u_min)
         u = np.where(active, u, 0.0)
         state.integral = np.where(active, integral, 0.0)
         state.y_f = np.where(active, y_f, y)
         state.fresh = ~active
         return u
+
+
+#: time constant of the legacy controller's moving averages, s (venti/deluca ``RC = 0.5``)
+LEGACY_RC_S = 0.5
+
+
+@dataclass
+class LegacyPIDState:
+    """State of :class:`LegacyPID`: previous error P, averaged "integral" I and "derivative" D
+    (all cmH2O), and whether a loop starts afresh."""
+
+    P: np.ndarray
+    I: np.ndarray
+    D: np.ndarray
+    fresh: np.ndarray
+
+
+@dataclass(frozen=True)
+class LegacyPID:
+    """The field's legacy "PID" (PVP -> venti -> deluca), for replaying old recordings faithfully.
+
+    NOT a PID: with ``decay = dt / (dt + RC)`` (RC = 0.5 s) and error ``e = r - y`` (cmH2O)::
+
+        P = e
+        I <- I + decay (e - I)            an exponential moving average of the error, not an integral
+        D <- D + decay (e - P_prev - D)   a moving average of the error *difference*, not divided by dt
+        u = clip(kp P + ki I + kd D, 0, 100)
+
+    So ``ki`` and ``kd`` are in %/cmH2O like ``kp`` (no 1/s or s); there is no anti-windup (none is
+    needed: the "integral" is bounded by the error) and no zero steady-state error on a plateau with a
+    leak. These are the defects the background notes list; :class:`PID` is the real controller.
+    Off inspiration the output is 0; with ``reset_each_breath`` (default) the averages restart at each
+    inspiration like the thesis's per-breath episodes, else they run on through expiration.
+
+    Attributes
+    ----------
+    kp, ki, kd : float or ndarray
+        Weights of P, I, D, % per cmH2O each.
+    dt : float
+        Sample period, s.
+    rc : float
+        Time constant of the moving averages, s.
+    reset_each_breath : bool
+        Restart the averages at every inspiration onset.
+    """
+
+    kp: float | np.ndarray
+    ki: float | np.ndarray
+    kd: float | np.ndarray
+    dt: float
+    rc: float = LEGACY_RC_S
+    reset_each_breath: bool = True
+
+    name = "legacy_pid"
+
+    @property
+    def decay(self) -> float:
+        """Weight of the newest sample in the moving averages, ``dt / (dt + rc)``."""
+        return self.dt / (self.dt + self.rc)
+
+    def init(self, n: int) -> LegacyPIDState:
+        """Zero state for ``n`` loops."""
+        z = np.zeros(n)
+        return LegacyPIDState(P=z.copy(), I=z.copy(), D=z.copy(), fresh=np.ones(n, bool))
+
+    def step(self, state: LegacyPIDState, r: np.ndarray, y: np.ndarray, active: np.ndarray) -> np.ndarray:
+        """One step for every loop (same interface as :meth:`PID.step`); returns u (%)."""
+        e = np.asarray(r, float) - np.asarray(y, float)
+        restart = state.fresh & active if self.reset_each_breath else np.zeros_like(active)
+        P_prev = np.where(restart, 0.0, state.P)
+        I0 = np.where(restart, 0.0, state.I)
+        D0 = np.where(restart, 0.0, state.D)
+        a = self.decay
+        I = I0 + a * (e - I0)
+        D = D0 + a * (e - P_prev - D0)
+        u = np.clip(np.asarray(self.kp) * e + np.asarray(self.ki) * I + np.asarray(self.kd) * D, U_MIN_PCT, U_MAX_PCT)
+        run = active | (not self.reset_each_breath)
+        state.P = np.where(run, e, 0.0)
+        state.I = np.where(run, I, 0.0)
+        state.D = np.where(run, D, 0.0)
+        state.fresh = ~active
+        return np.where(active, u, 0.0)
