@@ -5,6 +5,10 @@ is one array update for all loops. Timing convention (a real sampled controller)
 ``u_in[t]`` is computed from the pressure measured at the previous sample, ``p[t-1]``, and held over
 step t; ``p[t]`` is the airway pressure during step t. This is the same convention as the open-loop
 replay (:mod:`ventctl.sim.openloop`), so a recording made here replays exactly.
+
+Performance: the result's arrays are transposed views of time-major buffers (no copy), and a
+one-state lung (single compartment) steps with scalar coefficients; 10,000 controllers x 10 breaths x
+100 steps take about a second (``bench/bench_pid_search.py``).
 """
 
 from __future__ import annotations
@@ -92,16 +96,21 @@ def simulate_closed_loop(lung, controller, target: np.ndarray, u_out: np.ndarray
 
     x = np.asarray(lung.state_at_pressure(peep_b), dtype=float)
     state = controller.init(nb)
-    # time-major buffers: each step writes one contiguous row
-    out = {k: np.empty((nt, nb)) for k in ("pressure", "measured", "flow", "u_in")}
+    # time-major buffers: each step writes one contiguous row; the result holds transposed views
+    # (no copy), shape (n_batch, n_steps)
+    out = {k: np.empty((nt, nb)) for k in ("pressure", "flow", "u_in")}
+    # noise-free: the controller sees the pressure itself (one buffer serves both)
+    out["measured"] = out["pressure"] if noise_std <= 0 else np.empty((nt, nb))
     y_meas = peep_b.copy()
     noise = (rng.normal(0.0, noise_std, size=(nt, nb)) if noise_std > 0 else None)
     stable = np.ones(nb, bool)
-    phases = np.ascontiguousarray((np.asarray(u_out) > 0.5).astype(int).T)
+    u_out_a = np.asarray(u_out)
+    phases = np.ascontiguousarray((u_out_a.T > 0.5).astype(np.int8))
     target_t = np.ascontiguousarray(target.T)
     exc_t = None if u_excitation is None else np.ascontiguousarray(np.asarray(u_excitation, float).T)
     # steps where every loop shares one PEEP and one phase take a plain matrix product
     uniform = (len(peeps) == 1) & (phases == phases[:, :1]).all(axis=1)
+    scalar = A.shape[-1] == 1  # one-state lung: scalar coefficients, no matrix products
     ones = np.ones(nb)
     for t in range(nt):
         ph = phases[t]
@@ -110,14 +119,23 @@ def simulate_closed_loop(lung, controller, target: np.ndarray, u_out: np.ndarray
         if exc_t is not None:
             u = np.where(active, np.clip(u + exc_t[t], 0.0, 100.0), u)
         qv = valve.flow(u)
-        inp = np.stack([qv, ones], axis=1)
-        if uniform[t]:
-            k = ph[0]
+        if uniform[t] and scalar:
+            k = int(ph[0])
+            a, b0, b1 = A[0, k, 0, 0], B[0, k, 0, 0], B[0, k, 0, 1]
+            c, d0, d1 = Cm[0, k, 0], Dm[0, k, 0], Dm[0, k, 1]
+            xs = x[:, 0]
+            p = (lung.P0 + d1) + c * xs + d0 * qv
+            x = (a * xs + b0 * qv + b1)[:, None]
+        elif uniform[t]:
+            k = int(ph[0])
+            inp = np.stack([qv, ones], axis=1)
             p = lung.P0 + x @ Cm[0, k] + inp @ Dm[0, k]
             x = x @ A[0, k].T + inp @ B[0, k].T
         else:
-            p = lung.P0 + np.einsum("bi,bi->b", Cm[which, ph], x) + np.einsum("bi,bi->b", Dm[which, ph], inp)
-            x = np.einsum("bij,bj->bi", A[which, ph], x) + np.einsum("bij,bj->bi", B[which, ph], inp)
+            inp = np.stack([qv, ones], axis=1)
+            ph_i = ph.astype(np.intp)
+            p = lung.P0 + np.einsum("bi,bi->b", Cm[which, ph_i], x) + np.einsum("bi,bi->b", Dm[which, ph_i], inp)
+            x = np.einsum("bij,bj->bi", A[which, ph_i], x) + np.einsum("bij,bj->bi", B[which, ph_i], inp)
         bad = ~np.isfinite(p) | (np.abs(p) > DIVERGENCE_LIMIT_CMH2O)
         if bad.any():
             stable &= ~bad
@@ -125,8 +143,12 @@ def simulate_closed_loop(lung, controller, target: np.ndarray, u_out: np.ndarray
             x = np.where(bad[:, None], 0.0, x)
         out["pressure"][t] = p
         out["u_in"][t] = u
-        out["flow"][t] = qv - ph * (p - peep_b) / r_exhale
+        if uniform[t] and ph[0] == 0:
+            out["flow"][t] = qv
+        else:
+            out["flow"][t] = qv - ph * (p - peep_b) / r_exhale
         y_meas = p if noise is None else p + noise[t]
-        out["measured"][t] = y_meas
-    out = {k: np.ascontiguousarray(v.T) for k, v in out.items()}
+        if noise is not None:
+            out["measured"][t] = y_meas
+    out = {k: v.T for k, v in out.items()}
     return ClosedLoopResult(target=target, u_out=np.asarray(u_out, float), dt=dt, stable=stable, **out)
