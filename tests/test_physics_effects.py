@@ -76,7 +76,7 @@ def test_rohrer_constant_flow_is_the_orifice_law_plus_a_ramp():
     m = LungModel.from_chain("single_compartment+rohrer_resistance", {"K1": K1, "K2": K2, "C": C, "P0": P0})
     t = np.arange(150) * DT
     for q0 in (0.6, -0.4):
-        y = flow_driven_batch(m, np.full((1, t.size), q0), np.array([P0]), DT)[0]
+        y = flow_driven_batch(m, np.full((1, t.size), q0), None, DT, x0=m.state_at_pressure(P0))[0]
         expect = P0 + K1 * q0 + K2 * q0 * abs(q0) + q0 * t / (C * ML)
         np.testing.assert_allclose(y, expect, rtol=0, atol=1e-9)
     assert m.to_ss().D[0, 0] == pytest.approx(K1)                       # linear part at zero flow
@@ -97,7 +97,7 @@ def test_nonlinear_elastance_quadratic_recoil_under_constant_flow():
     R, C, E2, P0, q0 = 10.0, 25.0, 40.0, 5.0, 0.5
     m = LungModel.from_chain("single_compartment+nonlinear_elastance", {"R": R, "C": C, "E2": E2, "P0": P0})
     t = np.arange(200) * DT
-    y = flow_driven_batch(m, np.full((1, t.size), q0), np.array([P0]), DT)[0]
+    y = flow_driven_batch(m, np.full((1, t.size), q0), None, DT, x0=m.state_at_pressure(P0))[0]
     V = q0 * t
     np.testing.assert_allclose(y, P0 + R * q0 + V / (C * ML) + E2 * V ** 2, atol=1e-9)
     # the rest state inverts the recoil; the linear part is E1 = 1/C at V = 0, E1 + 2 E2 V0 at V0
@@ -106,18 +106,19 @@ def test_nonlinear_elastance_quadratic_recoil_under_constant_flow():
     assert m.to_ss().C[0, 0] == pytest.approx(1 / (C * ML))
     assert m.linearize(x=[0.3]).C[0, 0] == pytest.approx(1 / (C * ML) + 2 * E2 * 0.3)
     plain = LungModel.from_chain("single_compartment+nonlinear_elastance", {"R": R, "C": C, "E2": 0.0, "P0": P0})
-    np.testing.assert_allclose(flow_driven_batch(plain, np.full((1, t.size), q0), np.array([P0]), DT)[0],
+    np.testing.assert_allclose(flow_driven_batch(plain, np.full((1, t.size), q0), None, DT, x0=plain.state_at_pressure(P0))[0],
                                P0 + R * q0 + V / (C * ML), atol=1e-9)
 
 
 # ------------------------------------------------------------------ inertance
 def test_inertance_adds_I_times_flow_acceleration():
-    R, C, I, P0, a = 15.0, 20.0, 0.05, 5.0, 2.0     # flow ramp a L/s^2
+    R, C, I, P0, a = 15.0, 20.0, 0.05, 5.0, 2.0     # flow ramp a L/s^2, sampled and held
     t = np.arange(100) * DT
     q = (a * t)[None, :]
     m = LungModel.from_chain("single_compartment+inertance", {"R": R, "C": C, "I": I, "P0": P0})
-    y = flow_driven_batch(m, q, np.array([P0]), DT)[0]
-    np.testing.assert_allclose(y, P0 + R * a * t + a * t ** 2 / (2 * C * ML) + I * a, atol=1e-9)
+    y = flow_driven_batch(m, q, None, DT, x0=m.state_at_pressure(P0))[0]
+    V = a * t ** 2 / 2 - a * t * DT / 2               # volume of the held (staircase) ramp
+    np.testing.assert_allclose(y, P0 + R * a * t + V / (C * ML) + I * a, atol=1e-9)
     # improper impedance R + I s + 1/(C s)
     np.testing.assert_allclose(freq(m.to_tf()), z_single(R, C) + 1j * W * I, rtol=1e-9)
     with pytest.raises(ModelError, match="improper"):
@@ -141,7 +142,7 @@ def test_viscoelastic_step_response_and_impedance():
     np.testing.assert_allclose(freq(m.to_tf()), z, rtol=1e-9)
     r_inf, A, B, p = fx.viscoelastic_impedance_coefficients(R, C, R2, C2)
     t = np.arange(300) * DT
-    y = flow_driven_batch(m, np.full((1, t.size), q0), np.array([P0]), DT)[0]
+    y = flow_driven_batch(m, np.full((1, t.size), q0), None, DT, x0=m.state_at_pressure(P0))[0]
     np.testing.assert_allclose(y, P0 + q0 * (r_inf + A * t + B / p * (1 - np.exp(-p * t))), atol=1e-9)
     # the vanishing limit C2 -> 0 is the single compartment
     tiny = m.with_params(C2=1e-3)
@@ -184,7 +185,7 @@ def test_circuit_compliance_smooths_the_resistive_jump():
     R, C, Ct, P0, q0 = 20.0, 20.0, 4.0, 5.0, 0.5
     m = LungModel.from_chain("single_compartment+circuit_compliance", {"R": R, "C": C, "Ct": Ct, "P0": P0})
     t = np.arange(200) * DT
-    y = flow_driven_batch(m, np.full((1, t.size), q0), np.array([P0]), DT)[0]
+    y = flow_driven_batch(m, np.full((1, t.size), q0), None, DT, x0=m.state_at_pressure(P0))[0]
     cl, ct = C * ML, Ct * ML
     tau = R * cl * ct / (cl + ct)
     b = R * cl - tau
@@ -199,7 +200,7 @@ def test_leak_settles_at_Q_over_G_with_the_leak_time_constant():
     R, C, G, P0, q1 = 10.0, 30.0, 0.02, 5.0, 0.3
     m = LungModel.from_chain("single_compartment+leak", {"R": R, "C": C, "G": G, "P0": P0})
     t = np.arange(800) * DT
-    y = flow_driven_batch(m, np.full((1, t.size), q1), np.array([P0]), DT)[0]
+    y = flow_driven_batch(m, np.full((1, t.size), q1), None, DT, x0=m.state_at_pressure(P0))[0]
     p_inf, tau = q1 / G, C * ML * (1 + R * G) / G
     p_0 = (P0 + R * q1) / (1 + R * G)
     np.testing.assert_allclose(y, p_inf + (p_0 - p_inf) * np.exp(-t / tau), atol=1e-9)

@@ -18,7 +18,7 @@ def test_single_compartment_step_response_is_analytic():
     R, C, P0, q0 = 20.0, 20.0, 5.0, 0.6
     m = SingleCompartment(R, C, P0)
     t = np.arange(300) * DT
-    y = flow_driven_batch(m, np.full((1, t.size), q0), np.array([P0]), DT)[0]
+    y = flow_driven_batch(m, np.full((1, t.size), q0), None, DT, x0=m.state_at_pressure(P0))[0]
     np.testing.assert_allclose(y, P0 + R * q0 + q0 * t / (C * ML), rtol=0, atol=1e-9)
     ss, tf = m.to_ss(), m.to_tf()
     assert isinstance(ss, control.StateSpace) and isinstance(tf, control.TransferFunction)
@@ -28,18 +28,29 @@ def test_single_compartment_step_response_is_analytic():
 
 
 def test_command_driven_exhalation_decays_with_the_limb_time_constant():
-    """Valve closed, exhalation limb open: the alveolar pressure decays to PEEP with tau = C (R + r)."""
+    """Valve closed, exhalation limb open: the alveolar pressure decays to PEEP with tau = C (R + r) —
+    exactly (continuous limb) or as its held-flow sampled version (the shared convention)."""
     R, C, P0, peep, r, p1 = 10.0, 30.0, 5.0, 5.0, 5.0, 25.0
     t = np.arange(200) * DT
     tau = C * ML * (R + r)
-    expect = peep + (p1 - peep) * np.exp(-t / tau) * r / (R + r)
-    expect[0] = peep + (p1 - peep) * r / (R + r)
+    cont = peep + (p1 - peep) * np.exp(-t / tau) * r / (R + r)
+    held = peep + (p1 - peep) * (1 - DT / tau) ** np.arange(t.size) * r / (R + r)
     for m, method in ((SingleCompartment(R, C, P0), "exact"),
                       (LungModel.from_chain("single_compartment+rohrer_resistance",
                                             {"K1": R, "K2": 0.0, "C": C, "P0": P0}), "rk4")):
-        y = command_driven_batch(m, np.zeros((1, t.size)), np.ones((1, t.size)), np.array([p1]), DT, peep, r,
-                                 method=method)[0]
-        np.testing.assert_allclose(y, expect, atol=1e-9 if method == "exact" else 1e-6)
+        for conv, expect in (("continuous", cont), ("held", held)):
+            y = command_driven_batch(m, np.zeros((1, t.size)), np.ones((1, t.size)), None, DT, peep, r,
+                                     method=method, x0=m.state_at_pressure(p1), exhalation=conv)[0]
+            np.testing.assert_allclose(y, expect, atol=1e-9 if method == "exact" else 1e-6)
+
+
+def test_fast_exhalation_switches_to_the_continuous_limb():
+    from ventctl.sim.openloop import exhalation_convention
+    assert exhalation_convention(SingleCompartment(10, 30, 5), 0.03) == "held"
+    ct = LungModel.from_chain("single_compartment+circuit_compliance", {"Ct": 2.0})
+    assert exhalation_convention(ct, 0.03) == "continuous"
+    y = command_driven_batch(ct, np.zeros((1, 100)), np.ones((1, 100)), np.array([20.0]), 0.03, 5.0)
+    assert np.all(np.isfinite(y)) and abs(y[0, -1] - 5.0) < abs(y[0, 0] - 5.0)
 
 
 def test_exhalation_loop_is_solved():
@@ -110,6 +121,9 @@ def test_replay_simulation_every_model_both_modes():
             # every breath starts at rest at its measured pressure (5) and inflates during inspiration
             starts = r.breath_starts()
             assert np.all(res.pressure[starts + 40] > 5.5)
+            if not any(e in chain for e in ("circuit_compliance", "sensor_delay", "inertance")):
+                # the start state reads the measured first pressure at the first sample's flow
+                np.testing.assert_allclose(res.pressure[starts], r.pressure[starts], atol=1e-9)
 
 
 def test_c2d_is_zoh_of_the_linear_part():

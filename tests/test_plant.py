@@ -88,6 +88,6 @@ def test_nlsys_response_matches_the_open_loop_simulator():
     t = np.arange(n) * dt
     resp = control.input_output_response(plant.nlsys(), t, u, x0, solve_ivp_method="LSODA",
                                          solve_ivp_kwargs={"rtol": 1e-10, "atol": 1e-12, "max_step": dt / 4})
-    ref = command_driven_batch(lung, TanhValve().flow(u)[None], np.zeros((1, n)), np.array([5.0]), dt, 5.0)[0]
+    ref = command_driven_batch(lung, TanhValve().flow(u)[None], np.zeros((1, n)), None, dt, 5.0, x0=x0)[0]
     # zoh of the command: compare at samples where the command has been constant for a while
     np.testing.assert_allclose(resp.outputs[1:60], ref[1:60], atol=1e-4)

@@ -166,37 +166,47 @@ def equations(base_name: str, effect_names: tuple[str, ...]) -> Equations:
 def rk4_step(base_name: str, effect_names: tuple, mode: str, dt: float, n_sub: int) -> ca.Function:
     """One sample period of the model as a CasADi function (fixed-step RK4 with ``n_sub`` sub-steps).
 
-    ``mode="flow"``: ``(x, Q_k, Q_k+1, Qdot_k, p) -> (x_k+1, P_k)`` with Q linear within the period (as
-    ``c2d(..., 'foh')`` does for linear models). ``mode="command"``:
-    ``(x, Q_valve, g, PEEP, Qdot, p) -> (x_k+1, P_k)`` with the inputs held (zoh). ``P_k`` is the
-    output at the start of the period.
+    Sampled-data convention (shared with the linear path, the fit and the closed-loop simulator): the
+    flow at the sensor is computed at each sample and **held** over the sample period.
+
+    - ``mode="flow"``: ``(x, Q_k, Qdot_k, p) -> (x_k+1, P_k)``, the measured flow held.
+    - ``mode="command"``: ``(x, Q_valve, g, PEEP, Qdot, p) -> (x_k+1, P_k)``: the held flow solves the
+      exhalation loop at the sample, ``Q_k = Q_valve - g (P(x_k, Q_k) - PEEP)`` (Newton).
+    - ``mode="command_continuous"``: same inputs; the loop is solved at every RK4 stage (the exhalation
+      limb acts continuously: exact, and stable for exhalation modes faster than the sample period).
+
+    ``P_k`` is the output at the start of the period.
     """
     eq = equations(base_name, effect_names)
     nx, npar = len(eq.state_names), len(eq.param_names)
     x, pv = ca.SX.sym("x", nx), ca.SX.sym("p", npar)
     hstep = dt / n_sub
+    qd = ca.SX.sym("Qdot")
     if mode == "flow":
-        q0, q1, qdo = ca.SX.sym("Q0"), ca.SX.sym("Q1"), ca.SX.sym("Qdot")
-        slope = (q1 - q0) / dt
+        q0 = ca.SX.sym("Q")
 
-        def rhs(xx, t):
-            return eq.f(xx, q0 + slope * t, slope, pv)
-        ins, y = [x, q0, q1, qdo, pv], eq.h(x, q0, qdo, pv)
-    elif mode == "command":
-        qv, g, peep, qd = ca.SX.sym("Qv"), ca.SX.sym("g"), ca.SX.sym("PEEP"), ca.SX.sym("Qdot")
-
-        def rhs(xx, t):
-            return eq.f_cmd(xx, qv, g, peep, qd, pv)
+        def rhs(xx):
+            return eq.f(xx, q0, qd, pv)
+        ins, y = [x, q0, qd, pv], eq.h(x, q0, qd, pv)
+    elif mode in ("command", "command_continuous"):
+        qv, g, peep = ca.SX.sym("Qv"), ca.SX.sym("g"), ca.SX.sym("PEEP")
         ins, y = [x, qv, g, peep, qd, pv], eq.h_cmd(x, qv, g, peep, qd, pv)
+        if mode == "command":
+            qk = eq.q_cmd(x, qv, g, peep, qd, pv)
+
+            def rhs(xx):
+                return eq.f(xx, qk, qd, pv)
+        else:
+            def rhs(xx):
+                return eq.f_cmd(xx, qv, g, peep, qd, pv)
     else:
-        raise ValueError(f"mode must be 'flow' or 'command', not {mode!r}")
+        raise ValueError(f"mode must be 'flow', 'command' or 'command_continuous', not {mode!r}")
     xk = x
-    for i in range(n_sub):
-        t = i * hstep
-        k1 = rhs(xk, t)
-        k2 = rhs(xk + 0.5 * hstep * k1, t + 0.5 * hstep)
-        k3 = rhs(xk + 0.5 * hstep * k2, t + 0.5 * hstep)
-        k4 = rhs(xk + hstep * k3, t + hstep)
+    for _ in range(n_sub):
+        k1 = rhs(xk)
+        k2 = rhs(xk + 0.5 * hstep * k1)
+        k3 = rhs(xk + 0.5 * hstep * k2)
+        k4 = rhs(xk + hstep * k3)
         xk = xk + (hstep / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
     return ca.Function(f"{mode}_step", ins, [xk, y])
 
@@ -415,6 +425,26 @@ class LungModel:
         if "Q_aw" in names:
             cols.append(np.zeros_like(dp))
         return np.stack(np.broadcast_arrays(*cols), axis=-1)
+
+    def state_at_output(self, p, Q=0.0) -> np.ndarray:
+        """States at which the model reads pressure ``p`` (cmH2O) while the ventilator delivers flow ``Q``
+        (L/s), quasi-statically: the airway carries ``Q_aw = Q - G p`` (no circuit charging), every
+        compartment sits at the alveolar pressure ``p - k1 Q_aw - k2 Q_aw |Q_aw|``; (..., nx).
+
+        With ``Q = G p`` (no airway flow) this is :meth:`state_at_pressure`. Used to start each simulated
+        breath consistently with its first measured sample (exact for models without a circuit
+        compliance: ``h(x, Q) = p``).
+        """
+        p, Q = np.broadcast_arrays(np.asarray(p, dtype=float), np.asarray(Q, dtype=float))
+        q_aw = Q - self._params.get("G", 0.0) * p
+        kk, k2 = (float(v) for v in self.equations.resistance(self.param_vector()))
+        x = np.array(self.state_at_pressure(p - kk * q_aw - k2 * q_aw * np.abs(q_aw)), dtype=float)
+        names = self.state_names
+        if "P_c" in names:
+            x[..., names.index("P_c")] = p
+        if "Q_aw" in names:
+            x[..., names.index("Q_aw")] = q_aw
+        return x
 
     def rest_flow(self, p=None):
         """Ventilator flow (L/s) that holds the model at rest at pressure ``p`` (default P0): ``G p``."""

@@ -162,14 +162,7 @@ class Plant:
         p = float(pressure)
         q_sensor = qv - self.g * (p - self.peep)
         q_aw = q_sensor - G * p
-        kk, k2 = (float(v) for v in lung.equations.resistance(lung.param_vector()))
-        p_alv = p - kk * q_aw - k2 * q_aw * abs(q_aw)
-        x = np.array(lung.state_at_pressure(p_alv), dtype=float)
-        names = lung.state_names
-        if "P_c" in names:
-            x[names.index("P_c")] = p
-        if "Q_aw" in names:
-            x[names.index("Q_aw")] = q_aw
+        x = lung.state_at_output(p, q_sensor)
         if self.dynamic:
             x = np.append(x, qv)
         return OperatingPoint(float(u0), qv, p, float(self.valve.gain(u0)), q_aw, x)

@@ -47,12 +47,14 @@ class QuickFit:
 
 
 def fit_flow_driven(model: LungModel, replay: Replay, free=None, reset: str = "breath") -> QuickFit:
-    """Fit ``free`` parameters (default: all) of ``model`` to a flow-driven replay.
+    """Fit ``free`` parameters of ``model`` to a flow-driven replay.
 
     The current values of ``model`` are the starting point; bounds are the parameters' physical bounds.
-    Residual: simulated minus measured pressure at every sample (cmH2O).
+    Residual: simulated minus measured pressure at every sample (cmH2O). Default ``free``: every
+    parameter but P0 — each breath starts at rest at its measured pressure, so P0 cancels out of every
+    model that is linear in volume (it only enters through a nonlinear elastance).
     """
-    free = tuple(model.params) if free is None else tuple(free)
+    free = tuple(n for n in model.params if n != "P0") if free is None else tuple(free)
     info = {p.name: p for p in model.parameters()}
     unknown = [n for n in free if n not in info]
     if unknown:

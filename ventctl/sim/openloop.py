@@ -11,17 +11,20 @@ Breaths are simulated together as a batch (one row per breath, padded), never on
 breath and sample:
 
 - **linear models** (every effect linear): within one phase (``u_out`` fixed) lung plus exhalation path
-  is an LTI system, discretised exactly once per phase (``control.c2d``, zoh for the valve flow held
-  over a sample, foh for a measured flow taken as piecewise linear); one vectorised update per step.
+  is an LTI system, discretised once per phase (``control.c2d``, zoh: the flow at the sensor is held
+  over each sample, the sampled-data convention shared with the fit and the closed-loop simulator,
+  see :func:`command_phase_systems`); one vectorised update per step.
 - **nonlinear models** (Rohrer, nonlinear elastance): the CasADi equations of the model
   (:func:`ventctl.physics.lung.rk4_step`: fixed-step RK4, sub-steps sized from the fastest mode)
   accumulated over the steps (``Function.mapaccum``) and mapped over the breath batch
   (``Function.map``): one CasADi call for the whole replay. In the command-driven form the algebraic
   loop of the exhalation path, ``Q = Q_valve - u_out (P(Q) - PEEP) / r_exhale``, is solved by Newton
-  inside every RK4 stage.
+  at each sample (held flow), or at every RK4 stage when the exhalation is faster than the sampling
+  (``exhalation="continuous"``, chosen automatically, e.g. with a circuit compliance).
 
 A ``sensor_delay`` shifts the simulated measurement (whole samples exactly, fractions interpolated).
-Each breath starts at rest at its measured initial pressure (the thesis's per-breath reset), unless
+Each breath starts at its measured initial pressure (the thesis's per-breath reset; in the state that
+reads that pressure at the first sample's flow, :meth:`LungModel.state_at_output`), unless
 ``reset="none"`` runs the record as one continuous trajectory. Valve state (hysteresis, dynamics,
 dead time) runs over the whole record, not per breath.
 """
@@ -33,7 +36,6 @@ from dataclasses import dataclass
 
 import control
 import numpy as np
-import scipy.linalg
 
 from ventctl.errors import ModelError
 from ventctl.physics.lung import LungModel, rk4_step, shift_delay
@@ -131,42 +133,78 @@ def simulate_switched(sysd: list[control.StateSpace], phase: np.ndarray, u: np.n
     return y
 
 
-def command_phase_systems(lung, dt: float, peep: float, r_exhale: float = R_EXHALE_DEFAULT) -> list[control.StateSpace]:
+#: the held-flow exhalation convention is used while the fastest expiratory mode spans at least this
+#: many samples; faster modes (a circuit compliance emptying through the limb) use the continuous form
+HELD_MIN_TAU_SAMPLES = 2.0
+
+
+def _exhale_phase(lung, peep: float, r_exhale: float):
+    """Continuous-time exhalation phase (limb acting continuously): ``(A, B, C, D)`` in absolute states,
+    inputs ``[Q_valve, 1]``, output ``P - P0``."""
+    A, B, Cm, D, _ = lung.jacobians()
+    g = 1.0 / r_exhale
+    k = 1.0 / (1.0 + g * D[0, 0])
+    return A - k * g * B @ Cm
+
+
+def exhalation_convention(lung, dt: float, r_exhale: float = R_EXHALE_DEFAULT, peep: float = 5.0) -> str:
+    """``"held"`` (the shared sampled-data convention) when the fastest expiratory mode of the lung plus
+    exhalation limb lasts at least ``HELD_MIN_TAU_SAMPLES`` samples, else ``"continuous"``."""
+    ev = np.linalg.eigvals(_exhale_phase(lung, peep, r_exhale))
+    rho = float(np.max(np.abs(ev))) if ev.size else 0.0
+    return "held" if rho * dt * HELD_MIN_TAU_SAMPLES <= 1.0 else "continuous"
+
+
+def command_phase_systems(lung, dt: float, peep: float, r_exhale: float = R_EXHALE_DEFAULT,
+                          exhalation: str = "held") -> list[control.StateSpace]:
     """Discrete systems (inspiration, expiration) of a linear lung fed by a valve flow.
 
     Inputs ``[Q_valve (L/s), 1]``, output airway pressure minus ``lung.P0`` (cmH2O, undelayed), state
-    the deviation from the rest state at P0 (:meth:`LungModel.state_at_pressure`). With the expiratory
-    valve open, the flow at the sensor is ``Q = Q_valve - (P - PEEP) / r_exhale`` and, from the linear
-    part, ``P = P0 + C dx + D (Q - Q_rest)``: solved for Q in closed form. ``Q_rest = G P0`` is the
-    flow that holds a leaky lung at rest.
+    the lung's own (absolute) states, e.g. ``lung.state_at_pressure(PEEP)`` at rest.
+
+    Sampled-data convention (``exhalation="held"``), shared by the fit, the open-loop replay and the
+    closed-loop simulator: the flow at the sensor is computed at each sample and held over the sample
+    period, and the lung is discretised exactly for that held flow (``control.c2d``, zoh). With the
+    expiratory valve open the held flow is ``Q = Q_valve - (P - PEEP) / r_exhale`` with
+    ``P = P0 + C dx + D (Q - Q_rest)``, solved for Q in closed form (``Q_rest = G P0``, the flow that
+    holds a leaky lung at rest; dx the deviation from rest at P0). This is the forward-Euler view of
+    the exhalation limb: accurate when the expiratory time constant is several samples, stable while it
+    exceeds dt/2 (see :func:`exhalation_convention`). ``exhalation="continuous"`` lets the limb act
+    continuously (exact zoh of the closed-form phase system; needed with a circuit compliance).
     """
     A, B, Cm, D, Dq = lung.jacobians()
     if abs(Dq[0, 0]) > 0.0:
         raise ModelError(f"model {lung.name}: improper flow -> pressure impedance (inertance without "
                          f"circuit_compliance) has no LTI phase system; it is simulated by the RK4 path")
+    if exhalation not in ("held", "continuous"):
+        raise ValueError(f"exhalation must be 'held' or 'continuous', not {exhalation!r}")
     q_rest = float(lung.rest_flow())
+    xr = np.asarray(lung.state_at_pressure(lung.P0), dtype=float)[:, None]
+    d = D[0, 0]
+    if exhalation == "held":
+        lung_d = control.c2d(control.ss(A, B, Cm, D), dt, method="zoh")
+        Ad, Bd = np.asarray(lung_d.A), np.asarray(lung_d.B)
     out = []
     for u_out in (0.0, 1.0):
         g = u_out / r_exhale
-        k = 1.0 / (1.0 + g * D[0, 0])
-        offset = -q_rest - g * (lung.P0 - peep)          # constant part of the flow deviation
-        Ac = A - k * g * B @ Cm
-        Bc = np.hstack([k * B, k * offset * B])
-        Cc = Cm - (D[0, 0] * k * g) * Cm
-        Dc = np.array([[D[0, 0] * k, D[0, 0] * k * offset]])
-        out.append(control.c2d(control.ss(Ac, Bc, Cc, Dc), dt, method="zoh"))
+        k = 1.0 / (1.0 + g * d)
+        # flow deviation dQ = Ku [Q_valve, 1] + Kx dx
+        Kx = -k * g * Cm
+        Ku = np.array([[k, -k * (q_rest + g * (lung.P0 - peep))]])
+        Cc, Dc = Cm + d * Kx, d * Ku
+        if exhalation == "held":
+            Ac, Bc = Ad + Bd @ Kx, Bd @ Ku
+        else:
+            Ac, Bc = A + B @ Kx, B @ Ku
+        # absolute states: x = dx + xr
+        n = Ac.shape[0]
+        shift = (np.eye(n) - Ac) @ xr if exhalation == "held" else -Ac @ xr
+        Bc = Bc + np.hstack([np.zeros((n, 1)), shift])
+        Dc = Dc + np.hstack([np.zeros((1, 1)), -Cc @ xr])
+        sys = control.ss(Ac, Bc, Cc, Dc, dt) if exhalation == "held" else \
+            control.c2d(control.ss(Ac, Bc, Cc, Dc), dt, method="zoh")
+        out.append(sys)
     return out
-
-
-def _foh(A, B, C, D, dt):
-    """First-order-hold discretisation (as scipy's ``cont2discrete(..., 'foh')``) and the matrix M
-    relating its state to the continuous one: ``xi = x - M u``."""
-    n, m = A.shape[0], B.shape[1]
-    em = np.zeros((n + 2 * m, n + 2 * m))
-    em[:n, :n], em[:n, n:n + m], em[n:n + m, n + m:] = A * dt, B * dt, np.eye(m)
-    ms = scipy.linalg.expm(em)
-    m11, m12, m13 = ms[:n, :n], ms[:n, n:n + m], ms[:n, n + m:]
-    return control.ss(m11, m12 - m13 + m11 @ m13, C, D + C @ m13, dt), m13
 
 
 def _linear(lung: LungModel) -> bool:
@@ -177,7 +215,7 @@ def _run_rk4(lung: LungModel, mode: str, dt: float, x0: np.ndarray, inputs: list
              g_max: float = 0.0, n_sub: int | None = None) -> np.ndarray:
     """Run the model's RK4 step over a (n_batch, n_steps) batch in one CasADi call; returns P (undelayed)."""
     nb, nt = inputs[0].shape
-    n_sub = n_sub or lung.substeps(dt, g_max)
+    n_sub = n_sub or lung.substeps(dt, g_max if mode == "command_continuous" else 0.0)
     step = rk4_step(lung.base.name, lung.effect_names, mode, float(dt), n_sub)
     sim = step.mapaccum(nt)
     sim = sim.map(nb, "thread", MAP_THREADS) if nb > 1 else sim
@@ -187,30 +225,33 @@ def _run_rk4(lung: LungModel, mode: str, dt: float, x0: np.ndarray, inputs: list
 
 
 def flow_driven_batch(lung: LungModel, q: np.ndarray, p_start: np.ndarray, dt: float,
-                      method: str = "auto", n_sub: int | None = None) -> np.ndarray:
-    """Measured pressure (cmH2O) of a lung driven by flows ``q`` (n_batch, n_steps, L/s).
+                      method: str = "auto", n_sub: int | None = None, x0: np.ndarray | None = None) -> np.ndarray:
+    """Measured pressure (cmH2O) of a lung driven by flows ``q`` (n_batch, n_steps, L/s), each held over
+    its sample period (the shared sampled-data convention).
 
-    Each row starts at rest at ``p_start`` (cmH2O, one per row). ``method``: ``"exact"`` (linear models:
-    exact foh discretisation), ``"rk4"`` (CasADi RK4), ``"auto"`` (exact when linear). ``n_sub``: RK4
-    sub-steps per sample (default from the fastest mode, :meth:`LungModel.substeps`).
+    Each row starts in the state that reads ``p_start`` (cmH2O, one per row) at its first flow sample
+    (:meth:`LungModel.state_at_output`; at rest when that flow is the rest flow). ``method``:
+    ``"exact"`` (linear models: exact zoh discretisation), ``"rk4"`` (CasADi RK4), ``"auto"`` (exact
+    when linear). ``n_sub``: RK4 sub-steps per sample (default from the fastest mode,
+    :meth:`LungModel.substeps`). ``x0`` (n_batch, n_states): explicit initial states instead.
     """
     q = np.atleast_2d(np.asarray(q, dtype=float))
     nb, nt = q.shape
     qdot = np.gradient(q, dt, axis=1) if nt > 1 else np.zeros_like(q)
-    x0 = np.asarray(lung.state_at_pressure(np.asarray(p_start, dtype=float)), dtype=float).reshape(nb, -1)
+    if x0 is None:
+        x0 = lung.state_at_output(np.asarray(p_start, dtype=float) * np.ones(nb), q[:, 0])
+    x0 = np.broadcast_to(np.asarray(x0, dtype=float), (nb, len(lung.state_names)))
     use_exact = method == "exact" or (method == "auto" and _linear(lung))
     if use_exact:
         if not _linear(lung):
             raise ModelError(f"model {lung.name} is nonlinear: method='exact' needs a linear model")
         A, B, C, D, Dq = lung.jacobians()
-        sysd, m13 = _foh(A, B, C, D, dt)
-        q_rest = float(lung.rest_flow())
-        du = (q - q_rest)[..., None]
-        xi0 = x0 - lung.state_at_pressure(lung.P0)[None, :] - du[:, 0, :] @ m13.T
-        y = simulate_switched([sysd], np.zeros((nb, nt), int), du, xi0) + lung.P0 + Dq[0, 0] * qdot
+        sysd = control.c2d(control.ss(A, B, C, D), dt, method="zoh")
+        du = (q - float(lung.rest_flow()))[..., None]
+        dx0 = x0 - lung.state_at_pressure(lung.P0)[None, :]
+        y = simulate_switched([sysd], np.zeros((nb, nt), int), du, dx0) + lung.P0 + Dq[0, 0] * qdot
     elif method in ("rk4", "auto"):
-        q1 = np.concatenate([q[:, 1:], q[:, -1:]], axis=1)
-        y = _run_rk4(lung, "flow", dt, x0, [q, q1, qdot], n_sub=n_sub)
+        y = _run_rk4(lung, "flow", dt, x0, [q, qdot], n_sub=n_sub)
     else:
         raise ValueError(f"method must be 'auto', 'exact' or 'rk4', not {method!r}")
     return shift_delay(y, lung.delay, dt)
@@ -218,24 +259,35 @@ def flow_driven_batch(lung: LungModel, q: np.ndarray, p_start: np.ndarray, dt: f
 
 def command_driven_batch(lung: LungModel, q_valve: np.ndarray, u_out: np.ndarray, p_start: np.ndarray,
                          dt: float, peep: float, r_exhale: float = R_EXHALE_DEFAULT,
-                         method: str = "auto") -> np.ndarray:
+                         method: str = "auto", x0: np.ndarray | None = None,
+                         exhalation: str = "auto") -> np.ndarray:
     """Measured pressure (cmH2O) of a lung fed by valve flows ``q_valve`` (n_batch, n_steps, L/s, held
-    over each sample) with the exhalation limb open where ``u_out`` (same shape, 0/1) is 1."""
+    over each sample) with the exhalation limb open where ``u_out`` (same shape, 0/1) is 1.
+
+    ``exhalation``: ``"held"`` (the shared convention, see :func:`command_phase_systems`),
+    ``"continuous"``, or ``"auto"`` (:func:`exhalation_convention`). Each row starts in the state that
+    reads ``p_start`` with the first sample's flow ``Q = Q_valve - u_out (p_start - PEEP)/r_exhale``
+    (:meth:`LungModel.state_at_output`), unless explicit initial states ``x0`` (n_batch, n_states)
+    are given."""
     qv = np.atleast_2d(np.asarray(q_valve, dtype=float))
     nb, nt = qv.shape
     uo = np.broadcast_to(np.asarray(u_out, dtype=float), qv.shape)
-    x0 = np.asarray(lung.state_at_pressure(np.asarray(p_start, dtype=float)), dtype=float).reshape(nb, -1)
+    if x0 is None:
+        p_start = np.asarray(p_start, dtype=float) * np.ones(nb)
+        x0 = lung.state_at_output(p_start, qv[:, 0] - uo[:, 0] * (p_start - peep) / r_exhale)
+    x0 = np.broadcast_to(np.asarray(x0, dtype=float), (nb, len(lung.state_names)))
+    if exhalation == "auto":
+        exhalation = exhalation_convention(lung, dt, r_exhale, peep)
     improper = lung.equations.improper
     use_exact = method == "exact" or (method == "auto" and _linear(lung) and not improper)
     if use_exact:
-        systems = command_phase_systems(lung, dt, peep, r_exhale)
+        systems = command_phase_systems(lung, dt, peep, r_exhale, exhalation)
         u = np.stack([qv, np.ones_like(qv)], axis=-1)
-        xr = lung.state_at_pressure(lung.P0)[None, :]
-        y = simulate_switched(systems, (uo > 0.5).astype(int), u, x0 - xr) + lung.P0
+        y = simulate_switched(systems, (uo > 0.5).astype(int), u, x0) + lung.P0
     elif method in ("rk4", "auto"):
         qdot = np.gradient(qv, dt, axis=1) if (improper and nt > 1) else np.zeros_like(qv)
-        g = uo / r_exhale
-        y = _run_rk4(lung, "command", dt, x0, [qv, g, np.full_like(qv, peep), qdot],
+        mode = "command" if exhalation == "held" else "command_continuous"
+        y = _run_rk4(lung, mode, dt, x0, [qv, uo / r_exhale, np.full_like(qv, peep), qdot],
                      g_max=1.0 / r_exhale)
     else:
         raise ValueError(f"method must be 'auto', 'exact' or 'rk4', not {method!r}")
@@ -257,9 +309,9 @@ def _score(replay: Replay, y: np.ndarray, idx: np.ndarray, valid: np.ndarray, mo
 def simulate_flow_driven(lung, replay: Replay, reset: str = "breath", method: str = "auto") -> OpenLoopResult:
     """Predict pressure from the measured flow (flow-driven open-loop test), any :class:`LungModel`.
 
-    The flow is treated as piecewise linear between samples (exact ``foh`` discretisation for linear
-    models, RK4 on the linearly interpolated flow otherwise). Each breath (``reset="breath"``) starts at
-    rest at its measured initial pressure. ``method``: ``"auto"``, ``"exact"`` or ``"rk4"``.
+    The flow is held over each sample period (``c2d`` with ``zoh``, the convention of the fit and of
+    the closed-loop simulator; RK4 on the held flow for nonlinear models). Each breath (``reset="breath"``) starts at
+    its measured initial pressure (:func:`flow_driven_batch`). ``method``: ``"auto"``, ``"exact"`` or ``"rk4"``.
     """
     q = replay.flow_or_derived()
     idx, valid = batch_breaths(replay, reset)
@@ -269,7 +321,7 @@ def simulate_flow_driven(lung, replay: Replay, reset: str = "breath", method: st
 
 def simulate_command_driven(lung, replay: Replay, valve=None, r_exhale: float = R_EXHALE_DEFAULT,
                             peep: float | None = None, reset: str = "breath",
-                            method: str = "auto") -> OpenLoopResult:
+                            method: str = "auto", exhalation: str = "auto") -> OpenLoopResult:
     """Predict pressure from the recorded valve command (the thesis's open-loop test).
 
     Parameters
@@ -288,6 +340,8 @@ def simulate_command_driven(lung, replay: Replay, valve=None, r_exhale: float = 
         Pressure the exhalation limb empties towards, cmH2O (default: the replay's PEEP).
     method : str
         ``"auto"``, ``"exact"`` or ``"rk4"``.
+    exhalation : str
+        ``"held"``, ``"continuous"`` or ``"auto"`` (see :func:`command_driven_batch`).
     """
     if replay.u_in is None:
         raise ValueError("command-driven simulation needs u_in")
@@ -297,5 +351,5 @@ def simulate_command_driven(lung, replay: Replay, valve=None, r_exhale: float = 
     idx, valid = batch_breaths(replay, reset)
     qv = flow_sequence(valve, replay.u_in, replay.dt)[idx]
     y = command_driven_batch(lung, qv, u_out[idx], replay.pressure[idx[:, 0]], replay.dt, peep,
-                             r_exhale, method)
+                             r_exhale, method, exhalation=exhalation)
     return _score(replay, y, idx, valid, "command")
