@@ -225,10 +225,11 @@ class Comparison:
         return sum(r["mpc_wins_l1"] for r in self.table())
 
     def timing(self) -> dict:
-        """Per-step and per-solve wall-time distribution over every MPC run, ms."""
+        """Per-step (wall and thread CPU) and per-solve time distributions over every MPC run, ms."""
         steps = np.concatenate([s.mpc_stats.step_times for s in self.settings])
         solves = np.concatenate([s.mpc_stats.solve_times for s in self.settings])
-        return MPCStats(np.zeros(1), np.zeros(1), np.zeros(1), {}, solves, steps, np.zeros(1)).timing_summary()
+        cpu = np.concatenate([s.mpc_stats.step_cpu_times for s in self.settings])
+        return MPCStats(np.zeros(1), np.zeros(1), np.zeros(1), {}, solves, steps, np.zeros(1), cpu).timing_summary()
 
 
 def _nanmean(v) -> float:

@@ -335,9 +335,10 @@ class MPCState:
         Steps on the fallback PID, QP solves, solves accepted with status "solved inaccurate".
     reasons : dict
         Fallback count per reason (status name or "too_slow").
-    solve_times, step_times, iterations : list
+    solve_times, step_times, step_cpu_times, iterations : list
         Wall time of every ``update`` + ``solve`` (s), of every inspiratory ``step`` call (observer +
-        PID + all solves of the batch, s), and OSQP iterations of every solve.
+        PID + all solves of the batch, s), the thread CPU time of every such step (s; excludes time
+        the thread was preempted), and OSQP iterations of every solve.
     """
 
     t: int
@@ -352,6 +353,7 @@ class MPCState:
     reasons: dict = field(default_factory=dict)
     solve_times: list = field(default_factory=list)
     step_times: list = field(default_factory=list)
+    step_cpu_times: list = field(default_factory=list)
     iterations: list = field(default_factory=list)
 
 
@@ -367,6 +369,8 @@ class MPCStats:
         Fallbacks per reason.
     solve_times, step_times : ndarray
         Per-solve (update + solve) and per-step (whole controller step) wall times, s.
+    step_cpu_times : ndarray
+        Per-step thread CPU time, s (the wall time less preemption by other processes).
     iterations : ndarray of int
         OSQP iterations per solve.
     """
@@ -378,11 +382,12 @@ class MPCStats:
     solve_times: np.ndarray
     step_times: np.ndarray
     iterations: np.ndarray
+    step_cpu_times: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def timing_summary(self) -> dict:
-        """Median, p90, p99 and max of the per-step and per-solve times, ms."""
+        """Median, p90, p99 and max of the per-step, per-step CPU and per-solve times, ms."""
         out = {}
-        for name, v in (("step", self.step_times), ("solve", self.solve_times)):
+        for name, v in (("step", self.step_times), ("step_cpu", self.step_cpu_times), ("solve", self.solve_times)):
             v = np.asarray(v) * 1e3
             out[name] = ({k: float(np.percentile(v, p)) for k, p in (("median", 50), ("p90", 90), ("p99", 99))}
                          | {"max": float(v.max()), "n": int(v.size)}) if v.size else {"n": 0}
@@ -514,6 +519,7 @@ class PressureMPC:
             observer runs.
         """
         t0 = time.perf_counter()
+        c0 = time.thread_time()
         t = state.t
         if self._target is not None:
             if t >= self._target.shape[1] or not np.allclose(self._target[:, t], r):
@@ -557,6 +563,7 @@ class PressureMPC:
         state.t = t + 1
         if act.size:
             state.step_times.append(time.perf_counter() - t0)
+            state.step_cpu_times.append(time.thread_time() - c0)
         return u
 
     def stats(self, state: MPCState | None = None) -> MPCStats:
@@ -566,7 +573,8 @@ class PressureMPC:
             raise ValueError("the MPC has not been run (no init yet)")
         return MPCStats(solves=st.solves.copy(), fallbacks=st.fallbacks.copy(), inaccurate=st.inaccurate.copy(),
                         reasons=dict(st.reasons), solve_times=np.asarray(st.solve_times),
-                        step_times=np.asarray(st.step_times), iterations=np.asarray(st.iterations, dtype=int))
+                        step_times=np.asarray(st.step_times), iterations=np.asarray(st.iterations, dtype=int),
+                        step_cpu_times=np.asarray(st.step_cpu_times))
 
 
 #: keys ``mpc_from_config`` accepts, and the constructor argument each maps to
