@@ -118,19 +118,23 @@ def simulate_switched(sysd: list[control.StateSpace], phase: np.ndarray, u: np.n
     C = np.stack([s.C[0] for s in sysd])
     D = np.stack([s.D[0] for s in sysd])
     nb, nt = phase.shape
-    y = np.empty((nb, nt))
+    # time-major copies: each step reads and writes contiguous rows
+    ut = np.ascontiguousarray(np.moveaxis(np.asarray(u, dtype=float), 1, 0))   # (nt, nb, m)
+    ph = np.ascontiguousarray(np.asarray(phase).T)                              # (nt, nb)
+    uniform = (ph == ph[:, :1]).all(axis=1)
+    y = np.empty((nt, nb))
     x = np.array(x0, dtype=float)
-    single = len(sysd) == 1
     for t in range(nt):
-        ph = 0 if single else phase[:, t]
-        ut = u[:, t, :]
-        if single:
-            y[:, t] = x @ C[0] + ut @ D[0]
-            x = x @ A[0].T + ut @ B[0].T
+        if uniform[t]:
+            k = ph[t, 0]
+            y[t] = x @ C[k] + ut[t] @ D[k]
+            x = x @ A[k].T + ut[t] @ B[k].T
         else:
-            y[:, t] = np.einsum("bi,bi->b", C[ph], x) + np.einsum("bi,bi->b", D[ph], ut)
-            x = np.einsum("bij,bj->bi", A[ph], x) + np.einsum("bij,bj->bi", B[ph], ut)
-    return y
+            # few phases: step every phase and pick per row (cheaper than gathering matrices per row)
+            sel = ph[t]
+            y[t] = np.choose(sel, [x @ C[k] + ut[t] @ D[k] for k in range(len(sysd))])
+            x = np.choose(sel[:, None], [x @ A[k].T + ut[t] @ B[k].T for k in range(len(sysd))])
+    return y.T
 
 
 #: the held-flow exhalation convention is used while the fastest expiratory mode spans at least this
