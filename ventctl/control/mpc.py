@@ -48,9 +48,12 @@ output for that step and counted (:class:`MPCStats`). The PID runs alongside at 
 is current when it is needed.
 
 **Batch.** One OSQP problem per loop, solved in a Python loop over the active loops at each step. This
-costs the Python overhead of one ``update`` + ``solve`` per loop and step (about 0.1 ms); for the
-comparison (one loop per lung setting) that is fine. A single block-diagonal QP over all loops would
-amortise the overhead but couples the loops' termination and fallback.
+costs the Python overhead of one ``update`` + ``solve`` per loop and step (roughly half of the ~0.12 ms
+a warm-started solve takes here); for the comparison (one loop per lung setting) that is fine. One
+block-diagonal QP over 9 loops was measured at 0.21 ms per step against 0.35 ms for 9 separate
+solves (warm-started on unchanged data, so both optimistic), but it couples the loops: the
+termination criterion is global (the slowest loop sets the iterations of all) and a failure makes
+every loop fall back. Per-loop problems keep the fallback per loop.
 
 Units: pressure cmH2O, flow L/s, u_in %, time s.
 """
