@@ -1,5 +1,10 @@
 """Synthetic recordings: a reference lung under a PI controller, like the thesis's PID-grid recordings.
 
+The reference lung is the single compartment (R, C) plus optional physical effects (``effects`` and
+their parameters), simulated by the same model code as everything else: a linear single compartment by
+the fast closed-loop simulator, any other model by the CasADi RK4 closed loop
+(:mod:`ventctl.sim.closed_loop_rk4`). The recorded file never says which effects were present.
+
 Each breath runs its own PI controller (random gains around a stable range), its own PIP target, and a
 random piecewise-constant excitation on the valve command, so that resistance and compliance are
 both excited. Sensor noise is added to the recorded pressure and flow, and both are quantised to a
@@ -9,14 +14,16 @@ replay, sample for sample.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from ventctl.control.pid import PID
-from ventctl.physics.lung import SingleCompartment
+from ventctl.errors import ModelError
+from ventctl.physics.lung import LungModel, SingleCompartment
 from ventctl.replay import Replay, ReplayMeta
 from ventctl.sim.closed_loop import simulate_closed_loop
+from ventctl.sim.closed_loop_rk4 import simulate_closed_loop_rk4
 from ventctl.sim.openloop import R_EXHALE_DEFAULT
 from ventctl.sim.waveform import BreathTarget, target_batch
 
@@ -30,6 +37,14 @@ GAIN_SCALE_R = 5.0
 PRESSURE_DECIMALS = 3
 #: decimals the recorded flow is rounded to (sensor resolution 0.0001 L/s)
 FLOW_DECIMALS = 4
+#: flow at which a Rohrer resistor's effective resistance (K1 + K2 |Q|) equals the labelled R, L/s
+ROHRER_NOMINAL_FLOW = 0.5
+#: share of the labelled R that is laminar (K1) when only R is given (an orifice is mostly turbulent)
+ROHRER_LAMINAR_FRACTION = 0.4
+#: circuit compliance of a QuickLung's tubing in the bundled set, mL/cmH2O
+BUNDLED_CT = 1.0
+#: effects every bundled replay carries (what a real QuickLung shows; not written in the files)
+BUNDLED_EFFECTS = ("rohrer_resistance", "circuit_compliance")
 #: decimals the recorded valve command is rounded to (0.001 %)
 COMMAND_DECIMALS = 3
 
@@ -76,6 +91,13 @@ class SynthConfig:
         Random seed.
     with_flow : bool
         Write the flow column (False: a command-driven recording with u_in only).
+    effects : tuple of str
+        Hidden physical effects of the reference lung (names of :data:`ventctl.physics.effects.EFFECTS`).
+    effect_params : dict
+        Their parameter values, user units (e.g. ``{"K2": 30.0}``, ``{"Ct": 2.0}``); omitted ones take
+        the effect's default. With ``rohrer_resistance``, K1 and K2 default to a split of R:
+        ``K1 + K2 ROHRER_NOMINAL_FLOW = R`` with ``K1 = ROHRER_LAMINAR_FRACTION R`` (or ``K1 = R - K2
+        ROHRER_NOMINAL_FLOW`` when only K2 is given).
     """
 
     R: float
@@ -96,6 +118,8 @@ class SynthConfig:
     r_exhale: float = R_EXHALE_DEFAULT
     seed: int = 0
     with_flow: bool = True
+    effects: tuple = ()
+    effect_params: dict = field(default_factory=dict)
 
     def validate(self) -> None:
         """Raise ValueError naming the first field that is out of its valid range."""
@@ -106,6 +130,26 @@ class SynthConfig:
         for name, ok, valid in checks:
             if not ok:
                 raise ValueError(f"{name}={getattr(self, name)!r} is not valid: must be {valid}")
+
+    def lung(self) -> LungModel:
+        """The reference lung: single compartment (R, C, P0 = PEEP) plus the hidden effects.
+
+        Raises
+        ------
+        ModelError
+            Unknown effect or parameter name, or a value outside its bounds.
+        """
+        params = {"R": self.R, "C": self.C, "P0": self.peep, **self.effect_params}
+        if "rohrer_resistance" in self.effects:
+            r = params.pop("R")
+            if "K1" not in params:
+                k2 = params.get("K2")
+                params["K1"] = ROHRER_LAMINAR_FRACTION * r if k2 is None else r - k2 * ROHRER_NOMINAL_FLOW
+                if params["K1"] <= 0:
+                    raise ModelError(f"rohrer_resistance: K2 = {k2:g} cmH2O/(L/s)^2 leaves no laminar part of "
+                                     f"R = {r:g} (K1 = R - K2·{ROHRER_NOMINAL_FLOW:g} L/s must be > 0); give K1")
+            params.setdefault("K2", (1.0 - ROHRER_LAMINAR_FRACTION) * r / ROHRER_NOMINAL_FLOW)
+        return LungModel("single_compartment", tuple(self.effects), params)
 
 
 def synthesize(cfg: SynthConfig, lung=None) -> Replay:
@@ -120,7 +164,8 @@ def synthesize(cfg: SynthConfig, lung=None) -> Replay:
     """
     cfg.validate()
     rng = np.random.default_rng(cfg.seed)
-    lung = lung or SingleCompartment(R=cfg.R, C=cfg.C, P0=cfg.peep)
+    if lung is None:
+        lung = cfg.lung() if cfg.effects or cfg.effect_params else SingleCompartment(R=cfg.R, C=cfg.C, P0=cfg.peep)
     n = BreathTarget(peep=cfg.peep, ti=cfg.ti, rr=cfg.rr).n_steps(cfg.dt)
     nb = cfg.breaths
     pip = rng.uniform(*cfg.pip_range, size=nb)
@@ -131,7 +176,9 @@ def synthesize(cfg: SynthConfig, lung=None) -> Replay:
     hold = max(1, int(round(cfg.excitation_hold / cfg.dt)))
     levels = rng.normal(0.0, cfg.excitation_std, size=(nb, -(-n // hold)))
     excitation = np.repeat(levels, hold, axis=1)[:, :n]
-    res = simulate_closed_loop(lung, pid, target, u_out, cfg.dt, peep=cfg.peep, r_exhale=cfg.r_exhale,
+    plain = lung.name == "single_compartment"
+    loop = simulate_closed_loop if plain else simulate_closed_loop_rk4
+    res = loop(lung, pid, target, u_out, cfg.dt, peep=cfg.peep, r_exhale=cfg.r_exhale,
                                u_excitation=excitation, noise_std=cfg.pressure_noise, rng=rng)
     if not res.stable.all():
         raise ValueError("the synthetic closed loop diverged; narrow kp_range/ki_range")
@@ -152,9 +199,16 @@ def synthesize(cfg: SynthConfig, lung=None) -> Replay:
 
 
 def bundled_configs() -> list[tuple[str, SynthConfig]]:
-    """The bundled data set: the 9 QuickLung settings, one seeded recording each (file name, config)."""
+    """The bundled data set: the 9 QuickLung settings, one seeded recording each (file name, config).
+
+    Each reference lung carries what a real QuickLung shows: an orifice resistor
+    (``rohrer_resistance``, K1/K2 split of the labelled R) and tubing compliance
+    (``circuit_compliance``, ``BUNDLED_CT``). The files carry only the labels R and C.
+    """
     out = []
     for i, R in enumerate(QUICKLUNG_R):
         for j, C in enumerate(QUICKLUNG_C):
-            out.append((f"quicklung_R{R:02.0f}_C{C:02.0f}.csv", SynthConfig(R=R, C=C, seed=100 + 3 * i + j)))
+            out.append((f"quicklung_R{R:02.0f}_C{C:02.0f}.csv",
+                        SynthConfig(R=R, C=C, seed=100 + 3 * i + j, effects=BUNDLED_EFFECTS,
+                                    effect_params={"Ct": BUNDLED_CT})))
     return out

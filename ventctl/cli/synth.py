@@ -9,6 +9,7 @@ import click
 from ventctl.cli.app import cli
 from ventctl.errors import VentctlError
 from ventctl.io import write_replay
+from ventctl.physics.effects import effect_class
 from ventctl.synth import SynthConfig, bundled_configs, synthesize
 
 
@@ -20,12 +21,16 @@ from ventctl.synth import SynthConfig, bundled_configs, synthesize
 @click.option("--breaths", type=int, default=30, show_default=True, help="Number of breaths.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed.")
 @click.option("--no-flow", is_flag=True, help="Leave the flow column out (command-driven recording).")
+@click.option("--effect", "effects", multiple=True, metavar="NAME",
+              help="Hidden physical effect of the reference lung (repeatable), e.g. rohrer_resistance.")
+@click.option("--param", "params", multiple=True, metavar="K=V",
+              help="Effect parameter in user units (repeatable), e.g. K2=30, Ct=2 (mL/cmH2O), delay=0.05.")
 @click.option("--out", type=click.Path(dir_okay=False), help="Output canonical CSV file.")
 @click.option("--bundled", type=click.Path(file_okay=False),
               help="Instead: regenerate the bundled set (9 QuickLung settings) into this directory.")
-def synth(R, C, peep, dt, breaths, seed, no_flow, out, bundled) -> None:
-    """Synthesise a replay: a lung (R, C) under per-breath random PI control with command
-    excitation and sensor noise, written as a canonical ventctl CSV."""
+def synth(R, C, peep, dt, breaths, seed, no_flow, effects, params, out, bundled) -> None:
+    """Synthesise a replay: a lung (R, C) plus optional hidden effects, under per-breath random PI
+    control with command excitation and sensor noise, written as a canonical ventctl CSV."""
     if bundled:
         d = Path(bundled)
         d.mkdir(parents=True, exist_ok=True)
@@ -35,7 +40,19 @@ def synth(R, C, peep, dt, breaths, seed, no_flow, out, bundled) -> None:
         return
     if R is None or C is None or out is None:
         raise click.UsageError("give --R, --C and --out (or --bundled DIR)")
-    cfg = SynthConfig(R=R, C=C, peep=peep, dt=dt, breaths=breaths, seed=seed, with_flow=not no_flow)
+    values = {}
+    for item in params:
+        key, sep, val = item.partition("=")
+        try:
+            values[key.strip()] = float(val)
+        except ValueError:
+            sep = ""
+        if not sep or not key.strip():
+            raise VentctlError(f"synth: --param {item!r} must be NAME=NUMBER, e.g. K2=30")
+    for e in effects:
+        effect_class(e)
+    cfg = SynthConfig(R=R, C=C, peep=peep, dt=dt, breaths=breaths, seed=seed, with_flow=not no_flow,
+                      effects=tuple(effects), effect_params=values)
     try:
         replay = synthesize(cfg)
     except ValueError as e:
