@@ -37,7 +37,8 @@ class LungSpec(_Strict):
                                      "R cmH2O/(L/s), C mL/cmH2O, P0 cmH2O, K1 cmH2O/(L/s), K2 cmH2O/(L/s)^2, "
                                      "E2 cmH2O/L^2, I cmH2O s^2/L, R2 cmH2O/(L/s), C2 mL/cmH2O, Ct mL/cmH2O, "
                                      "G L/s/cmH2O, delay s.")
-    fit_from: str | None = Field(None, description="Replay file to identify the lung from (path relative to the spec).")
+    fit_from: str | None = Field(None, description="Replay file to identify the lung from (path relative to "
+                                 "the spec; prefix 'bundled/': the repository's data/).")
     diagnose: bool = Field(True, description="With fit_from: run the missing-effect diagnosis and report it.")
     add: list[str] = Field(default_factory=list, description="Effects to add to the model before fitting "
                            "(the 'add the missing effect' step).")
@@ -142,6 +143,8 @@ class ControllerSpec(_Strict):
     tuning: TuningSpec | None = Field(None, description="Tuning method (when gains are not given).")
     bias: Annotated[float, Field(ge=0, le=100)] = Field(0.0, description="Constant command feed-forward, %.")
     feedforward: bool = Field(False, description="Feed-forward through the valve's inverse characteristic.")
+    setpoint_weight: Annotated[float, Field(ge=0, le=1)] = Field(
+        1.0, description="Set-point weight b of the proportional term (1: plain PID; lower: less overshoot).")
     horizon: Annotated[int, Field(ge=1, le=500)] = Field(30, description="MPC horizon, steps.")
     weights: dict[str, NonNegFloat] = Field(default_factory=dict, description="MPC weights: 'pressure' "
                                             "(per cmH2O^2), 'input' (per (L/s)^2), 'rate' (per (L/s)^2 per step).")
@@ -183,7 +186,8 @@ class DesignSpec(_Strict):
     target: TargetSpec = Field(default_factory=TargetSpec)
     controller: ControllerSpec
     data: list[str] = Field(default_factory=list, description="Replay files or directories to compare with "
-                            "(paths relative to the spec; 'bundled:' prefix: the repository's data/).")
+                            "(paths relative to the spec; prefix 'bundled/': the repository's data/; 'realdata/': the "
+                            "real-data directory).")
     requirements: RequirementsSpec = Field(default_factory=RequirementsSpec)
 
     #: file the spec was read from (set by :func:`load_spec`; not part of the YAML)
@@ -194,11 +198,15 @@ class DesignSpec(_Strict):
         return self._path
 
     def resolve(self, p: str) -> Path:
-        """A path in the spec, relative to the spec's directory (``bundled:`` -> the bundled data/)."""
-        from ventctl.datapaths import BUNDLED_DATA
+        """A path in the spec: ``bundled/...`` is in the repository's data/, ``realdata/...`` in the real-data
+        directory (``$VENTCTL_DATA`` or ../shared/data, see :mod:`ventctl.datapaths`), anything else is
+        relative to the spec's directory."""
+        from ventctl.datapaths import BUNDLED_DATA, find_data_dir
 
-        if p.startswith("bundled:"):
-            return BUNDLED_DATA / p.removeprefix("bundled:").lstrip("/")
+        if p == "bundled" or p.startswith("bundled/"):
+            return BUNDLED_DATA / p.removeprefix("bundled").lstrip("/")
+        if p == "realdata" or p.startswith("realdata/"):
+            return find_data_dir(required=True) / p.removeprefix("realdata").lstrip("/")
         q = Path(p)
         return q if q.is_absolute() or not self.path else Path(self.path).parent / q
 

@@ -1,8 +1,7 @@
-"""``ventctl evaluate``: the main job (open-loop test of the bundled or given replays)."""
+"""``ventctl evaluate [SPEC]``: the main job - a design from spec to verdict, with a report."""
 
 from __future__ import annotations
 
-import json
 import sys
 
 import click
@@ -12,41 +11,68 @@ from rich.table import Table
 
 from ventctl.cli.app import cli
 from ventctl.evaluate import evaluate as run_evaluate
+from ventctl.report.evaluation import results_json, write_outputs
+
+#: stages of an evaluation, for the progress bar
+STAGES = ("data", "lung", "open-loop test", "controller", "closed loop", "metrics")
 
 
-def _num(x, fmt=".2f") -> str:
+def _num(x, fmt=".3g") -> str:
     return "-" if x is None else format(x, fmt)
 
 
-def print_evaluation(ev, console: Console) -> None:
-    """Terminal table: labelled vs identified R and C, and the open-loop MAE per replay."""
-    t = Table(title=f"open-loop test (single compartment) - {ev.source}", title_justify="left")
-    for name in ("replay", "R label", "R fit", "C label", "C fit", "fit MAE", "mode",
-                 "open-loop MAE", "MAE insp."):
-        t.add_column(name, justify="left" if name in ("replay", "mode") else "right")
-    for r in ev.rows:
-        t.add_row(r.name, _num(r.R_label, "g"), _num(r.R_fit), _num(r.C_label, "g"), _num(r.C_fit),
-                  _num(r.fit_mae, ".3f"), r.mode, _num(r.mae, ".3f"), _num(r.mae_inspiration, ".3f"))
+def print_evaluation(ev, console: Console, out_dir) -> None:
+    """Terminal summary: identified model, open-loop test, controller, closed loop, requirements."""
+    lung = ev.lung
+    params = ", ".join(f"{k} {v:.4g}" for k, v in lung["params"].items())
+    console.print(f"[bold]{ev.spec_name}[/bold]\nlung {lung['model']} ({lung['source']}): {params}")
+    if ev.diagnosis:
+        console.print(f"diagnosis: recommended effect [bold]{ev.diagnosis.get('recommended')}[/bold]")
+    if ev.open_loop:
+        t = Table(title="open-loop test (single-compartment fit per replay; units R cmH2O/(L/s), C mL/cmH2O, MAE cmH2O)",
+                  title_justify="left")
+        for name in ("replay", "R label", "R fit", "C label", "C fit", "fit MAE", "mode", "open-loop MAE", "MAE insp."):
+            t.add_column(name, justify="left" if name in ("replay", "mode") else "right")
+        for r in ev.open_loop:
+            t.add_row(r.name, _num(r.R_label, "g"), _num(r.R_fit, ".2f"), _num(r.C_label, "g"), _num(r.C_fit, ".2f"),
+                      _num(r.fit_mae, ".3f"), r.mode, _num(r.mae, ".3f"), _num(r.mae_inspiration, ".3f"))
+        console.print(t)
+    g = ev.controller.get("gains")
+    gains = f": kp {g['kp']:.4g}, ki {g['ki']:.4g}, kd {g['kd']:.4g}" if g else ""
+    console.print(f"controller {ev.controller['type']} ({ev.controller.get('method')}){gains}")
+    t = Table(title="closed loop, predicted (per PIP level)", title_justify="left")
+    for name in ("PIP cmH2O", "rise s", "overshoot %", "settling 5 % s", "plateau err cmH2O", "ringing", "L1 cmH2O s"):
+        t.add_column(name, justify="right")
+    for p, s in ev.closed_loop["by_pip"].items():
+        t.add_row(p, _num(s["rise_time"]), _num(s["overshoot"]), _num(s["settling_5"]), _num(s["sse"]),
+                  _num(s["ring_crossings"]), _num(s["l1"]))
     console.print(t)
-    console.print("units: R cmH2O/(L/s), C mL/cmH2O, MAE cmH2O")
+    for r in ev.requirements:
+        verdict = "[green]PASS[/green]" if r.passed else "[red]FAIL[/red]"
+        console.print(f"{verdict} {r.name}: {_num(r.value)} {r.unit} (limit {r.limit:g}; {r.detail})")
+    console.print(f"report: {out_dir}/report.html")
 
 
 @cli.command("evaluate")
-@click.argument("paths", nargs=-1, type=click.Path(exists=False))
-@click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout and nothing else.")
-def evaluate(paths: tuple, as_json: bool) -> None:
-    """Run the open-loop test: fit R, C, P0 to each replay, replay its recorded valve command
-    through the fitted model, and report the pressure error (default: the bundled data/)."""
+@click.argument("spec", required=False, type=click.Path(dir_okay=False))
+@click.option("--out", "out_dir", default="ventctl-report", show_default=True, type=click.Path(file_okay=False),
+              help="Directory for results.json, report.html and the PNG figures.")
+@click.option("--json", "as_json", is_flag=True, help="Print results.json on stdout and nothing else.")
+def evaluate(spec, out_dir, as_json) -> int:
+    """Evaluate the design SPEC (default: designs/default.yaml on the bundled data): identify the
+    lung, tune the controller, simulate the closed loop, compare with the data, check the
+    requirements. Exit 0 when every requirement passes, 1 when one fails, 2 on bad input."""
     tty = sys.stdout.isatty()
     console = Console(width=None if tty else 160)
-    show_progress = not as_json and tty
-    if show_progress:
+    if tty and not as_json:
         with Progress(console=console, transient=True) as bar:
-            task = bar.add_task("replays", total=None)
-            ev = run_evaluate(list(paths) or None, progress=lambda name: bar.advance(task))
+            task = bar.add_task("evaluate", total=len(STAGES))
+            ev = run_evaluate(spec, progress=lambda stage: bar.update(task, advance=1, description=stage))
     else:
-        ev = run_evaluate(list(paths) or None)
+        ev = run_evaluate(spec)
+    write_outputs(ev, out_dir)
     if as_json:
-        click.echo(json.dumps(ev.to_dict(), allow_nan=False))
+        click.echo(results_json(ev), nl=False)
     else:
-        print_evaluation(ev, console)
+        print_evaluation(ev, console, out_dir)
+    return 0 if ev.passed else 1

@@ -1,0 +1,18 @@
+# QuickLung R5 / C20: identify the lung from its bundled recording, tune a PI by SIMC on the
+# lung-plus-valve plant linearised at u_in = 40 %, run it behind the valve's inverse characteristic.
+name: QuickLung R5 C20 - SIMC PI with valve feed-forward
+dt: 0.03
+lung:
+  model: single_compartment
+  fit_from: bundled/quicklung_R05_C20.csv
+operating_points: [35, 40, 45]
+target: {peep: 5, pip: [15, 25, 35], ti: 1.0, rr: 20, breaths: 2}
+controller:
+  type: pid
+  tuning: {method: simc, operating_point: 40}
+  feedforward: true
+data: [bundled/quicklung_R05_C20.csv]
+requirements:
+  max_overshoot_pct: 25
+  min_phase_margin_deg: 30
+  max_open_loop_mae: 1.0

@@ -1,0 +1,84 @@
+"""ventctl evaluate: the shipped designs run, the results are deterministic, exit codes follow the
+requirements, and the numbers agree with the physics they come from."""
+
+import json
+from pathlib import Path
+
+import pytest
+
+from ventctl.cli import main
+from ventctl.datapaths import PROJECT_ROOT
+from ventctl.evaluate import evaluate
+from ventctl.io import read_replays
+from ventctl.spec import load_spec
+
+DESIGNS = sorted((PROJECT_ROOT / "designs").glob("*.yaml"))
+SYNTHETIC = [d for d in DESIGNS if "realdata/" not in d.read_text()]
+
+
+def run_cli(args, capsys):
+    with pytest.raises(SystemExit) as ex:
+        main(args)
+    out = capsys.readouterr()
+    return ex.value.code, out.out, out.err
+
+
+def test_default_evaluate_writes_report_and_is_deterministic(tmp_path, capsys):
+    a, b = tmp_path / "a", tmp_path / "b"
+    code, _, err = run_cli(["evaluate", "--out", str(a)], capsys)
+    assert code in (0, 1), err
+    run_cli(["evaluate", "--out", str(b)], capsys)
+    for name in ("results.json", "report.html", "open_loop.png", "bode.png", "closed_loop.png"):
+        assert (a / name).stat().st_size > 1000, name
+    assert (a / "results.json").read_bytes() == (b / "results.json").read_bytes()
+    html = (a / "report.html").read_text()
+    assert html.count("data:image/png;base64,") == 3
+
+
+def test_json_is_one_object_and_matches_file(tmp_path, capsys):
+    code, out, _ = run_cli(["evaluate", "--json", "--out", str(tmp_path)], capsys)
+    d = json.loads(out)
+    assert d == json.loads((tmp_path / "results.json").read_text())
+    assert code == (0 if d["passed"] else 1)
+    assert {"spec", "lung", "open_loop", "operating_points", "controller", "closed_loop", "requirements"} <= set(d)
+
+
+@pytest.mark.parametrize("design", SYNTHETIC, ids=lambda p: p.stem)
+def test_every_synthetic_design_evaluates_with_physical_results(design, tmp_path):
+    spec = load_spec(design)
+    ev = evaluate(spec)
+    assert ev.closed_loop["stable"]
+    assert len(ev.open_loop) == len([r for p in spec.data for r in read_replays(spec.resolve(p))])
+    assert all(r.R_fit > 0 and r.C_fit > 0 and r.mae > 0 for r in ev.open_loop)
+    # every requirement reported is judged against the right side of its limit
+    for r in ev.requirements:
+        if r.value is not None:
+            assert r.passed == ((r.value >= r.limit) if r.name.startswith("min_") else (r.value <= r.limit))
+
+
+def test_failing_requirement_exits_1(tmp_path, capsys):
+    text = (PROJECT_ROOT / "designs" / "default.yaml").read_text()
+    text = text.replace("max_rise_time_s: 0.5", "max_rise_time_s: 0.001")
+    spec = tmp_path / "strict.yaml"
+    spec.write_text(text.replace("bundled/", str(PROJECT_ROOT / "data") + "/"))
+    code, out, _ = run_cli(["evaluate", str(spec), "--out", str(tmp_path / "r")], capsys)
+    assert code == 1
+    assert "FAIL max_rise_time_s" in out
+
+
+def test_bad_spec_exits_2_and_writes_nothing(tmp_path, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: x\nlung: {params: {R: 5, C: 10}}\ncontroller: {type: pid, tuning: {method: imx}}\n")
+    out_dir = tmp_path / "out"
+    code, _, err = run_cli(["evaluate", str(bad), "--out", str(out_dir)], capsys)
+    assert code == 2
+    assert "controller.tuning.method" in err and "Traceback" not in err
+    assert not out_dir.exists()
+
+
+def test_respiraworks_design_reports_identified_model(respiraworks, tmp_path):
+    ev = evaluate(PROJECT_ROOT / "designs" / "respiraworks_fit.yaml")
+    assert ev.lung["source"].startswith("fit:covent_pc_4")
+    assert ev.lung["params"]["C"] == pytest.approx(20, rel=0.15)
+    assert ev.controller["gains"]["ki"] > 0
+    assert ev.comparison and ev.comparison[0]["measured"]["rise_time"] is not None

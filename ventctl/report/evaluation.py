@@ -1,0 +1,206 @@
+"""Figures and the HTML report of an :class:`~ventctl.evaluate.Evaluation`, and its output folder
+(``results.json``, ``report.html``, PNG figures), every file written atomically."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import control
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from ventctl.report.html import Report, write_atomic  # noqa: E402
+from ventctl.sim.openloop import simulate_command_driven, simulate_flow_driven  # noqa: E402
+
+#: breaths shown in the open-loop overlay
+OVERLAY_BREATHS = 3
+#: frequency grid of the Bode plots, rad/s
+BODE_OMEGA = np.logspace(-1, 2.5, 400)
+
+
+def results_json(ev) -> str:
+    """The evaluation as JSON text: stable key order, deterministic."""
+    return json.dumps(ev.to_dict(), indent=2, sort_keys=True, allow_nan=False) + "\n"
+
+
+# ------------------------------------------------------------------------------------ figures
+def fig_open_loop(ev):
+    """Measured vs model pressure over the first breaths of a replay, and the residual."""
+    art = ev.artefacts
+    replay = art["fit_replay"] or (art["replays"][0] if art["replays"] else None)
+    if replay is None:
+        return None
+    lung = art["lung"]
+    if replay.u_in is not None:
+        sim = simulate_command_driven(lung, replay, valve=art["valve"], r_exhale=art["spec"].r_exhale)
+    else:
+        sim = simulate_flow_driven(lung, replay)
+    starts = replay.breath_starts()
+    stop = starts[min(OVERLAY_BREATHS, len(starts) - 1)] if len(starts) > 1 else len(replay)
+    t, sl = replay.time[:stop], slice(0, stop)
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 5.2), sharex=True, gridspec_kw={"height_ratios": [3, 1.3]})
+    a1.plot(t, replay.pressure[sl], color="0.2", lw=1.2, label="measured")
+    a1.plot(t, sim.pressure[sl], color="C1", lw=1.2, label=f"model ({sim.mode}-driven)")
+    if replay.target is not None:
+        a1.plot(t, replay.target[sl], color="C2", lw=0.8, ls="--", label="target")
+    a1.set_ylabel("pressure (cmH2O)")
+    a1.set_title(f"Open-loop test: {Path(replay.path).name} - model {lung.name}, MAE {sim.mae:.3f} cmH2O")
+    a1.legend(loc="upper right", fontsize=8)
+    a2.plot(t, replay.pressure[sl] - sim.pressure[sl], color="C3", lw=0.9)
+    a2.axhline(0, color="0.5", lw=0.6)
+    a2.set_ylabel("residual (cmH2O)")
+    a2.set_xlabel("time (s)")
+    fig.tight_layout()
+    return fig
+
+
+def fig_bode(ev):
+    """Bode magnitude and phase of the linearised plant (u_in % -> P cmH2O) at each operating point,
+    and of the loop with the PID, with the gain crossover marked."""
+    from ventctl.control import tuning
+
+    spec = ev.artefacts["spec"]
+    valve = ev.artefacts["valve"]
+    gains = ev.controller.get("gains")
+    fig, (am, ap) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    for i, op in enumerate(ev.operating_points):
+        try:
+            plant = tuning.linearize(op["R_eff"], op["C_eff"], op["u_in"], spec.dt, valve)
+        except Exception:  # a closed or saturated valve has no linear plant: nothing to draw there
+            continue
+        mag, ph, w = control.frequency_response(plant.tf(), BODE_OMEGA)
+        am.semilogx(w, 20 * np.log10(mag), color=f"C{i}", lw=1.2, label=f"plant at u_in {op['u_in']:g} %")
+        ap.semilogx(w, np.degrees(ph), color=f"C{i}", lw=1.2)
+        if gains is not None:
+            L = tuning.loop(gains["kp"], gains["ki"], gains["kd"], plant)
+            wl = BODE_OMEGA[BODE_OMEGA < np.pi / spec.dt]
+            ml, pl, wl = control.frequency_response(L, wl)
+            am.semilogx(wl, 20 * np.log10(ml), color=f"C{i}", lw=1.0, ls="--")
+            ap.semilogx(wl, np.degrees(np.unwrap(pl)), color=f"C{i}", lw=1.0, ls="--")
+            m = op.get("margins") or {}
+            if m.get("crossover_rad_s"):
+                am.axvline(m["crossover_rad_s"], color=f"C{i}", lw=0.6, ls=":")
+                ap.annotate(f"PM {m['phase_margin_deg']:.0f} deg", (m["crossover_rad_s"], -180 + m["phase_margin_deg"]),
+                            fontsize=7, color=f"C{i}")
+    am.axhline(0, color="0.5", lw=0.6)
+    ap.axhline(-180, color="0.5", lw=0.6)
+    am.set_ylabel("magnitude (dB)")
+    ap.set_ylabel("phase (deg)")
+    ap.set_xlabel("frequency (rad/s)")
+    am.set_title("Linearised plant (solid) and loop with the controller (dashed, sampled)")
+    am.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def fig_closed_loop(ev):
+    """One simulated breath per PIP level with the target, rise (10-90 %), peak and settling marked;
+    the valve command below."""
+    res = ev.artefacts["closed_loop"]
+    spec = ev.artefacts["spec"]
+    pb = ev.closed_loop["per_breath"]
+    t = np.arange(res.pressure.shape[1]) * res.dt
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True, gridspec_kw={"height_ratios": [3, 1.3]})
+    shown = set()
+    for row, b in enumerate(pb):
+        pip = b["target_pip"]
+        if pip in shown:
+            continue
+        shown.add(pip)
+        c = f"C{len(shown) - 1}"
+        a1.plot(t, res.target[row], color=c, lw=0.8, ls="--")
+        a1.plot(t, res.pressure[row], color=c, lw=1.3, label=f"PIP {pip:g}: overshoot {b['overshoot'] or 0:.1f} %")
+        span = pip - spec.target.peep
+        for frac in (0.1, 0.9):
+            a1.axhline(spec.target.peep + frac * span, color=c, lw=0.4, ls=":")
+        if b.get("rise_time") is not None and b.get("t90") is not None:
+            a1.axvspan(b["t90"] - b["rise_time"], b["t90"], color=c, alpha=0.08)
+        k = int(np.nanargmax(np.where(res.u_out[row] < 0.5, res.pressure[row], -np.inf)))
+        a1.plot(t[k], res.pressure[row, k], "v", color=c, ms=6)
+        if b.get("settling_5") is not None:
+            a1.axvline(b["settling_5"], color=c, lw=0.7, ls="-.")
+        a2.plot(t, res.u_in[row], color=c, lw=1.0)
+    a1.set_ylabel("pressure (cmH2O)")
+    a1.set_title(f"Closed loop ({ev.controller['type']}, {ev.controller.get('method')}): target dashed, "
+                 f"rise shaded, peak ▼, 5 % settling -.")
+    a1.legend(fontsize=8)
+    a2.set_ylabel("u_in (%)")
+    a2.set_xlabel("time in breath (s)")
+    fig.tight_layout()
+    return fig
+
+
+# ------------------------------------------------------------------------------------ report
+def build_report(ev) -> Report:
+    """The HTML report of an evaluation (figures embedded)."""
+    rep = Report(f"ventctl evaluation - {ev.spec_name}")
+    rep.text(f"Spec: {ev.spec_path}", css="note")
+    rep.heading("Verdict")
+    if ev.requirements:
+        rep.table(["requirement", "limit", "value", "unit", "result", "where"],
+                  [[r.name, r.limit, r.value, r.unit, "PASS" if r.passed else "FAIL", r.detail] for r in ev.requirements],
+                  classes=[[None, None, None, None, "pass" if r.passed else "fail", None] for r in ev.requirements])
+    else:
+        rep.text("The spec states no requirements.")
+    rep.heading("Lung model")
+    rep.text(f"{ev.lung['model']} ({ev.lung['source']})")
+    rep.table(["parameter", "value", "std. error"],
+              [[k, v, (ev.lung.get("stderr") or {}).get(k)] for k, v in ev.lung["params"].items()])
+    if ev.diagnosis:
+        rep.text(f"Diagnosis: recommended effect {ev.diagnosis.get('recommended')!r} "
+                 f"(baseline MAE {ev.diagnosis.get('baseline', {}).get('mae', float('nan')):.3f} cmH2O, "
+                 f"noise floor {ev.diagnosis.get('noise_floor', float('nan')):.3f} cmH2O)")
+        cands = ev.diagnosis.get("candidates", [])
+        if cands:
+            rep.table(["effect", "MAE", "improvement", "plausible", "evidence"],
+                      [[c["effect"], c["mae"], c["improvement"], c["plausible"], c["evidence"]] for c in cands])
+    fig = fig_open_loop(ev)
+    if fig is not None:
+        rep.figure("open_loop.png", fig, "Measured and model pressure; residual below.")
+    if ev.open_loop:
+        rep.heading("Open-loop test on the data")
+        rep.table(["replay", "R label", "R fit", "C label", "C fit", "fit MAE", "mode", "open-loop MAE", "MAE insp."],
+                  [[r.name, r.R_label, r.R_fit, r.C_label, r.C_fit, r.fit_mae, r.mode, r.mae, r.mae_inspiration]
+                   for r in ev.open_loop])
+    rep.heading("Operating points and margins")
+    rows = []
+    for op in ev.operating_points:
+        m = op.get("margins") or {}
+        rows.append([op["u_in"], op["valve_gain"], op["R_eff"], op["C_eff"], m.get("stable"), m.get("gain_margin_db"),
+                     m.get("phase_margin_deg"), m.get("delay_margin_s"), m.get("ms")])
+    rep.table(["u_in %", "valve gain (L/s)/%", "R eff", "C eff", "stable", "GM dB", "PM deg", "delay margin s", "Ms"], rows)
+    rep.figure("bode.png", fig_bode(ev), "Bode of the plant linearised at each operating point, and of the loop.")
+    rep.heading("Controller")
+    g = ev.controller.get("gains")
+    rep.text(f"{ev.controller['type']} by {ev.controller.get('method')}" +
+             (f": kp {g['kp']:.4g} %/cmH2O, ki {g['ki']:.4g} %/(cmH2O s), kd {g['kd']:.4g} % s/cmH2O" if g else ""))
+    rep.heading("Closed loop (predicted)")
+    rep.table(["PIP", "rise s", "t90 s", "overshoot %", "settling 5 % s", "plateau error cmH2O", "ringing", "L1 cmH2O s"],
+              [[p, s["rise_time"], s["t90"], s["overshoot"], s["settling_5"], s["sse"], s["ring_crossings"], s["l1"]]
+               for p, s in ev.closed_loop["by_pip"].items()])
+    rep.figure("closed_loop.png", fig_closed_loop(ev), "Simulated breaths on the identified plant.")
+    if ev.comparison:
+        rep.heading("Predicted (this design) vs measured (the recordings' own controller)")
+        keys = list(ev.comparison[0]["measured"])
+        rep.table(["replay"] + [f"{k} meas/pred" for k in keys],
+                  [[c["replay"]] + [f"{_f(c['measured'][k])} / {_f(c['predicted'][k])}" for k in keys]
+                   for c in ev.comparison])
+    return rep
+
+
+def _f(v) -> str:
+    return "-" if v is None else f"{v:.3g}"
+
+
+def write_outputs(ev, out_dir: str | Path) -> Path:
+    """Write ``results.json``, ``report.html`` and the PNG figures into ``out_dir``."""
+    d = Path(out_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    rep = build_report(ev)
+    rep.write(d)
+    write_atomic(d / "results.json", results_json(ev).encode("utf-8"))
+    return d
