@@ -135,10 +135,15 @@ def evaluate(sc: Scenario, kp, ki, kd=None, valve=None, bias: float = 0.0) -> Sc
                       overshoot=np.where(stable, per(m.overshoot).mean(axis=1), np.nan),
                       ring_crossings=np.where(stable, per(m.ring_crossings).mean(axis=1), np.nan),
                       effort=np.where(stable, per(effort).mean(axis=1), np.nan),
-                      rise_time=np.where(stable & np.isfinite(per(m.rise_time)).any(axis=1),
-                                         np.nanmean(np.where(np.isfinite(per(m.rise_time)), per(m.rise_time), np.nan), axis=1)
-                                         if np.isfinite(per(m.rise_time)).any() else np.nan, np.nan),
+                      rise_time=np.where(stable, _nanmean_rows(per(m.rise_time)), np.nan),
                       stable=stable)
+
+
+def _nanmean_rows(x: np.ndarray) -> np.ndarray:
+    """Row means ignoring NaN (NaN for an all-NaN row, e.g. a candidate that never reaches 90 %)."""
+    ok = np.isfinite(x)
+    n = ok.sum(axis=1)
+    return np.where(n > 0, np.where(ok, x, 0.0).sum(axis=1) / np.maximum(n, 1), np.nan)
 
 
 @dataclass(frozen=True)
@@ -249,7 +254,7 @@ def _margin_penalty(plant: LinearPlant, kp, ki, max_ms: float) -> np.ndarray:
 def optimise(sc: Scenario, grid: SearchResult | None = None, valve=None, u0: float | None = None,
              max_ms: float = MAX_MS, l1_cap: float | None = None,
              bounds=((0.0, KP_MAX), (0.0, KI_MAX)), maxiter: int = 15, popsize: int = 12,
-             seed: int = 0) -> SearchResult:
+             seed: int = 0, polish_iter: int = 60) -> SearchResult:
     """Minimise the combined cost over (kp, ki) with margin constraints; see the module docstring.
 
     ``grid`` (default: run :func:`grid_search`) provides the L1 cap and a feasible start: the result's
@@ -273,7 +278,7 @@ def optimise(sc: Scenario, grid: SearchResult | None = None, valve=None, u0: flo
                                          maxiter=maxiter, popsize=popsize, seed=seed, polish=False,
                                          x0=np.clip(x_grid, [b[0] for b in bounds], [b[1] for b in bounds]), tol=1e-4)
     nm = optimize.minimize(lambda x: float(batch_cost(x[None, :])[0]), de.x, method="Nelder-Mead",
-                           bounds=bounds, options={"xatol": 1e-3, "fatol": 1e-4, "maxiter": 80})
+                           bounds=bounds, options={"xatol": 1e-3, "fatol": 1e-4, "maxiter": polish_iter})
     cands = np.array([x_grid, de.x, nm.x])
     s = evaluate(sc, cands[:, 0], cands[:, 1], valve=valve)
     J = cost(s, _margin_penalty(plant, cands[:, 0], cands[:, 1], max_ms), cap)
