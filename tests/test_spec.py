@@ -92,3 +92,11 @@ def test_missing_spec_file(tmp_path, capsys):
         main(["spec", "check", str(tmp_path / "nope.yaml")])
     assert ex.value.code == 2
     assert "no such spec file" in capsys.readouterr().err
+
+
+def test_docs_spec_reference_is_generated_from_schema():
+    from ventctl.datapaths import PROJECT_ROOT
+    from ventctl.spec import reference_markdown
+
+    assert (PROJECT_ROOT / "docs" / "spec.md").read_text() == reference_markdown(), \
+        "docs/spec.md is stale: run 'ventctl spec --markdown > docs/spec.md'"

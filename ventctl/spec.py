@@ -292,3 +292,45 @@ def load_spec(path: str | Path) -> DesignSpec:
 def json_schema() -> dict:
     """The JSON schema of a design spec (every unit in the field descriptions)."""
     return DesignSpec.model_json_schema()
+
+
+def reference_markdown() -> str:
+    """The spec reference (docs/spec.md), generated from the schema: every section, field, type,
+    default and description (with its unit)."""
+    schema = json_schema()
+    defs = schema.get("$defs", {})
+    lines = ["# Design spec reference", "",
+             "Generated from the schema (`ventctl spec --schema`); do not edit by hand: "
+             "`ventctl spec --markdown > docs/spec.md` regenerates it.", ""]
+
+    def typ(p: dict) -> str:
+        if "$ref" in p:
+            return p["$ref"].split("/")[-1]
+        if "anyOf" in p:
+            return " or ".join(typ(a) for a in p["anyOf"])
+        if "enum" in p:
+            return " | ".join(repr(v) for v in p["enum"])
+        if "const" in p:
+            return repr(p["const"])
+        if p.get("type") == "array":
+            return f"list of {typ(p.get('items', {}))}"
+        if p.get("type") == "object" and "additionalProperties" in p and isinstance(p["additionalProperties"], dict):
+            return f"mapping of {typ(p['additionalProperties'])}"
+        bounds = [f"{k.replace('exclusiveMinimum', '>').replace('exclusiveMaximum', '<').replace('minimum', '>=').replace('maximum', '<=')} {p[k]}"
+                  for k in ("exclusiveMinimum", "minimum", "exclusiveMaximum", "maximum") if k in p]
+        return p.get("type", "any") + (f" ({', '.join(bounds)})" if bounds else "")
+
+    def section(title: str, s: dict) -> None:
+        lines.extend([f"## {title}", "", s.get("description", "").strip(), "",
+                      "| field | type | default | description |", "|---|---|---|---|"])
+        required = set(s.get("required", []))
+        for name, p in s.get("properties", {}).items():
+            default = "required" if name in required else (repr(p["default"]) if "default" in p else "(its defaults)")
+            desc = p.get("description", "").replace("|", "/").replace("\n", " ")
+            lines.append(f"| `{name}` | {typ(p).replace('|', '/')} | {default} | {desc} |")
+        lines.append("")
+
+    section("DesignSpec (top level)", schema)
+    for name in sorted(defs):
+        section(name, defs[name])
+    return "\n".join(lines).rstrip() + "\n"

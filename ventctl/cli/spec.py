@@ -7,16 +7,19 @@ import json
 import click
 
 from ventctl.cli.app import cli
-from ventctl.spec import json_schema, load_spec
+from ventctl.spec import json_schema, load_spec, reference_markdown
 
 
 @cli.group("spec", invoke_without_command=True)
 @click.option("--schema", is_flag=True, help="Print the JSON schema of a design spec (units in the descriptions).")
+@click.option("--markdown", is_flag=True, help="Print the spec reference as Markdown (docs/spec.md).")
 @click.pass_context
-def spec(ctx, schema: bool) -> None:
-    """YAML design specs: print the schema, or check a spec file."""
+def spec(ctx, schema: bool, markdown: bool) -> None:
+    """YAML design specs: print the schema or its reference, or check a spec file."""
     if schema:
         click.echo(json.dumps(json_schema(), indent=2))
+    elif markdown:
+        click.echo(reference_markdown(), nl=False)
     elif ctx.invoked_subcommand is None:
         click.echo(ctx.get_help())
 
