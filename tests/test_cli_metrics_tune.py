@@ -1,7 +1,6 @@
 """ventctl metrics / tune, on real RespiraWorks recordings and on bad input."""
 
 import json
-import subprocess
 import sys
 from pathlib import Path
 
@@ -19,11 +18,12 @@ ALWAYS = ("peep", "pip", "rise_time", "t90", "overshoot", "sse", "ring_crossings
           "noise_std", "peep_error", "l1", "rings")
 
 
-def run_main(args):
+def run_main(args, capsys):
     """Run the console entry point in-process; returns (exit code, stdout, stderr)."""
-    r = subprocess.run([sys.executable, "-c", "from ventctl.cli import main; main()", *args], capture_output=True,
-                       text=True, cwd=ROOT)
-    return r.returncode, r.stdout, r.stderr
+    with pytest.raises(SystemExit) as e:
+        main(list(args))
+    out = capsys.readouterr()
+    return e.value.code, out.out, out.err
 
 
 def test_metrics_on_every_respiraworks_recording(respiraworks):
@@ -105,8 +105,8 @@ def test_tune_unstable_gains_are_reported_unstable():
                                   ["tune", "--R", "-5", "--C", "20"],
                                   ["tune", "--R", "20", "--C", "20", "--pip", "3"],
                                   ["metrics", "/nonexistent/file.dat"]])
-def test_bad_input_exits_2_with_one_line(args):
-    code, out, err = run_main(args)
+def test_bad_input_exits_2_with_one_line(args, capsys):
+    code, out, err = run_main(args, capsys)
     assert code == 2
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
 
