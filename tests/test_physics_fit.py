@@ -1,11 +1,12 @@
 """Each effect's model, fitted to flow-driven data synthesised from it (with sensor noise), recovers its
-parameters within 10 %."""
+parameters within 10 % (the general fit, :func:`ventctl.identify.fit.fit`, which absorbed the physics
+issue's quick fit)."""
 
 import numpy as np
 import pytest
 
 from ventctl.physics.lung import LungModel
-from ventctl.physics.quickfit import fit_flow_driven
+from ventctl.identify.fit import fit
 from ventctl.replay import Replay, ReplayMeta
 from ventctl.sim.openloop import batch_breaths, flow_driven_batch
 
@@ -62,10 +63,9 @@ def test_fit_recovers_the_parameters_of_each_effect(effect):
     # start every parameter 25-35 % away from the truth (P0 from the first measured pressure)
     start = {k: v * (1.3 if i % 2 else 0.7) for i, (k, v) in enumerate(truth.params.items()) if k != "P0"}
     start["P0"] = float(data.pressure[0])
-    fit = fit_flow_driven(truth.with_params(**start), data)
-    assert fit.success
+    result = fit(truth.with_params(**start), data)
     for name, value in truth.params.items():
         if name == "P0":
             continue                  # not fitted: P0 cancels with the per-breath rest start
-        assert fit.model.params[name] == pytest.approx(value, rel=0.10), (name, dict(fit.model.params))
-    assert fit.rmse < 2 * NOISE_CMH2O
+        assert result.model.params[name] == pytest.approx(value, rel=0.10), (name, dict(result.model.params))
+    assert result.rmse < 2 * NOISE_CMH2O

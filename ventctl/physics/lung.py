@@ -300,7 +300,9 @@ class LungModel:
 
     def __add__(self, effect) -> "LungModel":
         e = _as_component(effect, "effect")
-        return LungModel(self._base, self._effects + (e,), dict(self._params), pade_order=self._pade_order)
+        # parameters the effect takes over are dropped (Rohrer's K1 replaces R)
+        params = {k: v for k, v in self._params.items() if k not in e.replaces}
+        return LungModel(self._base, self._effects + (e,), params, pade_order=self._pade_order)
 
     def with_params(self, **values) -> "LungModel":
         """A copy with some parameters changed (user units)."""

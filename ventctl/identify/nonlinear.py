@@ -1,0 +1,82 @@
+"""Output-error simulation of any lung model over a breath batch, with exact parameter Jacobians.
+
+The model's own CasADi RK4 step (:func:`ventctl.physics.lung.rk4_step`: the shared sampled-data
+convention, the flow held over each sample) is accumulated over the steps of a breath
+(``Function.mapaccum``) and mapped over the breaths (``Function.map``); CasADi's algorithmic
+differentiation of that graph gives ``dP/dparams`` and ``dP/dx0`` in the same call. This is what the
+nonlinear stage of :func:`ventctl.identify.fit.fit` hands to ``scipy.optimize.least_squares``.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import casadi as ca
+import numpy as np
+
+from ventctl.physics.lung import rk4_step
+from ventctl.sim.openloop import MAP_THREADS
+
+
+@functools.lru_cache(maxsize=64)
+def rollout(base: str, effects: tuple, mode: str, dt: float, n_sub: int, nb: int, nt: int) -> ca.Function:
+    """CasADi functions ``F(x0, *inputs, p, s) -> (y, dy/dp, dy/ds)`` and ``F_y(x0, *inputs, p) -> y`` of a
+    (nb breaths x nt steps) batch.
+
+    ``x0`` (nx, nb) initial states; ``inputs`` each (1, nb*nt), breath-major (flow mode: ``Q``,
+    ``Qdot``; command modes: ``Q_valve``, ``g``, ``PEEP``, ``Qdot``); ``p`` the model's internal
+    parameter vector; ``s`` (nx) a shift added to the state of every breath (its Jacobian gives each
+    breath's sensitivity to its own initial state, since breaths are independent). ``y`` (1, nb*nt) is
+    the undelayed pressure, cmH2O.
+    """
+    step = rk4_step(base, effects, mode, float(dt), int(n_sub))
+    nx = step.size1_in(0)
+    npar = step.size1_in(step.n_in() - 1)
+    sim = step.mapaccum(nt)
+    sim = sim.map(nb, "thread", MAP_THREADS) if nb > 1 else sim
+    n_inputs = step.n_in() - 2
+    X0 = ca.MX.sym("x0", nx, nb)
+    U = [ca.MX.sym(f"u{i}", 1, nb * nt) for i in range(n_inputs)]
+    P = ca.MX.sym("p", npar)
+    S = ca.MX.sym("s", nx)
+    _, y = sim(X0 + ca.repmat(S, 1, nb), *U, P)
+    yv = ca.reshape(y, nb * nt, 1)
+    _, y_only = sim(X0, *U, P)
+    return (ca.Function("rollout", [X0, *U, P, S], [y, ca.jacobian(yv, P), ca.jacobian(yv, S)]),
+            ca.Function("rollout_y", [X0, *U, P], [y_only]))
+
+
+def simulate(model, mode: str, dt: float, n_sub: int, x0: np.ndarray, inputs: list[np.ndarray]) -> np.ndarray:
+    """Undelayed pressure (nb, nt), cmH2O, of the batch (as :func:`simulate_with_jacobian`, no Jacobian)."""
+    nb, nt = inputs[0].shape
+    _, F = rollout(model.base.name, model.effect_names, mode, float(dt), int(n_sub), nb, nt)
+    args = [np.ascontiguousarray(x0.T)] + [np.reshape(u, (1, nb * nt)) for u in inputs]
+    return np.asarray(F(*args, model.param_vector())).reshape(nb, nt)
+
+
+def simulate_with_jacobian(model, mode: str, dt: float, n_sub: int, x0: np.ndarray, inputs: list[np.ndarray]):
+    """Simulate ``model`` over a padded batch and return ``(y, dy/dp, dy/dx0)``.
+
+    Parameters
+    ----------
+    x0 : ndarray (nb, nx)
+        Initial state of every breath.
+    inputs : list of ndarray (nb, nt)
+        The step's inputs (see :func:`rollout`).
+
+    Returns
+    -------
+    y : ndarray (nb, nt)
+        Undelayed pressure, cmH2O.
+    jp : ndarray (nb, nt, n_params)
+        Its derivative with respect to the internal parameter vector.
+    jx : ndarray (nb, nt, nx)
+        Its derivative with respect to the breath's own initial state.
+    """
+    nb, nt = inputs[0].shape
+    F, _ = rollout(model.base.name, model.effect_names, mode, float(dt), int(n_sub), nb, nt)
+    nx = x0.shape[1]
+    args = [np.ascontiguousarray(x0.T)] + [np.reshape(u, (1, nb * nt)) for u in inputs]
+    y, jp, jx = F(*args, model.param_vector(), np.zeros(nx))
+    return (np.asarray(y).reshape(nb, nt), np.asarray(jp).reshape(nb, nt, -1),
+            np.asarray(jx).reshape(nb, nt, nx))
