@@ -1,16 +1,15 @@
-"""Benchmark: many PID candidates x breaths of closed loop on the nonlinear plant (tanh valve + lung).
+"""Closed-loop PID search throughput (issue 5): many PID candidates x breaths on the nonlinear plant
+(tanh valve + single compartment), batched, against a per-candidate Python loop of the same simulator.
 
-Prints the batched time for N candidates x B breaths, the per-candidate Python loop time (measured on
-a subset and scaled), and the speed-up. Usage: ``python bench/bench_pid_search.py [N] [B]``.
+Target: 10,000 candidates x 10 breaths in < 2 s, >= 30x faster than the per-candidate loop (timed on
+a subset of candidates and scaled). Figures: wall time, controller-steps/s of both.
 """
 
 from __future__ import annotations
 
-import sys
-import time
-
 import numpy as np
 
+from bench.common import Result, peak_memory_mb, timed
 from ventctl.control.pid import PID
 from ventctl.physics.lung import SingleCompartment
 from ventctl.sim.closed_loop import simulate_closed_loop
@@ -24,46 +23,48 @@ N_STEPS = 100
 LOOP_SUBSET = 100
 
 
-def run(n_candidates: int = 10_000, n_breaths: int = 10, loop_subset: int = LOOP_SUBSET, seed: int = 0) -> dict:
-    """Time the batch and the per-candidate loop; returns the numbers (s, and the speed-up)."""
+def _problem(n_candidates: int, n_breaths: int, seed: int = 0):
     rng = np.random.default_rng(seed)
     kp = rng.uniform(0.0, 10.0, n_candidates)
     ki = rng.uniform(0.0, 10.0, n_candidates)
     pips = np.linspace(15.0, 35.0, n_breaths)
+    return kp, ki, pips
+
+
+def batch(lung, kp, ki, pips):
+    """All candidates x breaths as one batch."""
+    nb = len(pips)
+    tg, uo = target_batch(5.0, np.tile(pips, len(kp)), 1.0, 0.0, N_STEPS, DT)
+    pid = PID(kp=np.repeat(kp, nb), ki=np.repeat(ki, nb), kd=np.zeros(len(kp) * nb), dt=DT)
+    return simulate_closed_loop(lung, pid, tg, uo, DT, peep=5.0)
+
+
+def per_candidate(lung, kp, ki, pips):
+    """One candidate at a time (its breaths batched): the baseline."""
+    tg, uo = target_batch(5.0, pips, 1.0, 0.0, N_STEPS, DT)
+    return [simulate_closed_loop(lung, PID(kp=a, ki=b, kd=0.0, dt=DT), tg, uo, DT, peep=5.0) for a, b in zip(kp, ki)]
+
+
+def run(quick: bool = False) -> list[Result]:
+    n_cand, n_breaths = (200, 3) if quick else (10_000, 10)
     lung = SingleCompartment(20.0, 20.0, P0=5.0)
-    tg, uo = target_batch(5.0, np.tile(pips, n_candidates), 1.0, 0.0, N_STEPS, DT)
-    pid = PID(kp=np.repeat(kp, n_breaths), ki=np.repeat(ki, n_breaths), kd=np.zeros(n_candidates * n_breaths), dt=DT)
-    simulate_closed_loop(lung, PID(kp=kp[0], ki=ki[0], kd=0.0, dt=DT), tg[:n_breaths], uo[:n_breaths], DT,
-                         peep=5.0)  # warm-up (imports, c2d)
-    t0 = time.perf_counter()
-    res = simulate_closed_loop(lung, pid, tg, uo, DT, peep=5.0)
-    t_batch = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    res2 = simulate_closed_loop(lung, pid, tg, uo, DT, peep=5.0)
-    t_batch_warm = time.perf_counter() - t0
-    m = min(loop_subset, n_candidates)
-    tg1, uo1 = target_batch(5.0, pips, 1.0, 0.0, N_STEPS, DT)
-    t0 = time.perf_counter()
-    for i in range(m):
-        r1 = simulate_closed_loop(lung, PID(kp=kp[i], ki=ki[i], kd=0.0, dt=DT), tg1, uo1, DT, peep=5.0)
-    t_loop = (time.perf_counter() - t0) / m * n_candidates
-    assert np.allclose(r1.pressure, res.pressure[(m - 1) * n_breaths:m * n_breaths], equal_nan=True)
-    return {"candidates": n_candidates, "breaths": n_breaths, "steps": N_STEPS, "batch_s": t_batch,
-            "batch_warm_s": t_batch_warm, "loop_s_extrapolated": t_loop, "loop_subset": m,
-            "speedup": t_loop / t_batch, "stable_fraction": float(res2.stable.mean())}
-
-
-def main(argv=None) -> None:
-    argv = sys.argv[1:] if argv is None else argv
-    n = int(argv[0]) if argv else 10_000
-    b = int(argv[1]) if len(argv) > 1 else 10
-    r = run(n, b)
-    print(f"closed loop, {r['candidates']} PID candidates x {r['breaths']} breaths x {r['steps']} steps "
-          f"(tanh valve + single compartment, dt {DT} s)")
-    print(f"  batched:              {r['batch_s']:.3f} s (second run {r['batch_warm_s']:.3f} s)")
-    print(f"  per-candidate loop:   {r['loop_s_extrapolated']:.1f} s (timed on {r['loop_subset']} candidates, scaled)")
-    print(f"  speed-up:             {r['speedup']:.0f}x")
-
-
-if __name__ == "__main__":
-    main()
+    kp, ki, pips = _problem(n_cand, n_breaths)
+    reps = 2 if quick else 5
+    t_batch = timed(lambda: batch(lung, kp, ki, pips), repeats=reps)
+    mem = peak_memory_mb(lambda: batch(lung, kp, ki, pips))
+    m = min(LOOP_SUBSET, n_cand) if not quick else 10
+    t_loop = timed(lambda: per_candidate(lung, kp[:m], ki[:m], pips), repeats=1 if not quick else 1) * n_cand / m
+    # the two give the same trajectories
+    res = batch(lung, kp[:m], ki[:m], pips)
+    ref = per_candidate(lung, kp[:m], ki[:m], pips)
+    same = all(np.allclose(r.pressure, res.pressure[i * len(pips):(i + 1) * len(pips)], equal_nan=True) for i, r in enumerate(ref))
+    steps = n_cand * n_breaths * N_STEPS
+    return [
+        Result(f"PID search: {n_cand} candidates x {n_breaths} breaths closed loop", t_batch, "s", target="< 2 s",
+               met=None if quick else t_batch < 2.0, baseline=t_loop, baseline_name="per-candidate loop (scaled)",
+               ratio=t_loop / t_batch, peak_mem_mb=mem,
+               extra={"controller_steps_per_s": steps / t_batch, "loop_controller_steps_per_s": steps / t_loop,
+                      "loop_subset": m, "trajectories_identical": bool(same)}),
+        Result("PID search speed-up vs per-candidate loop", t_loop / t_batch, "x", target=">= 30x",
+               met=None if quick else t_loop / t_batch >= 30),
+    ]

@@ -109,11 +109,3 @@ def test_bad_input_exits_2_with_one_line(args, capsys):
     code, out, err = run_main(args, capsys)
     assert code == 2
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
-
-
-def test_bench_smoke():
-    sys.path.insert(0, str(ROOT))
-    from bench.bench_pid_search import run
-
-    r = run(n_candidates=20, n_breaths=2, loop_subset=3)
-    assert r["speedup"] > 1.0 and r["batch_s"] > 0

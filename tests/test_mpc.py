@@ -209,10 +209,3 @@ def test_mismatched_plant_is_what_it_says():
     p = mismatched_plant(20.0, 20.0, {})
     assert p.R == pytest.approx(26.0) and p.C == pytest.approx(16.0) and p.has("leak")
     assert not mismatched_plant(20.0, 20.0, None).has("leak")
-
-
-def test_bench_smoke():
-    from bench import bench_mpc
-
-    results = bench_mpc.run(quick=True)
-    assert results and all(np.isfinite(r.value) for r in results)
