@@ -231,21 +231,37 @@ def build_controller(spec: DesignSpec, lung: LungModel, valve, target, u_out):
         ctrl = mpc_from_config(lung, spec.dt, cfg, target=target, u_out=u_out, valve=valve, fallback=fallback)
         info.update({"horizon": c.horizon, "weights": dict(c.weights), "gains": None, "method": "mpc"})
         return ctrl, info
+    method = c.tuning.method if c.tuning else "given"
+    if c.type == "scheduled_pid":
+        from ventctl.control.schedule import ScheduledPID, u_schedule
+
+        sched = u_schedule(R_eff, C_eff, spec.dt, method=method if method in tuning.METHODS else "simc",
+                           points=spec.operating_points, valve=valve)
+        info.update({"method": f"scheduled {method}", "gains": None, "schedule": _clean(sched.table())})
+        info["gains_at"] = lambda u: dict(zip(("kp", "ki", "kd"), (float(g) for g in sched.gains_at(u))))
+        return ScheduledPID(sched, spec.dt, b=c.setpoint_weight, bias=c.bias), info
     if c.gains is not None:
-        kp, ki, kd, method = c.gains.kp, c.gains.ki, c.gains.kd, "given"
-    else:
-        plant = tuning.linearize(R_eff, C_eff, u0, spec.dt, valve)
+        kp, ki, kd = c.gains.kp, c.gains.ki, c.gains.kd
+    elif method in tuning.METHODS:
         kw = {}
         if c.tuning.closed_loop_time_constant is not None:
             kw = {"imc": {"lam": c.tuning.closed_loop_time_constant},
-                  "simc": {"tau_c": c.tuning.closed_loop_time_constant}}.get(c.tuning.method, {})
-        if c.tuning.method in ("imc", "simc", "pole"):
-            d = tuning.design(c.tuning.method, plant, **kw)
-            kp, ki, kd, method = d.kp, d.ki, d.kd, c.tuning.method
-            info["design"] = {"params": d.params, "predicted": d.predicted}
-        else:
-            raise SpecError(f"{spec.path}: controller.tuning.method {c.tuning.method!r} is not available "
-                            f"in evaluate yet; use imc, simc or pole")
+                  "simc": {"tau_c": c.tuning.closed_loop_time_constant}}.get(method, {})
+        d = tuning.design(method, tuning.linearize(R_eff, C_eff, u0, spec.dt, valve), **kw)
+        kp, ki, kd = d.kp, d.ki, d.kd
+        info["design"] = {"params": d.params, "predicted": d.predicted}
+    elif method in ("grid", "search"):
+        from ventctl.control import search
+
+        sc = search.Scenario(R=R_eff, C=C_eff, peep=spec.target.peep, pips=tuple(spec.target.pip),
+                             ti=spec.target.ti, rr=spec.target.rr, dt=spec.dt)
+        grid = search.grid_search(sc, valve=valve, u0=u0)
+        res = grid if method == "grid" else search.optimise(sc, grid=grid, valve=valve, u0=u0)
+        kp, ki, kd = res.best["kp"], res.best["ki"], res.best.get("kd", 0.0)
+        info["search"] = {"evaluations": res.evaluations, "constraints_met": res.constraints_met,
+                          "best": res.best, "grid_best": res.grid_best}
+    else:
+        raise SpecError(f"{spec.path}: controller.tuning.method {method!r} needs controller.type mpc")
     info.update({"gains": {"kp": kp, "ki": ki, "kd": kd}, "method": method, "bias": c.bias,
                  "feedforward": c.feedforward, "setpoint_weight": c.setpoint_weight})
     if c.feedforward:
@@ -255,8 +271,11 @@ def build_controller(spec: DesignSpec, lung: LungModel, valve, target, u_out):
     return PID(kp=kp, ki=ki, kd=kd, dt=spec.dt, b=c.setpoint_weight, bias=c.bias), info
 
 
-def operating_points(spec: DesignSpec, lung: LungModel, valve, gains: dict | None) -> list[dict]:
-    """Valve gain, effective R and C, and (for a PID) the loop's margins at every operating point."""
+def operating_points(spec: DesignSpec, lung: LungModel, valve, gains_at) -> list[dict]:
+    """Valve gain, effective R and C, and (for a PID) the loop's margins at every operating point.
+
+    ``gains_at(u0)`` gives the PID gains in force at command u0 (%) as a dict kp, ki, kd (None: no
+    PID, e.g. an MPC)."""
     from ventctl.control import tuning
 
     out = []
@@ -264,7 +283,9 @@ def operating_points(spec: DesignSpec, lung: LungModel, valve, gains: dict | Non
         q = float(valve.flow(u0))
         R_eff, C_eff = effective_rc(lung, q)
         row = {"u_in": u0, "valve_flow": q, "valve_gain": float(valve.gain(u0)), "R_eff": R_eff, "C_eff": C_eff}
+        gains = gains_at(u0) if gains_at is not None else None
         if gains is not None:
+            row["gains"] = gains
             try:
                 plant = tuning.linearize(R_eff, C_eff, u0, spec.dt, valve)
             except VentctlError as e:
@@ -338,7 +359,9 @@ def evaluate(spec: DesignSpec | str | Path | None = None, progress=None) -> Eval
     tick("controller")
     target, u_out, pips = build_targets(spec)
     ctrl, ctrl_info = build_controller(spec, lung, valve, target, u_out)
-    ops = operating_points(spec, lung, valve, ctrl_info.get("gains"))
+    gains = ctrl_info.get("gains")
+    gains_at = ctrl_info.pop("gains_at", None) or ((lambda u: gains) if gains else None)
+    ops = operating_points(spec, lung, valve, gains_at)
     tick("closed loop")
     res = simulate_closed_loop(lung, ctrl, target, u_out, spec.dt, valve=valve, peep=spec.target.peep,
                                r_exhale=spec.r_exhale, noise_std=SIM_NOISE_CMH2O,
