@@ -53,6 +53,11 @@ VISCO_TAU_MIN_SAMPLES, VISCO_TAU_MAX_SHARE = 1.0, 0.5
 #: a circuit compliance larger than this share of the lung's is not tubing
 CT_MAX_SHARE = 0.5
 
+#: parameter values (user units) at which each effect (nearly) vanishes: the restart point of a refit
+VANISHING = {"rohrer_resistance": {"K2": 0.0}, "nonlinear_elastance": {"E2": 0.0}, "inertance": {"I": 1e-3},
+             "viscoelastic": {"R2": 10.0, "C2": 0.5}, "circuit_compliance": {"Ct": 0.05}, "leak": {"G": 1e-4},
+             "sensor_delay": {"delay": 0.0}}
+
 #: one sentence of physical meaning per effect
 MEANING = {
     "rohrer_resistance": "the airway resistance grows with flow (turbulent / orifice flow, ΔP = K1·Q + K2·Q·|Q|): "
@@ -297,7 +302,16 @@ def diagnose(replay: Replay, base="single_compartment", *, mode: str | None = No
     fits: dict[str, FitResult | str] = {}
     for name in names:
         try:
-            fits[name] = fit(model + name, replay, mode=baseline.mode, **fit_kw)
+            res = fit(model + name, replay, mode=baseline.mode, **fit_kw)
+            if res.stage == "nonlinear" and res.mae > baseline.mae:
+                # a nested model cannot be worse than its base: restart from the base at the effect's
+                # vanishing limit
+                start = {**baseline.params, **VANISHING.get(name, {})}
+                if "R" in baseline.params and name == "rohrer_resistance":
+                    start["K1"] = baseline.params["R"]
+                res2 = fit(model + name, replay, mode=baseline.mode, start=start, **fit_kw)
+                res = res2 if res2.mae < res.mae else res
+            fits[name] = res
         except VentctlError as e:
             fits[name] = str(e)
         if progress is not None:

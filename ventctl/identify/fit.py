@@ -58,6 +58,8 @@ MAX_NFEV = 40
 FTOL = 1e-6
 #: RK4 sub-steps are sized at the start with this margin (so every evaluation uses the same step)
 SUBSTEP_MARGIN = 2
+#: most RK4 sub-steps per sample the nonlinear stage accepts (a stiffer model is refused, not crawled through)
+MAX_SUBSTEPS = 64
 #: start values of the parameters stage 1 does not give (user units)
 START = {"Ct": 1.0, "delay": 0.0}
 #: start time constant of the viscoelastic (Maxwell) branch, s, and its compliance as a share of C
@@ -345,6 +347,9 @@ class _Problem:
             ends = self.idx[:, 0] - 1
             tail = np.stack([replay.pressure[np.clip(ends - k, 0, None)] for k in range(REST_TAIL_SAMPLES)])
             self.p_start = np.where(ends >= 0, np.median(tail, axis=0), peep)
+        if self.n_sub > MAX_SUBSTEPS:
+            raise FitError(f"{_name(replay)}: {model.name} is too stiff to fit at dt = {dt:g} s "
+                           f"({self.n_sub} RK4 sub-steps per sample, at most {MAX_SUBSTEPS})")
         names = list(model.params)
         self.cols = [names.index(n) for n in free if n != "delay"]
         self.scale = np.array([self.info[n].scale for n in free if n != "delay"])
@@ -381,6 +386,7 @@ class _Problem:
         for n in (f for f in self.free if f != "delay"):
             v = float(theta[self.free.index(n)])
             h = 1e-6 * max(abs(v), 1e-3)
+            h = -h if v + h > self.info[n].upper else h
             dx.append((self._x0(m.with_params(**{n: v + h})) - x0) / h)
         if dx:
             J = J + np.einsum("btx,bxk->btk", jx, np.stack(dx, axis=-1))
@@ -437,7 +443,7 @@ def _delay(y, J, delay, dt):
 
 # ================================================================================ the fit
 def fit(model, replay: Replay, *, mode: str | None = None, free=None, valve=None,
-        r_exhale: float = R_EXHALE_DEFAULT, max_nfev: int = MAX_NFEV) -> FitResult:
+        r_exhale: float = R_EXHALE_DEFAULT, max_nfev: int = MAX_NFEV, start: dict | None = None) -> FitResult:
     """Fit ``model``'s parameters to ``replay``.
 
     Parameters
@@ -457,6 +463,8 @@ def fit(model, replay: Replay, *, mode: str | None = None, free=None, valve=None
         Exhalation-limb resistance of the command-driven fit, cmH2O/(L/s).
     max_nfev : int
         Budget of the nonlinear stage.
+    start : dict, optional
+        Start values (user units) of the nonlinear stage that override stage 1's.
 
     Raises
     ------
@@ -504,11 +512,15 @@ def fit(model, replay: Replay, *, mode: str | None = None, free=None, valve=None
         return FitResult(model=fitted, params=params, stderr=stderr, mode=mode, prediction=lin.prediction,
                          n_params=n_params, condition=lin.condition, warnings=warnings, stage="linear",
                          nfev=0, free=free, **score(replay, lin.prediction, n_params))
-    return _nonlinear(model, replay, mode, free, lin, delay0, valve, r_exhale, max_nfev)
+    return _nonlinear(model, replay, mode, free, lin, delay0, valve, r_exhale, max_nfev, start)
 
 
-def _nonlinear(model, replay, mode, free, lin, delay0, valve, r_exhale, max_nfev) -> FitResult:
+def _nonlinear(model, replay, mode, free, lin, delay0, valve, r_exhale, max_nfev, override=None) -> FitResult:
     start = _start_values(model, lin, delay0)
+    info0 = {q.name: q for q in model.parameters()}
+    for n, v in (override or {}).items():
+        if n in start:
+            start[n] = float(np.clip(v, info0[n].lower, info0[n].upper))
     if mode == "command":
         start["P0"] = replay.peep() if "G" in start or "E2" in start else start["P0"]
     m0 = model.with_params(**start)

@@ -1,0 +1,149 @@
+"""``ventctl fit`` and ``ventctl diagnose``: identify a lung model from a recording and find the
+physical effect it is missing.
+
+JSON contracts (stable; scripts depend on them):
+
+- ``fit``: ``{"model", "mode", "params": {name: value}, "mae", "rmse", "mae_inspiration"}`` (+ stderr,
+  aic, bic, warnings);
+- ``diagnose``: ``{"baseline": {"model", "mae"}, "noise_floor", "candidates": [{"effect", "mae",
+  "improvement", "params", "plausible", "evidence"}, ...], "recommended": name | "none"}`` (+ ``added``:
+  the before/after of each ``--add``).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import click
+from rich.console import Console
+from rich.progress import Progress
+from rich.table import Table
+
+from ventctl.cli.app import cli
+from ventctl.io import read_replay
+from ventctl.physics.lung import LungModel
+
+MODEL_HELP = ("Model: 'single_compartment', a chain like 'single_compartment+rohrer_resistance+leak', "
+              "or a YAML design spec (its lung.model + lung.add).")
+
+
+def resolve_model(model: str) -> LungModel:
+    """A LungModel from a chain string or a YAML spec path (``lung.model`` plus ``lung.add``)."""
+    if model.endswith((".yaml", ".yml")) or Path(model).is_file():
+        from ventctl.spec import load_spec
+
+        ls = load_spec(model).lung
+        return LungModel.from_chain("+".join([ls.model, *ls.add]), ls.params or None)
+    return LungModel.from_chain(model)
+
+
+def _console() -> tuple[Console, bool]:
+    tty = sys.stdout.isatty()
+    return Console(width=None if tty else 160), tty
+
+
+def _params_text(params: dict) -> str:
+    return ", ".join(f"{k}={v:.4g}" for k, v in params.items())
+
+
+@cli.command("fit")
+@click.argument("file", type=click.Path(dir_okay=False))
+@click.option("--model", "model", default="single_compartment", show_default=True, help=MODEL_HELP)
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout and nothing else.")
+def fit_cmd(file: str, model: str, as_json: bool) -> None:
+    """Fit a lung model to a recording (flow-driven when it carries flow, else command-driven).
+
+    Units: R cmH2O/(L/s), C mL/cmH2O, P0 cmH2O, errors cmH2O."""
+    from ventctl.identify.fit import fit
+
+    lung = resolve_model(model)
+    replay = read_replay(file)
+    res = fit(lung, replay)
+    if as_json:
+        click.echo(json.dumps(res.to_dict(), allow_nan=False))
+        return
+    console, _ = _console()
+    t = Table(title=f"{res.model.name} fitted to {Path(file).name} ({res.mode}-driven)", title_justify="left")
+    for c in ("parameter", "value", "± stderr", "unit"):
+        t.add_column(c, justify="left" if c in ("parameter", "unit") else "right")
+    units = {p.name: p.unit for p in res.model.parameters()}
+    for k, v in res.params.items():
+        t.add_row(k, f"{v:.4g}", f"{res.stderr.get(k, float('nan')):.2g}", units[k])
+    console.print(t)
+    console.print(f"MAE {res.mae:.3f}  RMSE {res.rmse:.3f}  MAE inspiration {res.mae_inspiration:.3f} cmH2O  "
+                  f"AIC {res.aic:.1f}  BIC {res.bic:.1f}")
+    for w in res.warnings:
+        console.print(f"[yellow]warning:[/yellow] {w}")
+
+
+def print_diagnosis(d, console: Console) -> None:
+    """Terminal view of a diagnosis: baseline, noise floor, ranked candidates, the recommendation."""
+    console.print(f"baseline {d.baseline.model.name}: MAE {d.baseline.mae:.3f} cmH2O "
+                  f"({_params_text(d.baseline.params)}); noise floor {d.noise_floor:.3f} cmH2O")
+    t = Table(title="candidates (ranked)", title_justify="left")
+    for c in ("effect", "MAE", "improvement", "ΔBIC", "signature", "plausible", "earns", "fitted parameters"):
+        t.add_column(c, justify="left" if c in ("effect", "fitted parameters") else "right")
+    for c in d.candidates:
+        if c.fit is None:
+            t.add_row(c.effect, "-", "-", "-", "-", "no", "no", c.error[:60])
+            continue
+        own = {n: c.fit.params[n] for n in c.fit.params if n not in d.baseline.params or n in ("R", "C")}
+        t.add_row(c.effect, f"{c.mae:.3f}", f"{100 * c.improvement:+.1f} %", f"{c.delta_bic:+.0f}",
+                  f"{c.signature:+.2f}", "yes" if c.plausible else "no", "yes" if c.earns else "no",
+                  _params_text(own))
+    console.print(t)
+    console.print(f"recommended: [bold]{d.recommended}[/bold]")
+    console.print(d.summary())
+
+
+@cli.command("diagnose")
+@click.argument("file", type=click.Path(dir_okay=False))
+@click.option("--model", "model", default="single_compartment", show_default=True, help=MODEL_HELP)
+@click.option("--add", "add", multiple=True, metavar="NAME",
+              help="Adopt this effect first (model + NAME, refit, before/after), then diagnose the new "
+                   "model for the next missing effect. Repeatable.")
+@click.option("--report", "report_dir", type=click.Path(file_okay=False),
+              help="Write PNG figures and report.html into this directory.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout and nothing else.")
+def diagnose_cmd(file: str, model: str, add: tuple, report_dir: str | None, as_json: bool) -> None:
+    """Find the physical effect the model is missing: try every effect, refit, rank by evidence
+    (error reduction, BIC, plausibility, residual signature); "none" when nothing earns its parameters."""
+    from ventctl.identify.diagnose import adopt, candidate_effects, diagnose
+    from ventctl.physics.effects import effect_class
+
+    lung = resolve_model(model)
+    for name in add:
+        effect_class(name)
+    replay = read_replay(file)
+    console, tty = _console()
+    adoptions = []
+    before = None
+    for name in add:
+        a = adopt(replay, lung, name, before=before)
+        adoptions.append(a)
+        lung, before = a.after.model, a.after
+    n_candidates = len(candidate_effects(lung))
+    if tty and not as_json:
+        with Progress(console=console, transient=True) as bar:
+            task = bar.add_task("fitting candidates", total=n_candidates)
+            d = diagnose(replay, lung, progress=lambda name: bar.advance(task))
+    else:
+        d = diagnose(replay, lung)
+    out = d.to_dict()
+    if adoptions:
+        out["added"] = [a.to_dict() for a in adoptions]
+    if report_dir:
+        from ventctl.report.diagnosis import write_report
+
+        out["report"] = str(write_report(report_dir, replay, d, adoptions))
+    if as_json:
+        click.echo(json.dumps(out, allow_nan=False))
+        return
+    for a in adoptions:
+        console.print(f"added {a.effect}: {a.before.model.name} MAE {a.before.mae:.3f} -> {a.after.model.name} "
+                      f"MAE {a.after.mae:.3f} cmH2O ({100 * a.improvement:+.1f} %); {_params_text(a.after.params)}")
+    print_diagnosis(d, console)
+    if report_dir:
+        console.print(f"report: {out['report']}")
