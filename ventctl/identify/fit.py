@@ -20,8 +20,8 @@ Two stages:
 Flow-driven: the measured flow drives the model; each breath starts at rest at P0 and keeps its own
 offset. Command-driven: the recorded valve command drives the valve (default
 :class:`~ventctl.physics.valve.TanhValve`) and the exhalation limb (``r_exhale``); each breath starts at
-rest at the pressure the previous breath ended at (the first at PEEP); stage 1 runs on the flow
-estimated from the valve.
+rest at PEEP (where the open exhalation limb drives the lung; a breath that starts before the lung has
+emptied is a model error the residual shows); stage 1 runs on the flow estimated from the valve.
 
 Standard errors come from ``(J'J)^-1`` with the residual variance (white-noise assumption: optimistic
 when residuals are correlated). A parameter whose relative standard error exceeds
@@ -64,8 +64,6 @@ MAX_SUBSTEPS = 64
 START = {"Ct": 1.0, "delay": 0.0}
 #: start time constant of the viscoelastic (Maxwell) branch, s, and its compliance as a share of C
 START_VISCO_TAU_S, START_VISCO_C2_SHARE = 0.3, 0.3
-#: command-driven fit: samples at the end of the previous breath whose median is the rest pressure
-REST_TAIL_SAMPLES = 5
 #: below this the pressure (cmH2O) or flow (L/s) range counts as no excitation at all
 MIN_PRESSURE_RANGE, MIN_FLOW_RANGE = 1e-3, 1e-4
 
@@ -343,10 +341,8 @@ class _Problem:
             conv = exhalation_convention(model, dt, r_exhale, peep)
             self.sim_mode = "command" if conv == "held" else "command_continuous"
             self.n_sub = SUBSTEP_MARGIN * model.substeps(dt, 1.0 / r_exhale if conv != "held" else 0.0)
-            # each breath starts at rest at the pressure the previous one ended at (the first at PEEP)
-            ends = self.idx[:, 0] - 1
-            tail = np.stack([replay.pressure[np.clip(ends - k, 0, None)] for k in range(REST_TAIL_SAMPLES)])
-            self.p_start = np.where(ends >= 0, np.median(tail, axis=0), peep)
+            # each breath starts at rest at PEEP, the state the open exhalation limb drives the lung to
+            self.p_start = np.full(nb, peep)
         if self.n_sub > MAX_SUBSTEPS:
             raise FitError(f"{_name(replay)}: {model.name} is too stiff to fit at dt = {dt:g} s "
                            f"({self.n_sub} RK4 sub-steps per sample, at most {MAX_SUBSTEPS})")
