@@ -435,10 +435,15 @@ class LungModel:
 
         With ``Q = G p`` (no airway flow) this is :meth:`state_at_pressure`. Used to start each simulated
         breath consistently with its first measured sample (exact for models without a circuit
-        compliance: ``h(x, Q) = p``).
+        compliance: ``h(x, Q) = p``; with one, the airway flow is taken as 0: exact for a breath that
+        starts from rest, the usual case).
         """
         p, Q = np.broadcast_arrays(np.asarray(p, dtype=float), np.asarray(Q, dtype=float))
         q_aw = Q - self._params.get("G", 0.0) * p
+        if "P_c" in self.state_names:
+            # with a circuit compliance the sensor reads the circuit node, which does not jump with the
+            # flow: a breath that starts from rest has not yet pushed flow through the airway
+            q_aw = np.zeros_like(q_aw)
         kk, k2 = (float(v) for v in self.equations.resistance(self.param_vector()))
         x = np.array(self.state_at_pressure(p - kk * q_aw - k2 * q_aw * np.abs(q_aw)), dtype=float)
         names = self.state_names

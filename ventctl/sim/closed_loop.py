@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ventctl.physics.valve import TanhValve
-from ventctl.sim.openloop import R_EXHALE_DEFAULT, command_phase_systems
+from ventctl.sim.openloop import R_EXHALE_DEFAULT, command_phase_systems, exhalation_convention
 
 
 @dataclass(frozen=True)
@@ -52,16 +52,31 @@ class ClosedLoopResult:
 DIVERGENCE_LIMIT_CMH2O = 1e4
 
 
+def fast_path(lung, dt: float, r_exhale: float, peep: float) -> bool:
+    """Whether :func:`simulate_closed_loop`'s exact linear path applies to ``lung``: linear, no sensor
+    delay, proper, and an exhalation limb slow enough for the held-flow convention."""
+    if not getattr(lung, "is_linear", True):
+        return False
+    if getattr(lung, "delay", 0.0) > 0 or getattr(getattr(lung, "equations", None), "improper", False):
+        return False
+    return exhalation_convention(lung, dt, r_exhale, peep) == "held"
+
+
 def simulate_closed_loop(lung, controller, target: np.ndarray, u_out: np.ndarray, dt: float, *,
                          valve=None, peep: float | np.ndarray | None = None,
                          r_exhale: float = R_EXHALE_DEFAULT, u_excitation: np.ndarray | None = None,
                          noise_std: float = 0.0, rng: np.random.Generator | None = None) -> ClosedLoopResult:
-    """Run a batch of pressure-control loops on a linear lung fed by a static valve.
+    """Run a batch of pressure-control loops on a lung fed by a static valve.
+
+    A linear lung without sensor delay whose exhalation limb fits the held-flow convention takes the
+    fast path here (exact per-phase discrete systems); any other model (Rohrer, nonlinear elastance,
+    sensor delay, a circuit compliance that empties within a sample) is handed to the general CasADi
+    RK4 loop, :func:`ventctl.sim.closed_loop_rk4.simulate_closed_loop_rk4`, with the same conventions.
 
     Parameters
     ----------
     lung
-        Linear lung model (``to_ss()``, ``P0``, ``state_at_pressure``), flow L/s -> pressure cmH2O.
+        Lung model (``to_ss()``, ``P0``, ``state_at_pressure``), flow L/s -> pressure cmH2O.
     controller
         Object with ``init(n)`` and ``step(state, r, y, active) -> u`` (e.g. :class:`ventctl.control.pid.PID`
         with gain arrays of shape (n_batch,)).
@@ -86,6 +101,11 @@ def simulate_closed_loop(lung, controller, target: np.ndarray, u_out: np.ndarray
     target = np.asarray(target, dtype=float)
     nb, nt = target.shape
     peep_b = target[:, 0] if peep is None else np.broadcast_to(np.asarray(peep, dtype=float), (nb,))
+    if not fast_path(lung, dt, r_exhale, float(np.min(peep_b))):
+        from ventctl.sim.closed_loop_rk4 import simulate_closed_loop_rk4
+
+        return simulate_closed_loop_rk4(lung, controller, target, u_out, dt, valve=valve, peep=peep,
+                                        r_exhale=r_exhale, u_excitation=u_excitation, noise_std=noise_std, rng=rng)
     # one pair of phase systems per distinct PEEP (usually one)
     peeps, which = np.unique(peep_b, return_inverse=True)
     systems = [command_phase_systems(lung, dt, float(p), r_exhale) for p in peeps]
