@@ -53,11 +53,13 @@ POOR_EXCITATION_RSE = 0.5
 #: longest sensor delay the start-value scan tries, s
 DELAY_SCAN_MAX_S = 0.3
 #: iterations (function evaluations) of the nonlinear stage
-MAX_NFEV = 40
+MAX_NFEV = 30
 #: nonlinear stage stops when the cost changes by less than this fraction
-FTOL = 1e-6
+FTOL = 1e-5
+#: nonlinear stage stops when the step changes the parameters by less than this fraction
+XTOL = 1e-8
 #: RK4 sub-steps are sized at the start with this margin (so every evaluation uses the same step)
-SUBSTEP_MARGIN = 2
+SUBSTEP_MARGIN = 1
 #: most RK4 sub-steps per sample the nonlinear stage accepts (a stiffer model is refused, not crawled through)
 MAX_SUBSTEPS = 64
 #: start values of the parameters stage 1 does not give (user units)
@@ -531,7 +533,7 @@ def _nonlinear(model, replay, mode, free, lin, delay0, valve, r_exhale, max_nfev
     try:
         with np.errstate(over="ignore", invalid="ignore"):
             res = scipy.optimize.least_squares(prob.fun, x0, jac=prob.jac, bounds=(lb, ub), x_scale="jac",
-                                               ftol=FTOL, xtol=1e-10, max_nfev=max_nfev, method="trf")
+                                               ftol=FTOL, xtol=XTOL, max_nfev=max_nfev, method="trf")
     except (RuntimeError, ValueError, np.linalg.LinAlgError) as e:
         raise FitError(f"{_name(replay)}: the fit of {model.name} failed: {e}") from None
     theta = res.x
