@@ -55,7 +55,7 @@ CT_MAX_SHARE = 0.5
 
 #: parameter values (user units) at which each effect (nearly) vanishes: the restart point of a refit
 VANISHING = {"rohrer_resistance": {"K2": 0.0}, "nonlinear_elastance": {"E2": 0.0}, "inertance": {"I": 1e-3},
-             "viscoelastic": {"R2": 10.0, "C2": 0.5}, "circuit_compliance": {"Ct": 0.05}, "leak": {"G": 1e-4},
+             "viscoelastic": {"R2": 10.0, "C2": 0.5}, "circuit_compliance": {"Ct": 0.3}, "leak": {"G": 1e-4},
              "sensor_delay": {"delay": 0.0}}
 
 #: one sentence of physical meaning per effect
