@@ -73,13 +73,13 @@ def run(quick: bool = False) -> list[Result]:
     th_mae, th_R, th_C = grid_search(r, thesis_mae)
     return [
         Result("linear fit single_compartment+rohrer_resistance, 20 s @ 100 Hz", t_lin * 1e3, "ms",
-               target="< 50 ms", met=t_lin < 0.05, extra={"samples": len(r)}),
-        Result("full diagnose, 20 s @ 100 Hz", t_diag, "s", target="< 3 s", met=t_diag < 3.0,
+               target="< 50 ms", met=None if quick else t_lin < 0.05, extra={"samples": len(r)}),
+        Result("full diagnose, 20 s @ 100 Hz", t_diag, "s", target="< 3 s", met=None if quick else t_diag < 3.0,
                extra={"recommended": d.recommended, "candidates": len(d.candidates),
                       "baseline_mae": d.baseline.mae, "noise_floor": d.noise_floor}),
         Result("single-compartment fit vs 20x20 grid search", t_sc * 1e3, "ms", target=">= 100x, MAE <= grid",
                baseline=t_grid * 1e3, baseline_name="20 x 20 (R, C) grid, open-loop simulation",
-               ratio=t_grid / t_sc, met=(t_grid / t_sc >= 100) and sc_mae <= g_mae,
+               ratio=t_grid / t_sc, met=None if quick else bool((t_grid / t_sc >= 100) and sc_mae <= g_mae),
                extra={"fit_open_loop_mae": sc_mae, "grid_best_mae": g_mae, "fit_R": sc.params["R"],
                       "fit_C": sc.params["C"], "grid_R": g_R, "grid_C": g_C,
                       "thesis_criterion_fit_mae": thesis_mae(sc.model, r), "thesis_criterion_grid_best_mae": th_mae,
