@@ -16,7 +16,7 @@ def once(out_dir: str) -> None:
 
 def run(quick: bool = False) -> list[Result]:
     with tempfile.TemporaryDirectory() as d:
-        t = timed(lambda: once(d), repeats=1 if quick else 5)
-        mem = peak_memory_mb(lambda: once(d))
+        t = timed(lambda: once(d), repeats=1 if quick else 5, warmup=0 if quick else 1)
+        mem = None if quick else peak_memory_mb(lambda: once(d))
     return [Result("ventctl evaluate, default design, end to end", t, "s", target="< 60 s",
                    met=None if quick else t < 60.0, peak_mem_mb=mem)]

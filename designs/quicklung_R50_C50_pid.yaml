@@ -1,9 +1,11 @@
-# QuickLung R50 / C50: identify the lung from its bundled recording, tune a PI by SIMC on the
-# lung-plus-valve plant linearised at u_in = 40 %, run it behind the valve's inverse characteristic.
+# QuickLung R50 / C50: identify the lung (single compartment + orifice resistance + tubing
+# compliance) from its bundled recording, tune a PI by SIMC on the lung-plus-valve plant linearised
+# at u_in = 40 %, detuned until the whole linearised plant has PM >= 45 deg, behind the valve's inverse.
 name: QuickLung R50 C50 - SIMC PI with valve feed-forward
 dt: 0.03
 lung:
   model: single_compartment
+  add: [rohrer_resistance, circuit_compliance]
   fit_from: bundled/quicklung_R50_C50.csv
 operating_points: [35, 40, 45]
 target: {peep: 5, pip: [15, 25, 35], ti: 1.0, rr: 20, breaths: 2}

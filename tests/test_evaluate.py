@@ -9,11 +9,24 @@ import pytest
 from ventctl.cli import main
 from ventctl.datapaths import PROJECT_ROOT
 from ventctl.evaluate import evaluate
-from ventctl.io import read_replays
+from ventctl.io import read_replay, read_replays
+from ventctl.synth import BUNDLED_EFFECTS
 from ventctl.spec import load_spec
 
 DESIGNS = sorted((PROJECT_ROOT / "designs").glob("*.yaml"))
-SYNTHETIC = [d for d in DESIGNS if "realdata/" not in d.read_text()]
+SYNTHETIC = [d for d in DESIGNS if "realdata/" not in d.read_text() and d.stem != "default"]
+#: a design with a given lung (no fit): quick to evaluate
+QUICK_SPEC = """\
+name: quick
+lung: {model: single_compartment, params: {R: 20, C: 20, P0: 5}}
+target: {peep: 5, pip: [25], breaths: 1}
+controller: {type: pid, tuning: {method: simc, operating_point: 40}, feedforward: true}
+requirements: {max_rise_time_s: 0.5}
+"""
+
+
+def load_replay_label(path) -> float:
+    return read_replay(path).meta.C
 
 
 def run_cli(args, capsys):
@@ -23,11 +36,22 @@ def run_cli(args, capsys):
     return ex.value.code, out.out, out.err
 
 
-def test_default_evaluate_writes_report_and_is_deterministic(tmp_path, capsys):
-    a, b = tmp_path / "a", tmp_path / "b"
-    code, _, err = run_cli(["evaluate", "--out", str(a)], capsys)
-    assert code in (0, 1), err
-    run_cli(["evaluate", "--out", str(b)], capsys)
+@pytest.fixture(scope="module")
+def default_runs(tmp_path_factory):
+    """``ventctl evaluate`` on the default design twice, once with --json: (dirs, stdout, exit codes)."""
+    d = tmp_path_factory.mktemp("default")
+    a, b = d / "a", d / "b"
+    runs = []
+    for args in (["evaluate", "--json", "--out", str(a)], ["evaluate", "--out", str(b)]):
+        with pytest.raises(SystemExit) as ex:
+            main(args)
+        runs.append(ex.value.code)
+    return a, b, runs
+
+
+def test_default_evaluate_writes_report_and_is_deterministic(default_runs):
+    a, b, codes = default_runs
+    assert codes == [0, 0]  # the default design meets its requirements
     for name in ("results.json", "report.html", "open_loop.png", "bode.png", "closed_loop.png"):
         assert (a / name).stat().st_size > 1000, name
     assert (a / "results.json").read_bytes() == (b / "results.json").read_bytes()
@@ -36,11 +60,20 @@ def test_default_evaluate_writes_report_and_is_deterministic(tmp_path, capsys):
 
 
 def test_json_is_one_object_and_matches_file(tmp_path, capsys):
-    code, out, _ = run_cli(["evaluate", "--json", "--out", str(tmp_path)], capsys)
+    spec = tmp_path / "quick.yaml"
+    spec.write_text(QUICK_SPEC)
+    code, out, _ = run_cli(["evaluate", str(spec), "--json", "--out", str(tmp_path / "r")], capsys)
     d = json.loads(out)
-    assert d == json.loads((tmp_path / "results.json").read_text())
+    assert d == json.loads((tmp_path / "r" / "results.json").read_text())
     assert code == (0 if d["passed"] else 1)
     assert {"spec", "lung", "open_loop", "operating_points", "controller", "closed_loop", "requirements"} <= set(d)
+
+
+def test_default_design_finds_and_uses_the_hidden_effects(default_runs):
+    d = json.loads((default_runs[0] / "results.json").read_text())
+    assert d["diagnosis"]["recommended"] in ("circuit_compliance", "rohrer_resistance")
+    assert d["diagnosis"]["recommendation_adopted"]
+    assert d["lung"]["model"] == "single_compartment+rohrer_resistance+circuit_compliance"
 
 
 @pytest.mark.parametrize("design", SYNTHETIC, ids=lambda p: p.stem)
@@ -50,6 +83,15 @@ def test_every_synthetic_design_evaluates_with_physical_results(design, tmp_path
     assert ev.closed_loop["stable"]
     assert len(ev.open_loop) == len([r for p in spec.data for r in read_replays(spec.resolve(p))])
     assert all(r.R_fit > 0 and r.C_fit > 0 and r.mae > 0 for r in ev.open_loop)
+    if set(spec.lung.add) >= set(BUNDLED_EFFECTS):
+        # the bundled recordings come from the labelled lung plus exactly these hidden effects: with
+        # them in the model, the identified compliance is the truth, and the open-loop test is near
+        # the noise floor on every replay
+        truth = load_replay_label(spec.resolve(spec.lung.fit_from))
+        assert ev.lung["params"]["C"] == pytest.approx(truth, rel=0.05)
+        for row in ev.open_loop:
+            assert row.C_model == pytest.approx(row.C_label, rel=0.05)
+            assert row.mae < 0.5 * row.fit_mae  # the single compartment is visibly worse
     # every requirement reported is judged against the right side of its limit
     for r in ev.requirements:
         if r.value is not None:
@@ -57,10 +99,8 @@ def test_every_synthetic_design_evaluates_with_physical_results(design, tmp_path
 
 
 def test_failing_requirement_exits_1(tmp_path, capsys):
-    text = (PROJECT_ROOT / "designs" / "default.yaml").read_text()
-    text = text.replace("max_rise_time_s: 0.5", "max_rise_time_s: 0.001")
     spec = tmp_path / "strict.yaml"
-    spec.write_text(text.replace("bundled/", str(PROJECT_ROOT / "data") + "/"))
+    spec.write_text(QUICK_SPEC.replace("max_rise_time_s: 0.5", "max_rise_time_s: 0.001"))
     code, out, _ = run_cli(["evaluate", str(spec), "--out", str(tmp_path / "r")], capsys)
     assert code == 1
     assert "FAIL max_rise_time_s" in out

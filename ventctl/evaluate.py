@@ -17,18 +17,21 @@ import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import control
 import numpy as np
 
 from ventctl.datapaths import PROJECT_ROOT
 from ventctl.errors import SpecError, VentctlError
-from ventctl.identify.fit import fit_single_compartment
+from ventctl.identify.diagnose import diagnose
+from ventctl.identify.fit import fit, fit_single_compartment
 from ventctl.io import read_replay, read_replays
 from ventctl.metrics import closed_loop_metrics, replay_metrics
 from ventctl.physics.lung import LungModel
+from ventctl.physics.plant import Plant
 from ventctl.physics.valve import TableValve, TanhValve, ValveDynamics
 from ventctl.replay import Replay
 from ventctl.sim.closed_loop import simulate_closed_loop
-from ventctl.sim.openloop import simulate_command_driven, simulate_flow_driven
+from ventctl.sim.openloop import batch_breaths, simulate_command_driven, simulate_flow_driven
 from ventctl.sim.waveform import BreathTarget, target_batch
 from ventctl.spec import DesignSpec, load_spec
 
@@ -38,6 +41,12 @@ DEFAULT_SPEC = PROJECT_ROOT / "designs" / "default.yaml"
 SIM_NOISE_CMH2O = 0.1
 #: seed of the simulated sensor noise
 SIM_SEED = 0
+#: growth factors of IMC lambda / SIMC tau_c tried until the full-plant loop is robust
+DETUNE_FACTORS = (1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0)
+#: phase margin an automatically detuned design must reach on the full plant, deg
+DETUNE_MIN_PM_DEG = 45.0
+#: sensitivity peak an automatically detuned design must stay below on the full plant
+DETUNE_MAX_MS = 1.7
 #: summary metrics compared between prediction and measurement
 COMPARED_METRICS = ("rise_time", "overshoot", "settling_5", "ring_crossings", "l1", "sse")
 
@@ -58,6 +67,10 @@ class OpenLoopRow:
         cmH2O/(L/s), mL/cmH2O, cmH2O.
     fit_mae : float
         MAE of that flow-driven fit, cmH2O.
+    model : str
+        The design's model chain, fitted to this replay for the open-loop test.
+    C_model : float
+        Its lung compliance C (the static compliance for bases without a C), mL/cmH2O.
     mode : str
         How the open-loop replay was driven: ``"command"`` (recorded u_in through the valve) or
         ``"flow"`` (recorded flow).
@@ -74,6 +87,8 @@ class OpenLoopRow:
     C_fit: float
     P0_fit: float
     fit_mae: float
+    model: str
+    C_model: float
     mode: str
     mae: float
     mae_inspiration: float
@@ -146,19 +161,22 @@ def _clean(x):
 
 
 # ---------------------------------------------------------------------------------- stages
-def open_loop_row(replay: Replay, model=None, valve=None, r_exhale: float | None = None) -> OpenLoopRow:
-    """Fit the single compartment to ``replay`` and run the open-loop test with ``model`` (default:
-    that fit) -- command-driven when the replay carries u_in, else flow-driven."""
-    fit = fit_single_compartment(replay)
-    lung = model if model is not None else fit.model
+def open_loop_row(replay: Replay, chain: str = "single_compartment", valve=None,
+                  r_exhale: float | None = None) -> OpenLoopRow:
+    """The open-loop test of one replay: fit the single compartment (the labelled vs identified R, C
+    columns) and the design's model ``chain`` to it, and replay the recorded valve command through
+    the fitted model (command-driven; flow-driven when the replay has no command)."""
+    sc = fit_single_compartment(replay)
     kw = {} if r_exhale is None else {"r_exhale": r_exhale}
+    lung = sc.model if chain == "single_compartment" else fit(chain, replay, valve=valve, **kw).model
     if replay.u_in is not None:
         sim = simulate_command_driven(lung, replay, valve=valve, **kw)
     else:
         sim = simulate_flow_driven(lung, replay)
     return OpenLoopRow(name=Path(replay.path).name if replay.path else replay.meta.source,
-                       R_label=replay.meta.R, C_label=replay.meta.C, R_fit=fit.params["R"],
-                       C_fit=fit.params["C"], P0_fit=fit.params["P0"], fit_mae=fit.mae, mode=sim.mode,
+                       R_label=replay.meta.R, C_label=replay.meta.C, R_fit=sc.params["R"],
+                       C_fit=sc.params["C"], P0_fit=sc.params["P0"], fit_mae=sc.mae, model=lung.name,
+                       C_model=float(lung.params.get("C", lung.static_compliance() * 1000.0)), mode=sim.mode,
                        mae=sim.mae, mae_inspiration=sim.mae_inspiration, breaths=len(replay.breaths()))
 
 
@@ -171,8 +189,9 @@ def make_valve(spec: DesignSpec):
     return base
 
 
-def identify_lung(spec: DesignSpec) -> tuple[LungModel, dict, dict | None, Replay | None]:
-    """The design's lung: from its parameters, or identified from ``lung.fit_from``.
+def identify_lung(spec: DesignSpec, valve) -> tuple[LungModel, dict, dict | None, Replay | None]:
+    """The design's lung: from its parameters, or identified from ``lung.fit_from`` (and diagnosed:
+    which physical effect, if any, the model still misses).
 
     Returns ``(model, lung_info, diagnosis, replay)``.
     """
@@ -182,14 +201,19 @@ def identify_lung(spec: DesignSpec) -> tuple[LungModel, dict, dict | None, Repla
         model = LungModel.from_chain(chain, ls.params)
         return model, {"model": model.name, "source": "spec", "params": dict(model.params)}, None, None
     replay = read_replay(spec.resolve(ls.fit_from))
-    if chain != "single_compartment":
-        raise SpecError(f"{spec.path}: lung.fit_from identifies the single compartment only (model {chain!r})")
-    result = fit_single_compartment(replay)
+    result = fit(LungModel.from_chain(chain, ls.params or None), replay, valve=valve, r_exhale=spec.r_exhale)
     info = {"model": result.model.name, "source": f"fit:{Path(replay.path).name}",
             "params": dict(result.params), "stderr": dict(result.stderr), "mode": result.mode,
             "fit_mae": result.mae, "fit_rmse": result.rmse, "fit_mae_inspiration": result.mae_inspiration,
             "warnings": list(result.warnings)}
     diagnosis = None
+    if ls.diagnose:
+        # diagnose the stated model before the adopted effects: which effect is missing from it, and
+        # does the spec's `add` list include it? (Diagnosing the extended model again is
+        # `ventctl diagnose FILE --model CHAIN`: each further candidate is a nonlinear fit.)
+        d = diagnose(replay, LungModel.from_chain(ls.model, ls.params or None), valve=valve, r_exhale=spec.r_exhale)
+        diagnosis = dict(d.to_dict(), diagnosed_model=ls.model, adopted=list(ls.add),
+                         recommendation_adopted=d.recommended in ls.add or (d.recommended == "none" and not ls.add))
     return result.model, info, diagnosis, replay
 
 
@@ -208,6 +232,40 @@ def build_targets(spec: DesignSpec) -> tuple[np.ndarray, np.ndarray, np.ndarray]
     pips = np.repeat(np.asarray(t.pip, dtype=float), t.breaths)
     target, u_out = target_batch(t.peep, pips, t.ti, t.ramp, bt.n_steps(spec.dt), spec.dt)
     return target, u_out, pips
+
+
+def robust_design(spec: DesignSpec, method: str, lung: LungModel, valve, u0: float, R_eff: float, C_eff: float):
+    """An analytic design (``tuning.design``) on the single-compartment-like plant (R_eff, C_eff),
+    checked on the whole linearised plant (every effect: circuit compliance, Rohrer, delays) at the
+    design point, and detuned until it is robust there.
+
+    With no ``closed_loop_time_constant`` in the spec, IMC's lambda / SIMC's tau_c start at their
+    defaults and grow by the factors :data:`DETUNE_FACTORS` until the full-plant loop is stable with
+    phase margin >= :data:`DETUNE_MIN_PM_DEG` and ``Ms <=`` :data:`DETUNE_MAX_MS` (the effects the
+    simple model omits add lag: a circuit compliance's ``R Ct`` acts like extra delay). Returns
+    ``(design, full-plant margins, factor)``; the last candidate if none meets the bounds.
+    """
+    from ventctl.control import tuning
+
+    c = spec.controller
+    plant = tuning.linearize(R_eff, C_eff, u0, spec.dt, valve)
+    p_full = linearised_plant(lung, valve, u0, _p_mid(spec))
+    key, default = {"imc": ("lam", tuning.LAMBDA_THETA * spec.dt),
+                    "simc": ("tau_c", tuning.TAU_C_THETA * spec.dt)}.get(method, (None, None))
+    given = c.tuning.closed_loop_time_constant
+    factors = DETUNE_FACTORS if (key and given is None) else (1.0,)
+    for factor in factors:
+        kw = {} if key is None else {key: (given if given is not None else default) * factor}
+        d = tuning.design(method, plant, **kw)
+        m = tuning.margins(sampled_loop(p_full, d.gains(), spec.dt))
+        if m.stable and m.phase_margin_deg >= DETUNE_MIN_PM_DEG and m.ms <= DETUNE_MAX_MS:
+            break
+    return d, m, factor
+
+
+def _p_mid(spec: DesignSpec) -> float:
+    """Pressure half-way up the mean target step, cmH2O: where the rise is linearised."""
+    return spec.target.peep + 0.5 * (float(np.mean(spec.target.pip)) - spec.target.peep)
 
 
 def build_controller(spec: DesignSpec, lung: LungModel, valve, target, u_out):
@@ -243,18 +301,17 @@ def build_controller(spec: DesignSpec, lung: LungModel, valve, target, u_out):
     if c.gains is not None:
         kp, ki, kd = c.gains.kp, c.gains.ki, c.gains.kd
     elif method in tuning.METHODS:
-        kw = {}
-        if c.tuning.closed_loop_time_constant is not None:
-            kw = {"imc": {"lam": c.tuning.closed_loop_time_constant},
-                  "simc": {"tau_c": c.tuning.closed_loop_time_constant}}.get(method, {})
-        d = tuning.design(method, tuning.linearize(R_eff, C_eff, u0, spec.dt, valve), **kw)
+        d, m, factor = robust_design(spec, method, lung, valve, u0, R_eff, C_eff)
         kp, ki, kd = d.kp, d.ki, d.kd
-        info["design"] = {"params": d.params, "predicted": d.predicted}
+        info["design"] = {"params": d.params, "predicted": d.predicted, "detune_factor": factor,
+                          "margins_full_plant_at_design_point": m.to_dict()}
     elif method in ("grid", "search"):
         from ventctl.control import search
 
+        # candidates run on the design's own lung (every effect), behind the valve inverse if asked
         sc = search.Scenario(R=R_eff, C=C_eff, peep=spec.target.peep, pips=tuple(spec.target.pip),
-                             ti=spec.target.ti, rr=spec.target.rr, dt=spec.dt)
+                             ti=spec.target.ti, rr=spec.target.rr, dt=spec.dt, lung=lung,
+                             ff_gain=float(valve.gain(u0)) if c.feedforward else None)
         grid = search.grid_search(sc, valve=valve, u0=u0)
         res = grid if method == "grid" else search.optimise(sc, grid=grid, valve=valve, u0=u0)
         kp, ki, kd = res.best["kp"], res.best["ki"], res.best.get("kd", 0.0)
@@ -271,31 +328,94 @@ def build_controller(spec: DesignSpec, lung: LungModel, valve, target, u_out):
     return PID(kp=kp, ki=ki, kd=kd, dt=spec.dt, b=c.setpoint_weight, bias=c.bias), info
 
 
-def operating_points(spec: DesignSpec, lung: LungModel, valve, gains_at) -> list[dict]:
-    """Valve gain, effective R and C, and (for a PID) the loop's margins at every operating point.
+def linearised_plant(lung: LungModel, valve, u0: float, pressure: float):
+    """The whole plant (valve + every effect of the lung) linearised at command ``u0`` (%) on the rise
+    through ``pressure`` (cmH2O): a ``control.StateSpace`` from u_in (%) to P (cmH2O), exact CasADi
+    Jacobian (:meth:`ventctl.physics.plant.Plant.linearize`)."""
+    plant = Plant(lung, valve)
+    return plant.linearize(plant.operating_point(u0, pressure=pressure))
 
-    ``gains_at(u0)`` gives the PID gains in force at command u0 (%) as a dict kp, ki, kd (None: no
-    PID, e.g. an MPC)."""
+
+def sampled_loop(P, gains: dict, dt: float, scale: float = 1.0):
+    """``L(z) = K(z) z^-1 scale P(z)``: the PID (exactly as implemented), the one-sample computation
+    delay and the zoh-sampled plant."""
     from ventctl.control import tuning
 
+    Pz = control.ss2tf(control.c2d(P, dt, method="zoh")) * scale
+    z1 = control.TransferFunction([1], [1, 0], dt)
+    return control.minreal(tuning.controller_tf(gains["kp"], gains["ki"], gains["kd"], dt) * z1 * Pz, verbose=False)
+
+
+def operating_points(spec: DesignSpec, lung: LungModel, valve, gains_at, feedforward_u0: float | None = None) -> list[dict]:
+    """Valve gain, effective R and C, and (for a PID) the margins of the loop on the whole linearised
+    plant (every effect of the model) at every operating point.
+
+    ``gains_at(u0)`` gives the PID gains in force at command u0 (%) as a dict kp, ki, kd (None: no PID,
+    e.g. an MPC). With valve feed-forward (``feedforward_u0``: the design point) the controller's flow
+    demand passes the valve's inverse, so the loop sees the valve gain of the design point at every
+    operating point: the plant is scaled by ``g(u0_design) / g(u0)``.
+    """
+    from ventctl.control import tuning
+
+    p_mid = _p_mid(spec)
     out = []
     for u0 in spec.operating_points:
         q = float(valve.flow(u0))
+        g = float(valve.gain(u0))
         R_eff, C_eff = effective_rc(lung, q)
-        row = {"u_in": u0, "valve_flow": q, "valve_gain": float(valve.gain(u0)), "R_eff": R_eff, "C_eff": C_eff}
+        row = {"u_in": u0, "valve_flow": q, "valve_gain": g, "R_eff": R_eff, "C_eff": C_eff,
+               "linearised_at_pressure": p_mid}
         gains = gains_at(u0) if gains_at is not None else None
         if gains is not None:
             row["gains"] = gains
+            scale = 1.0 if feedforward_u0 is None else float(valve.gain(feedforward_u0)) / g if g > 0 else 0.0
             try:
-                plant = tuning.linearize(R_eff, C_eff, u0, spec.dt, valve)
+                if g <= 0:
+                    raise VentctlError(f"the valve is closed or saturated at u_in = {u0:g} %: no linear plant")
+                L = sampled_loop(linearised_plant(lung, valve, u0, p_mid), gains, spec.dt, scale)
             except VentctlError as e:
                 row["margins"] = None
                 row["note"] = str(e)
             else:
-                m, pred = tuning.analyse(gains["kp"], gains["ki"], gains["kd"], plant)
-                row["margins"] = m.to_dict() if hasattr(m, "to_dict") else asdict(m)
-                row["predicted_step"] = pred
+                row["margins"] = tuning.margins(L).to_dict()
         out.append(row)
+    return out
+
+
+def recorded_loop_comparison(replay: Replay, models: dict, valve, r_exhale: float, peep: float) -> dict | None:
+    """Closed-loop prediction of a recording made by a known controller.
+
+    When the replay carries each breath's PI controller (:data:`ventctl.synth.CONTROLLER_COLUMNS`:
+    gains, bias, command excitation), every breath is simulated again on each of ``models`` (name ->
+    LungModel) with that same controller and target, and its predicted metrics are compared with the
+    measured ones breath by breath. Returns None for recordings without a known controller.
+    """
+    from ventctl.control.pid import PID
+    from ventctl.synth import CONTROLLER_COLUMNS
+
+    cols = replay.extra_columns
+    if not all(c in cols for c in CONTROLLER_COLUMNS) or replay.target is None or replay.breath_id is None:
+        return None
+    idx, valid = batch_breaths(replay)
+    if not valid.all():  # breaths of unequal length: not a synthetic PID-grid recording
+        return None
+    kp, ki, bias, exc = (np.asarray(cols[c], float) for c in CONTROLLER_COLUMNS)
+    first = idx[:, 0]
+    u_out = replay.u_out[idx] if replay.u_out is not None else (~replay.inspiration()[idx]).astype(float)
+    pid = PID(kp=kp[first], ki=ki[first], kd=np.zeros(len(first)), dt=replay.dt, bias=bias[first])
+    measured = replay_metrics(replay)
+    out = {"breaths": int(len(first)), "models": {}}
+    for name, lung in models.items():
+        res = simulate_closed_loop(lung, pid, replay.target[idx], u_out, replay.dt, valve=valve, peep=peep,
+                                   r_exhale=r_exhale, u_excitation=exc[idx])
+        pred = closed_loop_metrics(res)
+        row = {}
+        for k in ("overshoot", "rise_time", "settling_5", "l1"):
+            d = np.asarray(pred.values[k], float) - np.asarray(measured.values[k], float)
+            d = d[np.isfinite(d)]
+            row[f"{k}_mean_abs_error"] = float(np.mean(np.abs(d))) if d.size else None
+        row["pressure_mae"] = float(np.nanmean(np.abs(res.pressure - replay.pressure[idx])))
+        out["models"][name] = row
     return out
 
 
@@ -353,15 +473,17 @@ def evaluate(spec: DesignSpec | str | Path | None = None, progress=None) -> Eval
     replays = [r for p in spec.data for r in read_replays(spec.resolve(p))]
     tick("lung")
     valve = make_valve(spec)
-    lung, lung_info, diagnosis, fit_replay = identify_lung(spec)
+    lung, lung_info, diagnosis, fit_replay = identify_lung(spec, valve)
     tick("open-loop test")
-    open_loop = [open_loop_row(r, None, valve, spec.r_exhale) for r in replays]
+    chain = lung.name if spec.lung.fit_from else "+".join([spec.lung.model, *spec.lung.add])
+    open_loop = [open_loop_row(r, chain, valve, spec.r_exhale) for r in replays]
     tick("controller")
     target, u_out, pips = build_targets(spec)
     ctrl, ctrl_info = build_controller(spec, lung, valve, target, u_out)
     gains = ctrl_info.get("gains")
     gains_at = ctrl_info.pop("gains_at", None) or ((lambda u: gains) if gains else None)
-    ops = operating_points(spec, lung, valve, gains_at)
+    ops = operating_points(spec, lung, valve, gains_at,
+                           ctrl_info["operating_point_u_in"] if ctrl_info.get("feedforward") else None)
     tick("closed loop")
     res = simulate_closed_loop(lung, ctrl, target, u_out, spec.dt, valve=valve, peep=spec.target.peep,
                                r_exhale=spec.r_exhale, noise_std=SIM_NOISE_CMH2O,
@@ -378,11 +500,17 @@ def evaluate(spec: DesignSpec | str | Path | None = None, progress=None) -> Eval
               "by_pip": {f"{p:g}": _summary_rows([b for b in per_breath if b["target_pip"] == p])
                          for p in spec.target.pip}}
     comparison = []
+    models = {lung.name: lung}
+    if lung.name != "single_compartment" and fit_replay is not None:
+        models["single_compartment"] = fit_single_compartment(fit_replay).model
     for r in replays:
         measured = replay_metrics(r).summary()
-        comparison.append({"replay": Path(r.path).name,
-                           "measured": {k: measured[k]["mean"] for k in COMPARED_METRICS},
-                           "predicted": {k: closed["summary"][k]["mean"] for k in COMPARED_METRICS}})
+        row = {"replay": Path(r.path).name,
+               "measured": {k: measured[k]["mean"] for k in COMPARED_METRICS},
+               "predicted": {k: closed["summary"][k]["mean"] for k in COMPARED_METRICS}}
+        if fit_replay is not None and r.path == fit_replay.path:
+            row["recorded_loop"] = recorded_loop_comparison(r, models, valve, spec.r_exhale, spec.target.peep)
+        comparison.append(row)
     reqs = check_requirements(spec, closed, ops, open_loop)
     ev = Evaluation(spec_name=spec.name, spec_path=str(spec.path), lung=lung_info, diagnosis=diagnosis,
                     open_loop=open_loop, operating_points=ops, controller=ctrl_info, closed_loop=closed,

@@ -1,9 +1,10 @@
 """Synthetic recordings: a reference lung under a PI controller, like the thesis's PID-grid recordings.
 
 The reference lung is the single compartment (R, C) plus optional physical effects (``effects`` and
-their parameters), simulated by the same model code as everything else: a linear single compartment by
-the fast closed-loop simulator, any other model by the CasADi RK4 closed loop
-(:mod:`ventctl.sim.closed_loop_rk4`). The recorded file never says which effects were present.
+their parameters), simulated in closed loop by the same model code as everything else
+(:func:`ventctl.sim.closed_loop.simulate_closed_loop`). The recorded file never says which effects
+were present; it does carry each breath's controller (:data:`CONTROLLER_COLUMNS`), as a real test log
+would, so that a model's closed-loop prediction can be checked breath by breath.
 
 Each breath runs its own PI controller (random gains around a stable range), its own PIP target, and a
 random piecewise-constant excitation on the valve command, so that resistance and compliance are
@@ -23,7 +24,6 @@ from ventctl.errors import ModelError
 from ventctl.physics.lung import LungModel, SingleCompartment
 from ventctl.replay import Replay, ReplayMeta
 from ventctl.sim.closed_loop import simulate_closed_loop
-from ventctl.sim.closed_loop_rk4 import simulate_closed_loop_rk4
 from ventctl.sim.openloop import R_EXHALE_DEFAULT
 from ventctl.sim.waveform import BreathTarget, target_batch
 
@@ -33,6 +33,9 @@ QUICKLUNG_R = (5.0, 20.0, 50.0)
 QUICKLUNG_C = (10.0, 20.0, 50.0)
 #: resistance that sets how the synthetic PI gains shrink with R, cmH2O/(L/s)
 GAIN_SCALE_R = 5.0
+#: extra columns naming each breath's PI controller: kp %/cmH2O, ki %/(cmH2O s), bias %, and the
+#: command excitation added to its output during inspiration, %
+CONTROLLER_COLUMNS = ("pi_kp", "pi_ki", "pi_bias", "u_excitation")
 #: decimals the recorded pressure is rounded to (sensor resolution 0.001 cmH2O)
 PRESSURE_DECIMALS = 3
 #: decimals the recorded flow is rounded to (sensor resolution 0.0001 L/s)
@@ -176,9 +179,7 @@ def synthesize(cfg: SynthConfig, lung=None) -> Replay:
     hold = max(1, int(round(cfg.excitation_hold / cfg.dt)))
     levels = rng.normal(0.0, cfg.excitation_std, size=(nb, -(-n // hold)))
     excitation = np.repeat(levels, hold, axis=1)[:, :n]
-    plain = lung.name == "single_compartment"
-    loop = simulate_closed_loop if plain else simulate_closed_loop_rk4
-    res = loop(lung, pid, target, u_out, cfg.dt, peep=cfg.peep, r_exhale=cfg.r_exhale,
+    res = simulate_closed_loop(lung, pid, target, u_out, cfg.dt, peep=cfg.peep, r_exhale=cfg.r_exhale,
                                u_excitation=excitation, noise_std=cfg.pressure_noise, rng=rng)
     if not res.stable.all():
         raise ValueError("the synthetic closed loop diverged; narrow kp_range/ki_range")
@@ -194,6 +195,12 @@ def synthesize(cfg: SynthConfig, lung=None) -> Replay:
         u_in=np.round(res.u_in, COMMAND_DECIMALS).ravel(),
         u_out=u_out.ravel(),
         breath_id=np.repeat(np.arange(nb), n),
+        # the controller that made each breath: with these a closed-loop prediction replays the
+        # recording's own loop (:func:`ventctl.evaluate.recorded_loop_comparison`)
+        extra_columns={CONTROLLER_COLUMNS[0]: np.repeat(np.round(pid.kp, 6), n),
+                       CONTROLLER_COLUMNS[1]: np.repeat(np.round(pid.ki, 6), n),
+                       CONTROLLER_COLUMNS[2]: np.repeat(np.round(pid.bias, 6), n),
+                       CONTROLLER_COLUMNS[3]: np.round(excitation, COMMAND_DECIMALS).ravel()},
         meta=meta, format="canonical",
     )
 

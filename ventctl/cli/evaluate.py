@@ -47,6 +47,12 @@ def print_evaluation(ev, console: Console, out_dir) -> None:
         t.add_row(p, _num(s["rise_time"]), _num(s["overshoot"]), _num(s["settling_5"]), _num(s["sse"]),
                   _num(s["ring_crossings"]), _num(s["l1"]))
     console.print(t)
+    for c in ev.comparison:
+        rl = c.get("recorded_loop")
+        for m, v in (rl or {}).get("models", {}).items():
+            console.print(f"recorded loop of {c['replay']} predicted by {m}: overshoot error "
+                          f"{_num(v['overshoot_mean_abs_error'])} points, rise-time error {_num(v['rise_time_mean_abs_error'])} s, "
+                          f"pressure MAE {_num(v['pressure_mae'])} cmH2O")
     for r in ev.requirements:
         verdict = "[green]PASS[/green]" if r.passed else "[red]FAIL[/red]"
         console.print(f"{verdict} {r.name}: {_num(r.value)} {r.unit} (limit {r.limit:g}; {r.detail})")

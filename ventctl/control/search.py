@@ -71,6 +71,12 @@ class Scenario:
         Inspiratory time s, respiratory rate 1/min.
     dt : float
         Control period, s.
+    lung : LungModel, optional
+        The plant's lung when it is more than the single compartment (R, C) -- e.g. an identified
+        model with Rohrer resistance and circuit compliance; R and C still set the linearisation.
+    ff_gain : float, optional
+        Run every candidate behind the valve's inverse characteristic (feed-forward), with its gains
+        scaled by this valve gain, (L/s)/% (the design point's): gains stay in command units.
     """
 
     R: float
@@ -80,6 +86,8 @@ class Scenario:
     ti: float = 1.0
     rr: float = 20.0
     dt: float = 0.03
+    lung: object = None
+    ff_gain: float | None = None
 
     @property
     def n_steps(self) -> int:
@@ -116,10 +124,13 @@ def evaluate(sc: Scenario, kp, ki, kd=None, valve=None, bias: float = 0.0) -> Sc
     kd = np.zeros_like(kp) if kd is None else np.atleast_1d(np.asarray(kd, float))
     kp, ki, kd = np.broadcast_arrays(kp, ki, kd)
     nc, nb = len(kp), len(sc.pips)
-    lung = SingleCompartment(sc.R, sc.C, P0=sc.peep)
+    lung = sc.lung if sc.lung is not None else SingleCompartment(sc.R, sc.C, P0=sc.peep)
+    valve = valve or TanhValve()
     tg, uo = target_batch(sc.peep, np.tile(np.asarray(sc.pips, float), nc), sc.ti, 0.0, sc.n_steps, sc.dt)
-    pid = PID(kp=np.repeat(kp, nb), ki=np.repeat(ki, nb), kd=np.repeat(kd, nb), dt=sc.dt, bias=bias)
-    res = simulate_closed_loop(lung, pid, tg, uo, sc.dt, valve=valve or TanhValve(), peep=sc.peep)
+    g = 1.0 if sc.ff_gain is None else float(sc.ff_gain)
+    pid = PID(kp=g * np.repeat(kp, nb), ki=g * np.repeat(ki, nb), kd=g * np.repeat(kd, nb), dt=sc.dt, bias=bias,
+              valve=valve if sc.ff_gain is not None else None)
+    res = simulate_closed_loop(lung, pid, tg, uo, sc.dt, valve=valve, peep=sc.peep)
     m = closed_loop_metrics(res)
     insp = uo < 0.5
     du = np.abs(np.diff(res.u_in, axis=1, prepend=0.0))

@@ -189,6 +189,16 @@ def build_report(ev) -> Report:
         rep.table(["replay"] + [f"{k} meas/pred" for k in keys],
                   [[c["replay"]] + [f"{_f(c['measured'][k])} / {_f(c['predicted'][k])}" for k in keys]
                    for c in ev.comparison])
+        for c in ev.comparison:
+            rl = c.get("recorded_loop")
+            if not rl:
+                continue
+            rep.heading(f"Closed-loop prediction of the recording's own controller ({c['replay']}, {rl['breaths']} breaths)")
+            rep.text("Each recorded breath simulated again with the PI gains, bias and excitation that made it, on each "
+                     "model; mean absolute error of the predicted per-breath metrics against the measured ones.")
+            cols = ["overshoot_mean_abs_error", "rise_time_mean_abs_error", "l1_mean_abs_error", "pressure_mae"]
+            rep.table(["model", "overshoot error (points)", "rise time error (s)", "L1 error (cmH2O s)", "pressure MAE (cmH2O)"],
+                      [[m] + [v.get(k) for k in cols] for m, v in rl["models"].items()])
     return rep
 
 

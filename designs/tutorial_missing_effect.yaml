@@ -1,0 +1,20 @@
+# The missing-effect tutorial (docs/tutorial.md): a QuickLung R50/C20 recording whose resistor is an
+# orifice and whose tubing holds gas. The single compartment fails on it; the diagnosis finds the tubing
+# compliance, then the orifice; with both added, the model predicts the recording's own closed loop
+# breath by breath, and the PI is tuned by search on that model.
+name: tutorial - QuickLung R50 C20 with its missing effects added
+dt: 0.03
+lung:
+  model: single_compartment
+  add: [circuit_compliance, rohrer_resistance]
+  fit_from: bundled/quicklung_R50_C20.csv
+operating_points: [35, 40, 45]
+target: {peep: 5, pip: [15, 25, 35], ti: 1.0, rr: 20, breaths: 2}
+controller:
+  type: pid
+  tuning: {method: search, operating_point: 40}
+  feedforward: true
+data: [bundled/quicklung_R50_C20.csv]
+requirements:
+  max_open_loop_mae: 0.5
+  max_l1_loss: 5.0
