@@ -50,6 +50,13 @@ def main(argv=None) -> int:
             results.append(d)
         print(f"[{name}] {time.perf_counter() - t:.1f} s", file=sys.stderr)
     out = {"machine": machine(), "quick": args.quick, "total_s": time.perf_counter() - t0, "results": results}
+    if args.only and Path(args.out).exists():
+        # a partial run replaces its own modules' entries and keeps the others
+        old = json.loads(Path(args.out).read_text())
+        ran = {d["module"] for d in results}
+        out["results"] = [d for d in old.get("results", []) if d.get("module") not in ran] + results
+        out["partial_runs"] = old.get("partial_runs", []) + [{"only": args.only, "machine": out["machine"]}]
+        out["total_s"] = old.get("total_s")
     if not args.quick:
         tmp = Path(args.out).with_suffix(".tmp")
         tmp.write_text(json.dumps(out, indent=2, default=float) + "\n")

@@ -21,3 +21,20 @@ def respiraworks(data_dir) -> Path:
     if rw is None:
         pytest.skip(f"no RespiraWorks .dat files under {data_dir}")
     return rw
+
+
+#: a design with a given lung (no fit): quick to evaluate
+QUICK_SPEC = """\
+name: quick
+lung: {model: single_compartment, params: {R: 20, C: 20, P0: 5}}
+target: {peep: 5, pip: [25], breaths: 1}
+controller: {type: pid, tuning: {method: simc, operating_point: 40}, feedforward: true}
+data: [bundled/quicklung_R20_C20.csv]
+requirements: {max_rise_time_s: 0.5}
+"""
+
+
+@pytest.fixture()
+def quick_spec_text() -> str:
+    """YAML text of a small design spec that evaluates in a second or two."""
+    return QUICK_SPEC

@@ -15,14 +15,6 @@ from ventctl.spec import load_spec
 
 DESIGNS = sorted((PROJECT_ROOT / "designs").glob("*.yaml"))
 SYNTHETIC = [d for d in DESIGNS if "realdata/" not in d.read_text() and d.stem != "default"]
-#: a design with a given lung (no fit): quick to evaluate
-QUICK_SPEC = """\
-name: quick
-lung: {model: single_compartment, params: {R: 20, C: 20, P0: 5}}
-target: {peep: 5, pip: [25], breaths: 1}
-controller: {type: pid, tuning: {method: simc, operating_point: 40}, feedforward: true}
-requirements: {max_rise_time_s: 0.5}
-"""
 
 
 def load_replay_label(path) -> float:
@@ -59,9 +51,9 @@ def test_default_evaluate_writes_report_and_is_deterministic(default_runs):
     assert html.count("data:image/png;base64,") == 3
 
 
-def test_json_is_one_object_and_matches_file(tmp_path, capsys):
+def test_json_is_one_object_and_matches_file(tmp_path, capsys, quick_spec_text):
     spec = tmp_path / "quick.yaml"
-    spec.write_text(QUICK_SPEC)
+    spec.write_text(quick_spec_text)
     code, out, _ = run_cli(["evaluate", str(spec), "--json", "--out", str(tmp_path / "r")], capsys)
     d = json.loads(out)
     assert d == json.loads((tmp_path / "r" / "results.json").read_text())
@@ -98,9 +90,9 @@ def test_every_synthetic_design_evaluates_with_physical_results(design, tmp_path
             assert r.passed == ((r.value >= r.limit) if r.name.startswith("min_") else (r.value <= r.limit))
 
 
-def test_failing_requirement_exits_1(tmp_path, capsys):
+def test_failing_requirement_exits_1(tmp_path, capsys, quick_spec_text):
     spec = tmp_path / "strict.yaml"
-    spec.write_text(QUICK_SPEC.replace("max_rise_time_s: 0.5", "max_rise_time_s: 0.001"))
+    spec.write_text(quick_spec_text.replace("max_rise_time_s: 0.5", "max_rise_time_s: 0.001"))
     code, out, _ = run_cli(["evaluate", str(spec), "--out", str(tmp_path / "r")], capsys)
     assert code == 1
     assert "FAIL max_rise_time_s" in out

@@ -164,18 +164,9 @@ def test_leak_dc_gain(G):
 
 
 # ------------------------------------------------------------------ output: atomic and concurrent
-QUICK_SPEC = """\
-name: quick
-lung: {model: single_compartment, params: {R: 20, C: 20, P0: 5}}
-target: {peep: 5, pip: [25], breaths: 1}
-controller: {type: pid, tuning: {method: simc, operating_point: 40}, feedforward: true}
-data: [bundled/quicklung_R20_C20.csv]
-"""
-
-
-def test_two_evaluates_into_different_directories_at_once(tmp_path):
+def test_two_evaluates_into_different_directories_at_once(tmp_path, quick_spec_text):
     spec = tmp_path / "quick.yaml"
-    spec.write_text(QUICK_SPEC)
+    spec.write_text(quick_spec_text)
     outs = [tmp_path / "a", tmp_path / "b"]
     procs = [subprocess.Popen([sys.executable, "-c", "from ventctl.cli import main; main()", "evaluate", str(spec),
                                "--json", "--out", str(o)], stdout=subprocess.PIPE, stderr=subprocess.PIPE) for o in outs]

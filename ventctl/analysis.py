@@ -50,11 +50,11 @@ def bode_figure(design: Design):
     return fig_bode(_as_evaluation(design))
 
 
-def step_figure(design: Design):
-    """Closed-loop breaths of the design on its lung (one per PIP level) with rise, peak and settling
-    marked, and the valve command."""
+def simulate(design: Design):
+    """The design's closed loop on its own lung over the spec's target breaths (noise-free).
+
+    Returns ``(ClosedLoopResult, per-breath metrics as dicts with target_pip)``."""
     from ventctl.metrics import closed_loop_metrics
-    from ventctl.report.evaluation import fig_closed_loop
     from ventctl.sim.closed_loop import simulate_closed_loop
 
     spec = design.spec
@@ -62,6 +62,15 @@ def step_figure(design: Design):
     res = simulate_closed_loop(design.lung, design.controller, target, u_out, spec.dt, valve=design.valve,
                                peep=spec.target.peep, r_exhale=spec.r_exhale)
     per_breath = [dict(b.to_dict(), target_pip=float(p)) for b, p in zip(closed_loop_metrics(res).breaths(), pips)]
+    return res, per_breath
+
+
+def step_figure(design: Design):
+    """Closed-loop breaths of the design on its lung (one per PIP level) with rise, peak and settling
+    marked, and the valve command. Returns ``(figure, per-breath metrics)``."""
+    from ventctl.report.evaluation import fig_closed_loop
+
+    res, per_breath = simulate(design)
     ev = _as_evaluation(design, closed_loop={"per_breath": per_breath}, res=res)
     return fig_closed_loop(ev), per_breath
 
@@ -117,4 +126,4 @@ def margins_table(design: Design) -> list[dict]:
     return out
 
 
-__all__ = ["Design", "bode_figure", "compare_models_figure", "load_design", "margins_table", "step_figure"]
+__all__ = ["Design", "bode_figure", "compare_models_figure", "load_design", "margins_table", "simulate", "step_figure"]

@@ -202,10 +202,7 @@ def identify_lung(spec: DesignSpec, valve) -> tuple[LungModel, dict, dict | None
         return model, {"model": model.name, "source": "spec", "params": dict(model.params)}, None, None
     replay = read_replay(spec.resolve(ls.fit_from))
     result = fit(LungModel.from_chain(chain, ls.params or None), replay, valve=valve, r_exhale=spec.r_exhale)
-    info = {"model": result.model.name, "source": f"fit:{Path(replay.path).name}",
-            "params": dict(result.params), "stderr": dict(result.stderr), "mode": result.mode,
-            "fit_mae": result.mae, "fit_rmse": result.rmse, "fit_mae_inspiration": result.mae_inspiration,
-            "warnings": list(result.warnings)}
+    info = {"source": f"fit:{Path(replay.path).name}", **result.to_dict()}
     diagnosis = None
     if ls.diagnose:
         # diagnose the stated model before the adopted effects: which effect is missing from it, and

@@ -85,6 +85,75 @@ def tune_doc(R: float, C: float, method: str, dt: float, peep: float, pips, u0: 
     return _clean(doc)
 
 
+def _needs_design(path: str) -> bool:
+    """Specs beyond the single compartment with given R and C (a fitted lung, effects, an MPC, a
+    schedule) are tuned through the design pipeline (:func:`ventctl.analysis.load_design`)."""
+    from ventctl.spec import load_spec
+
+    sp = load_spec(path)
+    return (sp.lung.fit_from is not None or sp.lung.model != "single_compartment" or bool(sp.lung.add)
+            or sp.controller.type != "pid")
+
+
+def design_doc(spec, R, C, method, peep, pips, dt) -> dict:
+    """Tune through the design pipeline (any lung, PID tunings, scheduled PID or MPC) and simulate its
+    closed loop: ``{"method", "gains", "margins", "metrics", ...}``."""
+    from ventctl.analysis import load_design, simulate
+    from ventctl.spec import DesignSpec, load_spec
+
+    if spec is not None:
+        sp = load_spec(spec)
+        d = sp.model_dump()
+    else:
+        if R is None or C is None:
+            raise click.UsageError("give a SPEC file or both --R and --C")
+        d = {"name": f"tune R{R:g} C{C:g}", "lung": {"model": "single_compartment", "params": {"R": R, "C": C, "P0": peep or 5.0}},
+             "controller": {"type": "pid", "tuning": {"method": "simc"}}}
+    if method == "mpc":
+        d["controller"] = {"type": "mpc", "horizon": d["controller"].get("horizon", 30)}
+    elif method is not None:
+        d["controller"]["tuning"] = {**(d["controller"].get("tuning") or {}), "method": method}
+        d["controller"]["gains"] = None
+    if peep is not None:
+        d.setdefault("target", {})["peep"] = peep
+    if pips:
+        d.setdefault("target", {})["pip"] = list(pips)
+    if dt is not None:
+        d["dt"] = dt
+    sp2 = DesignSpec.model_validate(d)
+    if spec is not None:
+        sp2._path = sp.path
+    design = load_design(sp2)
+    res, breaths = simulate(design)
+    ops = design.operating_points
+    def mean(k):
+        vals = [b[k] for b in breaths if b.get(k) is not None]
+        return float(np.mean(vals)) if vals else None
+
+    metrics = {k: mean(k) for k in ("l1", "overshoot", "rise_time", "settling_5", "ring_crossings", "sse")}
+    metrics["stable"] = bool(res.stable.all())
+    return _clean({"method": "mpc" if design.info["type"] == "mpc" else design.info.get("method"),
+                   "gains": design.info.get("gains"),
+                   "margins": {f"{op['u_in']:g}": op.get("margins") for op in ops},
+                   "metrics": metrics, "lung": design.lung.name, "params": dict(design.lung.params)})
+
+
+def _print_design_doc(doc: dict, as_json: bool) -> None:
+    if as_json:
+        click.echo(json.dumps(doc, allow_nan=False))
+        return
+    g = doc["gains"]
+    click.echo(f"method {doc['method']} on {doc['lung']}" +
+               (f": kp {g['kp']:.4g} %/cmH2O, ki {g['ki']:.4g} %/(cmH2O s), kd {g['kd']:.4g} % s/cmH2O" if g else ""))
+    for u, m in doc["margins"].items():
+        if m:
+            click.echo(f"margins at u_in {u} %: {'stable' if m['stable'] else 'UNSTABLE'}, PM {m['phase_margin_deg']} deg, "
+                       f"GM {m['gain_margin_db']} dB, Ms {m['ms']}")
+    mt = doc["metrics"]
+    click.echo(f"closed loop: {'stable' if mt['stable'] else 'UNSTABLE'}, L1 {mt['l1']} cmH2O s, overshoot {mt['overshoot']} %, "
+               f"rise {mt['rise_time']} s, ringing {mt['ring_crossings']} crossings")
+
+
 def _from_spec(path: str) -> dict:
     from ventctl.spec import load_spec
 
@@ -115,7 +184,8 @@ def _from_spec(path: str) -> dict:
 @click.argument("spec", required=False, type=click.Path(dir_okay=False))
 @click.option("--R", "R", type=float, default=None, help="Resistance, cmH2O/(L/s).")
 @click.option("--C", "C", type=float, default=None, help="Compliance, mL/cmH2O.")
-@click.option("--method", type=click.Choice(METHODS), default=None, help="Tuning method (default simc).")
+@click.option("--method", type=click.Choice((*METHODS, "mpc")), default=None,
+              help="Tuning method (default simc); mpc: the OSQP MPC instead of a PID.")
 @click.option("--peep", type=float, default=None, help="PEEP, cmH2O (default 5).")
 @click.option("--pip", "pip", type=float, multiple=True, help="PIP of the scored breaths, cmH2O (repeatable; default 15..35).")
 @click.option("--dt", type=float, default=None, help="Control period, s (default 0.03).")
@@ -130,6 +200,10 @@ def tune(spec, R, C, method, peep, pip, dt, u0, tau, kp, ki, kd, as_json):
     --R/--C) and print gains, margins of the loop linearised at u0 (gain, phase, delay, disk, Ms) and
     metrics: the linear prediction and the nonlinear closed loop over the scored breaths. With
     --kp/--ki/--kd the given gains are analysed; an unstable gain set is reported as unstable."""
+    if method == "mpc" or (spec is not None and _needs_design(spec)):
+        doc = design_doc(spec, R, C, method, peep, pip, dt)
+        _print_design_doc(doc, as_json)
+        return
     cfg = {"R": None, "C": None, "dt": 0.03, "peep": 5.0, "pips": list(np.linspace(15.0, 35.0, 5)), "ti": 1.0,
            "rr": 20.0, "u0": U0_DEFAULT_PCT, "method": "simc", "tau": None}
     if spec is not None:

@@ -299,8 +299,12 @@ def command_driven_batch(lung: LungModel, q_valve: np.ndarray, u_out: np.ndarray
 
 
 def _score(replay: Replay, y: np.ndarray, idx: np.ndarray, valid: np.ndarray, mode: str) -> OpenLoopResult:
-    p = np.empty(len(replay))
-    p[idx[valid]] = y[valid]
+    n = len(replay)
+    if valid.all() and idx.size == n and idx[0, 0] == 0 and np.all(np.diff(idx.ravel()) == 1):
+        p = y.ravel()  # equal-length breaths laid end to end: the batch is the record
+    else:
+        p = np.empty(n)
+        p[idx[valid]] = y[valid]
     err = np.abs(p - replay.pressure)
     insp = replay.inspiration()
     bidx = replay.breath_index()
