@@ -1,7 +1,6 @@
 """ventctl metrics / tune, on real RespiraWorks recordings and on bad input."""
 
 import json
-import sys
 from pathlib import Path
 
 import numpy as np

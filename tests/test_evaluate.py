@@ -2,7 +2,6 @@
 requirements, and the numbers agree with the physics they come from."""
 
 import json
-from pathlib import Path
 
 import pytest
 

@@ -8,9 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
 
-from ventctl.evaluate import build_controller, build_targets, identify_lung, make_valve, operating_points
+from ventctl.evaluate import build_controller, build_targets, controller_operating_points, identify_lung, make_valve
 from ventctl.spec import DesignSpec, load_spec
 
 
@@ -36,10 +35,7 @@ def load_design(spec: DesignSpec | str) -> Design:
     lung, _, _, _ = identify_lung(quiet, valve)
     target, u_out, _ = build_targets(quiet)
     ctrl, info = build_controller(quiet, lung, valve, target, u_out)
-    gains = info.get("gains")
-    gains_at = info.pop("gains_at", None) or ((lambda u: gains) if gains else None)
-    ops = operating_points(quiet, lung, valve, gains_at, info["operating_point_u_in"] if info.get("feedforward") else None)
-    return Design(quiet, lung, valve, ctrl, info, ops)
+    return Design(quiet, lung, valve, ctrl, info, controller_operating_points(quiet, lung, valve, ctrl, info))
 
 
 def bode_figure(design: Design):

@@ -13,7 +13,6 @@ Deterministic: the same spec and data give the same numbers (seeded noise, no wa
 
 from __future__ import annotations
 
-import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -22,6 +21,7 @@ import numpy as np
 
 from ventctl.datapaths import PROJECT_ROOT
 from ventctl.errors import SpecError, VentctlError
+from ventctl.jsonsafe import jsonable
 from ventctl.identify.diagnose import diagnose
 from ventctl.identify.fit import fit, fit_single_compartment
 from ventctl.io import read_replay, read_replays
@@ -129,7 +129,7 @@ class Evaluation:
         return all(r.passed for r in self.requirements)
 
     def to_dict(self) -> dict:
-        return _clean({
+        return jsonable({
             "spec": {"name": self.spec_name, "path": self.spec_path},
             "lung": self.lung,
             "diagnosis": self.diagnosis,
@@ -141,23 +141,6 @@ class Evaluation:
             "requirements": [asdict(r) for r in self.requirements],
             "passed": self.passed,
         })
-
-
-def _clean(x):
-    """JSON-ready: numpy scalars to Python, NaN/inf to None, tuples to lists."""
-    if isinstance(x, dict):
-        return {str(k): _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
-    if isinstance(x, (bool, np.bool_)):
-        return bool(x)
-    if isinstance(x, (int, np.integer)):
-        return int(x)
-    if isinstance(x, (float, np.floating)):
-        return float(x) if math.isfinite(x) else None
-    if isinstance(x, np.ndarray):
-        return _clean(x.tolist())
-    return x
 
 
 # ---------------------------------------------------------------------------------- stages
@@ -292,8 +275,7 @@ def build_controller(spec: DesignSpec, lung: LungModel, valve, target, u_out):
 
         sched = u_schedule(R_eff, C_eff, spec.dt, method=method if method in tuning.METHODS else "simc",
                            points=spec.operating_points, valve=valve)
-        info.update({"method": f"scheduled {method}", "gains": None, "schedule": _clean(sched.table())})
-        info["gains_at"] = lambda u: dict(zip(("kp", "ki", "kd"), (float(g) for g in sched.gains_at(u))))
+        info.update({"method": f"scheduled {method}", "gains": None, "schedule": jsonable(sched.table())})
         return ScheduledPID(sched, spec.dt, b=c.setpoint_weight, bias=c.bias), info
     if c.gains is not None:
         kp, ki, kd = c.gains.kp, c.gains.ki, c.gains.kd
@@ -377,6 +359,20 @@ def operating_points(spec: DesignSpec, lung: LungModel, valve, gains_at, feedfor
                 row["margins"] = tuning.margins(L).to_dict()
         out.append(row)
     return out
+
+
+def controller_operating_points(spec: DesignSpec, lung: LungModel, valve, ctrl, info: dict) -> list[dict]:
+    """:func:`operating_points` for the controller :func:`build_controller` made: the PID's gains (a
+    schedule's gains at each point; none for an MPC), the valve inverse's design point if any."""
+    if info["type"] == "scheduled_pid":
+        def gains_at(u):
+            return dict(zip(("kp", "ki", "kd"), (float(g) for g in ctrl.schedule.gains_at(u))))
+    elif info.get("gains"):
+        def gains_at(u):
+            return info["gains"]
+    else:
+        gains_at = None
+    return operating_points(spec, lung, valve, gains_at, info["operating_point_u_in"] if info.get("feedforward") else None)
 
 
 def recorded_loop_comparison(replay: Replay, models: dict, valve, r_exhale: float, peep: float) -> dict | None:
@@ -477,18 +473,14 @@ def evaluate(spec: DesignSpec | str | Path | None = None, progress=None) -> Eval
     tick("controller")
     target, u_out, pips = build_targets(spec)
     ctrl, ctrl_info = build_controller(spec, lung, valve, target, u_out)
-    gains = ctrl_info.get("gains")
-    gains_at = ctrl_info.pop("gains_at", None) or ((lambda u: gains) if gains else None)
-    ops = operating_points(spec, lung, valve, gains_at,
-                           ctrl_info["operating_point_u_in"] if ctrl_info.get("feedforward") else None)
+    ops = controller_operating_points(spec, lung, valve, ctrl, ctrl_info)
     tick("closed loop")
     res = simulate_closed_loop(lung, ctrl, target, u_out, spec.dt, valve=valve, peep=spec.target.peep,
                                r_exhale=spec.r_exhale, noise_std=SIM_NOISE_CMH2O,
                                rng=np.random.default_rng(SIM_SEED))
-    if hasattr(ctrl, "stats"):
+    if ctrl_info["type"] == "mpc":
         st = ctrl.stats()
-        ctrl_info["solver"] = {"solves": int(np.sum(st.solves)) if hasattr(st, "solves") else None,
-                               "fallbacks": int(np.sum(st.fallbacks)) if hasattr(st, "fallbacks") else None}
+        ctrl_info["solver"] = {"solves": int(np.sum(st.solves)), "fallbacks": int(np.sum(st.fallbacks))}
     tick("metrics")
     mb = closed_loop_metrics(res)
     per_breath = [dict(b.to_dict(), target_pip=float(p)) for b, p in zip(mb.breaths(), pips)]

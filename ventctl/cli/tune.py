@@ -12,29 +12,9 @@ from ventctl.control.pid import PID
 from ventctl.control.search import Scenario, evaluate, grid_search, optimise
 from ventctl.control.tuning import U0_DEFAULT_PCT, analyse, design, linearize
 from ventctl.errors import SpecError, VentctlError
-from ventctl.metrics import closed_loop_metrics
-from ventctl.physics.lung import SingleCompartment
-from ventctl.sim.closed_loop import simulate_closed_loop
-from ventctl.sim.waveform import target_batch
+from ventctl.jsonsafe import jsonable
 
 METHODS = ("imc", "simc", "pole", "grid", "search")
-
-
-def _clean(v):
-    if isinstance(v, dict):
-        return {k: _clean(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_clean(x) for x in v]
-    if isinstance(v, (bool, np.bool_)):
-        return bool(v)
-    if isinstance(v, (int, np.integer)):
-        return int(v)
-    if isinstance(v, (float, np.floating)):
-        v = float(v)
-        if np.isposinf(v):
-            return "inf"
-        return v if np.isfinite(v) else None
-    return v
 
 
 def simulate_gains(R, C, kp, ki, kd, dt, peep, pips, ti=1.0, rr=20.0, feedforward_design=None) -> dict:
@@ -82,7 +62,7 @@ def tune_doc(R: float, C: float, method: str, dt: float, peep: float, pips, u0: 
            "metrics": metrics,
            "plant": {"R": R, "C": C, "dt": dt, "peep": peep, "pip": list(pips), "u0": u0}}
     doc.update(extra)
-    return _clean(doc)
+    return jsonable(doc)
 
 
 def _needs_design(path: str) -> bool:
@@ -132,7 +112,7 @@ def design_doc(spec, R, C, method, peep, pips, dt) -> dict:
 
     metrics = {k: mean(k) for k in ("l1", "overshoot", "rise_time", "settling_5", "ring_crossings", "sse")}
     metrics["stable"] = bool(res.stable.all())
-    return _clean({"method": "mpc" if design.info["type"] == "mpc" else design.info.get("method"),
+    return jsonable({"method": "mpc" if design.info["type"] == "mpc" else design.info.get("method"),
                    "gains": design.info.get("gains"),
                    "margins": {f"{op['u_in']:g}": op.get("margins") for op in ops},
                    "metrics": metrics, "lung": design.lung.name, "params": dict(design.lung.params)})

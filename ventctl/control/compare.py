@@ -21,7 +21,6 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
-import control
 import numpy as np
 
 from ventctl import metrics

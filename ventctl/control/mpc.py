@@ -231,7 +231,7 @@ class TrackingQP:
         self._ss_w = M[:, :nx] @ np.concatenate([-Bl[:, 0], [0.0]])
         self._ss_r = M[:, nx]
 
-        nX, nU = (N + 1) * nx, N
+        nX = (N + 1) * nx
         self.nX, self.nz = nX, nX + 2 * N
         self.iu0 = nX
         # --- cost

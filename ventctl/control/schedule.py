@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ventctl.control.pid import PID, PIDState, U_MAX_PCT, U_MIN_PCT
-from ventctl.control.tuning import Design, LinearPlant, analyse, design, linearize
+from ventctl.control.tuning import Design, analyse, design, linearize
 from ventctl.errors import VentctlError
 from ventctl.physics.valve import TanhValve
 from ventctl.units import compliance_to_internal

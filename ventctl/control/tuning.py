@@ -57,7 +57,7 @@ near ``u0``; across a PEEP -> PIP step the tanh valve sweeps from closed to satu
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import control
 import numpy as np
@@ -443,7 +443,6 @@ def setpoint_tf(kp: float, ki: float, kd: float, plant: LinearPlant, b: float = 
     """Linear closed loop from the set-point r to the airway pressure p (deviations from PEEP):
     ``P (b kp + ki dt/(z-1)) / (1 + K z^-1 P)`` -- the derivative acts on the measurement only."""
     P = control.ss2tf(plant.discrete())
-    delay = control.TransferFunction([1], [1, 0], plant.dt)
     Kr = b * kp + ki * plant.dt / (control.TransferFunction([1, 0], [1], plant.dt) - 1)
     L = loop(kp, ki, kd, plant, tf)
     return control.minreal(P * Kr / (1 + L), verbose=False)
