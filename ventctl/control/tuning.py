@@ -57,6 +57,8 @@ near ``u0``; across a PEEP -> PIP step the tanh valve sweeps from closed to satu
 
 from __future__ import annotations
 
+import warnings
+
 from dataclasses import asdict, dataclass
 
 import control
@@ -412,7 +414,10 @@ def margins(L: control.TransferFunction) -> Margins:
     stable = rmax < 1.0 - 1e-9
     w_nyq = np.pi / dt
     omega = np.logspace(np.log10(w_nyq) - FREQ_DECADES_BELOW, np.log10(w_nyq * 0.999), FREQ_POINTS)
-    with np.errstate(all="ignore"):
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        # python-control falls back from its polynomial to its frequency-response method when the
+        # polynomial one is ill-conditioned (high-order sampled loops): that is the right choice here
+        warnings.filterwarnings("ignore", message="stability_margins: Falling back", category=UserWarning)
         gms, pms, _sms, _wpcs, wgcs, _wms = control.stability_margins(L, returnall=True)
         gms, pms, wgcs = (np.atleast_1d(np.asarray(a, float)) for a in (gms, pms, wgcs))
         up = gms[gms > 1.0]

@@ -226,7 +226,19 @@ class single_compartment(Base):
         return {"P0": np.ones_like(sig["Q"]), "R": sig["Q"], "E": sig["V"]}
 
 
-class parallel_two_compartment(Base):
+class _TwoCompliances(Base):
+    """Bases with two compliances C1 and C2 that both rest at the same pressure."""
+
+    @staticmethod
+    def rest(dp, v, volume):
+        return [v["C1"] * _ML * dp, v["C2"] * _ML * dp]
+
+    @staticmethod
+    def compliance(v):
+        return (v["C1"] + v["C2"]) * _ML
+
+
+class parallel_two_compartment(_TwoCompliances):
     """Two R–C branches in parallel behind a common airway (gas redistribution, Otis / Bates).
 
     ``Z(s) = R + 1 / (1/(R1 + 1/(C1 s)) + 1/(R2 + 1/(C2 s)))``. Common airway R, branch i: airway
@@ -248,16 +260,8 @@ class parallel_two_compartment(Base):
         px = (q + x[0] / (r1 * c1) + x[1] / (r2 * c2)) / (1.0 / r1 + 1.0 / r2)
         return ca.vertcat((px - x[0] / c1) / r1, (px - x[1] / c2) / r2), px
 
-    @staticmethod
-    def rest(dp, v, volume):
-        return [v["C1"] * _ML * dp, v["C2"] * _ML * dp]
 
-    @staticmethod
-    def compliance(v):
-        return (v["C1"] + v["C2"]) * _ML
-
-
-class series_two_compartment(Base):
+class series_two_compartment(_TwoCompliances):
     """Series (Mead) two-compartment model: central airway R, a central compliance C1 (gas compression
     and airway-wall shunt), a peripheral resistance R2 and the alveolar compliance C2.
 
@@ -278,14 +282,6 @@ class series_two_compartment(Base):
         px = x[0] / p["C1"]
         q2 = (px - x[1] / p["C2"]) / p["R2"]
         return ca.vertcat(q - q2, q2), px
-
-    @staticmethod
-    def rest(dp, v, volume):
-        return [v["C1"] * _ML * dp, v["C2"] * _ML * dp]
-
-    @staticmethod
-    def compliance(v):
-        return (v["C1"] + v["C2"]) * _ML
 
 
 class viscoelastic_lung(Base):
