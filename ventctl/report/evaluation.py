@@ -59,39 +59,43 @@ def fig_open_loop(ev):
 
 
 def fig_bode(ev):
-    """Bode magnitude and phase of the linearised plant (u_in % -> P cmH2O) at each operating point,
-    and of the loop with the PID, with the gain crossover marked."""
-    from ventctl.control import tuning
+    """Bode magnitude and phase of the whole plant (valve + every effect of the lung, u_in % -> P cmH2O)
+    linearised at each operating point, and of the sampled loop with the PID (the loop whose margins
+    the report tabulates), with the gain crossover and phase margin marked."""
+    from ventctl.evaluate import linearised_plant, sampled_loop
 
-    spec = ev.artefacts["spec"]
-    valve = ev.artefacts["valve"]
-    gains = ev.controller.get("gains")
+    art = ev.artefacts
+    spec, valve, lung = art["spec"], art["valve"], art["lung"]
+    ff_u0 = ev.controller.get("operating_point_u_in") if ev.controller.get("feedforward") else None
     fig, (am, ap) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
+    w_loop = BODE_OMEGA[BODE_OMEGA < np.pi / spec.dt]
     for i, op in enumerate(ev.operating_points):
-        try:
-            plant = tuning.linearize(op["R_eff"], op["C_eff"], op["u_in"], spec.dt, valve)
-        except Exception:  # a closed or saturated valve has no linear plant: nothing to draw there
-            continue
-        mag, ph, w = control.frequency_response(plant.tf(), BODE_OMEGA)
+        if not op["valve_gain"] > 0:
+            continue  # a closed or saturated valve has no linear plant
+        P = linearised_plant(lung, valve, op["u_in"], op["linearised_at_pressure"])
+        mag, ph, w = control.frequency_response(P, BODE_OMEGA)
         am.semilogx(w, 20 * np.log10(mag), color=f"C{i}", lw=1.2, label=f"plant at u_in {op['u_in']:g} %")
-        ap.semilogx(w, np.degrees(ph), color=f"C{i}", lw=1.2)
-        if gains is not None:
-            L = tuning.loop(gains["kp"], gains["ki"], gains["kd"], plant)
-            wl = BODE_OMEGA[BODE_OMEGA < np.pi / spec.dt]
-            ml, pl, wl = control.frequency_response(L, wl)
-            am.semilogx(wl, 20 * np.log10(ml), color=f"C{i}", lw=1.0, ls="--")
-            ap.semilogx(wl, np.degrees(np.unwrap(pl)), color=f"C{i}", lw=1.0, ls="--")
-            m = op.get("margins") or {}
-            if m.get("crossover_rad_s"):
-                am.axvline(m["crossover_rad_s"], color=f"C{i}", lw=0.6, ls=":")
-                ap.annotate(f"PM {m['phase_margin_deg']:.0f} deg", (m["crossover_rad_s"], -180 + m["phase_margin_deg"]),
-                            fontsize=7, color=f"C{i}")
+        ap.semilogx(w, np.degrees(np.unwrap(ph)), color=f"C{i}", lw=1.2)
+        gains = op.get("gains")
+        if gains is None:
+            continue
+        scale = 1.0 if ff_u0 is None else float(valve.gain(ff_u0)) / op["valve_gain"]
+        ml, pl, wl = control.frequency_response(sampled_loop(P, gains, spec.dt, scale), w_loop)
+        am.semilogx(wl, 20 * np.log10(ml), color=f"C{i}", lw=1.0, ls="--")
+        ap.semilogx(wl, np.degrees(np.unwrap(pl)), color=f"C{i}", lw=1.0, ls="--")
+        m = op.get("margins") or {}
+        if m.get("crossover_rad_s") and np.isfinite(m["crossover_rad_s"]):
+            wc, pm = m["crossover_rad_s"], m["phase_margin_deg"]
+            am.plot([wc], [0.0], "o", color=f"C{i}", ms=5)
+            ap.plot([wc], [-180.0 + pm], "o", color=f"C{i}", ms=5)
+            ap.annotate(f"PM {pm:.0f} deg", (wc, -180.0 + pm), textcoords="offset points",
+                        xytext=(6, -12 - 10 * i), fontsize=7, color=f"C{i}")
     am.axhline(0, color="0.5", lw=0.6)
     ap.axhline(-180, color="0.5", lw=0.6)
     am.set_ylabel("magnitude (dB)")
     ap.set_ylabel("phase (deg)")
     ap.set_xlabel("frequency (rad/s)")
-    am.set_title("Linearised plant (solid) and loop with the controller (dashed, sampled)")
+    am.set_title("Linearised plant (solid) and sampled loop with the controller (dashed); crossover ●")
     am.legend(fontsize=8)
     fig.tight_layout()
     return fig
