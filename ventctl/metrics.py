@@ -430,3 +430,18 @@ def replay_metrics(replay) -> MetricsBatch:
     peep = np.array([np.min(tg[i][valid[i] & ~insp[i]]) if (valid[i] & ~insp[i]).any() else np.min(tg[i]) for i in range(len(onsets))])
     res = breath_metrics(replay.pressure[idx], tg, insp, replay.dt, valid=valid, peep=peep)
     return MetricsBatch(values=res.values, onset=onsets)
+
+
+# ----------------------------------------------------------------------------- model vs measurement
+def prediction_errors(replay, prediction: np.ndarray) -> dict:
+    """How far a predicted pressure (cmH2O, one value per sample) is from the replay's measured one:
+    ``residual`` (measured - predicted), ``mae``, ``rmse``, ``mae_inspiration`` (NaN without
+    inspiration), ``breath_mae`` (per breath), all cmH2O -- the open-loop test's figures."""
+    res = replay.pressure - np.asarray(prediction, dtype=float)
+    err = np.abs(res)
+    insp = replay.inspiration()
+    bidx = replay.breath_index()
+    return dict(residual=res, mae=float(err.mean()), rmse=float(np.sqrt(np.mean(res * res))),
+                mae_inspiration=float(err[insp].mean()) if insp.any() else float("nan"),
+                breath_mae=np.bincount(bidx, weights=err) / np.maximum(np.bincount(bidx), 1))
+

@@ -39,6 +39,7 @@ import scipy.optimize
 from ventctl.errors import FitError, ModelError
 from ventctl.identify.linear import linear_fit
 from ventctl.identify.nonlinear import simulate, simulate_with_jacobian
+from ventctl.metrics import prediction_errors
 from ventctl.physics import effects as fx
 from ventctl.physics.lung import LungModel
 from ventctl.physics.valve import TanhValve, flow_sequence
@@ -166,16 +167,10 @@ def _within(x: np.ndarray, bidx: np.ndarray, counts: np.ndarray) -> np.ndarray:
 
 def score(replay: Replay, prediction: np.ndarray, n_params: int) -> dict:
     """MAE, RMSE, inspiratory MAE, per-breath MAE, AIC, BIC of a prediction (cmH2O)."""
-    res = replay.pressure - prediction
-    n = len(res)
-    insp = replay.inspiration()
-    bidx = replay.breath_index()
-    rss = float(res @ res)
-    ll = n * np.log(max(rss, 1e-300) / n)
-    breath_mae = np.bincount(bidx, weights=np.abs(res)) / np.bincount(bidx)
-    return dict(residual=res, mae=float(np.mean(np.abs(res))), rmse=float(np.sqrt(rss / n)),
-                mae_inspiration=float(np.mean(np.abs(res[insp]))) if insp.any() else float("nan"),
-                breath_mae=breath_mae, aic=float(ll + 2 * n_params), bic=float(ll + n_params * np.log(n)))
+    e = prediction_errors(replay, prediction)
+    n = len(e["residual"])
+    ll = n * np.log(max(e["rmse"] ** 2, 1e-300))
+    return dict(e, aic=float(ll + 2 * n_params), bic=float(ll + n_params * np.log(n)))
 
 
 def as_model(model) -> LungModel:

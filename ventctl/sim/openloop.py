@@ -40,6 +40,7 @@ import numpy as np
 from ventctl.errors import ModelError
 from ventctl.physics.lung import LungModel, rk4_step, shift_delay
 from ventctl.physics.valve import TanhValve, flow_sequence
+from ventctl.metrics import prediction_errors
 from ventctl.replay import Replay
 
 #: default resistance of the open exhalation limb plus PEEP valve, cmH2O/(L/s)
@@ -305,13 +306,9 @@ def _score(replay: Replay, y: np.ndarray, idx: np.ndarray, valid: np.ndarray, mo
     else:
         p = np.empty(n)
         p[idx[valid]] = y[valid]
-    err = np.abs(p - replay.pressure)
-    insp = replay.inspiration()
-    bidx = replay.breath_index()
-    breath_mae = np.bincount(bidx, weights=err) / np.maximum(np.bincount(bidx), 1)
-    return OpenLoopResult(pressure=p, mode=mode, mae=float(err.mean()),
-                          mae_inspiration=float(err[insp].mean()) if insp.any() else float("nan"),
-                          breath_mae=breath_mae)
+    e = prediction_errors(replay, p)
+    return OpenLoopResult(pressure=p, mode=mode, mae=e["mae"], mae_inspiration=e["mae_inspiration"],
+                          breath_mae=e["breath_mae"])
 
 
 def simulate_flow_driven(lung, replay: Replay, reset: str = "breath", method: str = "auto") -> OpenLoopResult:
