@@ -12,7 +12,7 @@ from ventctl.control.compare import (QUICKLUNG_SETTINGS, breath_train, compare_s
 from ventctl.control.mpc import MPCWeights, PressureMPC, TrackingQP, mpc_from_config
 from ventctl.control.pid import PID
 from ventctl.errors import SpecError
-from ventctl.physics.effects import leak
+from ventctl.physics.effects import Leak
 from ventctl.physics.lung import LungModel, SingleCompartment
 from ventctl.physics.valve import TanhValve
 from ventctl.sim.closed_loop import simulate_closed_loop
@@ -132,7 +132,7 @@ def test_too_slow_solves_fall_back():
 def test_offset_free_on_leaky_mismatched_plant():
     """A long plateau on a plant with a leak and R, C errors the model lacks: no steady error."""
     model = SingleCompartment(20.0, 20.0)
-    plant = SingleCompartment(26.0, 16.0) + leak(G=1.0 / 200.0)
+    plant = SingleCompartment(26.0, 16.0) + Leak(G=1.0 / 200.0)
     tg, uo = breath_train((25.0, 25.0), DT, ti=2.0, rr=12.0)
     mpc = PressureMPC(model, DT, target=tg, u_out=uo, solve_budget=NO_DEADLINE_S)
     res = simulate_closed_loop(plant, mpc, tg, uo, DT)

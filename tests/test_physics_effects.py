@@ -34,7 +34,7 @@ def test_registry_has_the_public_names():
     assert units == {"K1": "cmH2O/(L/s)", "K2": "cmH2O/(L/s)^2", "E2": "cmH2O/L^2", "I": "cmH2O*s^2/L",
                      "R2": "cmH2O/(L/s)", "C2": "mL/cmH2O", "Ct": "mL/cmH2O", "G": "L/s/cmH2O", "delay": "s"}
     for c in list(fx.EFFECTS.values()) + list(fx.BASES.values()):
-        assert c.__doc__ and c.physics and c.linear_part
+        assert c.__doc__ and c.physics and c.linear_part and c.meaning
         for p in c.parameters():
             assert p.lower <= p.default <= p.upper
 
@@ -61,7 +61,7 @@ def test_chain_parsing_and_errors():
 
 def test_models_are_immutable_and_compose():
     m = SingleCompartment(20, 20, 5)
-    m2 = m + fx.leak(G=0.02)
+    m2 = m + fx.Leak(G=0.02)
     assert m.name == "single_compartment" and m2.name == "single_compartment+leak"
     assert m2.params["G"] == 0.02 and m2.R == 20 and m2.C == 20
     with pytest.raises(TypeError):
@@ -216,11 +216,11 @@ def test_sensor_delay_is_a_sample_shift_and_pade_in_continuous_time():
     rng = np.random.default_rng(3)
     q = np.cumsum(rng.normal(0, 0.05, (2, 300)), axis=1)
     base = SingleCompartment(20.0, 20.0, 5.0)
-    m = base + fx.sensor_delay(delay=0.05)
+    m = base + fx.SensorDelay(delay=0.05)
     p0 = np.array([5.0, 8.0])
     y0, y1 = flow_driven_batch(base, q, p0, DT), flow_driven_batch(m, q, p0, DT)
     np.testing.assert_allclose(y1[:, 5:], y0[:, :-5], atol=1e-12)
-    half = base + fx.sensor_delay(delay=0.055)
+    half = base + fx.SensorDelay(delay=0.055)
     np.testing.assert_allclose(flow_driven_batch(half, q, p0, DT)[:, 6:],
                                0.5 * (y0[:, 1:-5] + y0[:, :-6]), atol=1e-12)
     # Padé keeps the magnitude and has phase -w T at low frequency

@@ -27,7 +27,7 @@ from ventctl import metrics
 from ventctl.control.mpc import PRESSURE_MARGIN_CMH2O, MPCStats, PressureMPC
 from ventctl.control.pid import PID
 from ventctl.metrics import MetricsBatch
-from ventctl.physics.effects import leak
+from ventctl.physics.effects import Leak
 from ventctl.physics.lung import SingleCompartment
 from ventctl.physics.valve import TanhValve
 from ventctl.sim.closed_loop import ClosedLoopResult, simulate_closed_loop
@@ -242,7 +242,7 @@ def mismatched_plant(R: float, C: float, mismatch: dict | None):
         return SingleCompartment(R, C)
     m = {**MISMATCH_DEFAULT, **mismatch}
     plant = SingleCompartment(R * m["R_factor"], C * m["C_factor"])
-    return plant + leak(G=m["G"]) if m["G"] > 0 else plant
+    return plant + Leak(G=m["G"]) if m["G"] > 0 else plant
 
 
 def compare_setting(R: float, C: float, target: np.ndarray, u_out: np.ndarray, dt: float = DT_DEFAULT, *,

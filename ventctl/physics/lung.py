@@ -43,8 +43,6 @@ PADE_ORDER_DEFAULT = 3
 N_NEWTON = 8
 #: RK4 sub-step size target: |lambda_max| * h (fastest mode times sub-step), dimensionless
 RK4_RHO_H = 0.25
-#: order of the slots when printing a chain
-SLOT_ORDER = ("tissue", "airway_resistance", "elastance", "inertance", "circuit", "leak", "sensor")
 
 
 # ============================================================================ symbolic assembly
@@ -71,6 +69,8 @@ class Equations:
         tissue's instantaneous resistance.
     improper : bool
         The output depends on dQ/dt (inertance without circuit compliance).
+    shunt : casadi.Function
+        ``shunt(P, p) -> Q_shunt``: the flow (L/s) the leaks take from the sensor node at pressure P.
     """
 
     param_names: tuple
@@ -84,36 +84,51 @@ class Equations:
     q_cmd: ca.Function
     resistance: ca.Function
     improper: bool
+    shunt: ca.Function
 
 
 def _components(base_name: str, effect_names: tuple[str, ...]):
-    base = fx.BASES[base_name]
-    effs = [fx.EFFECTS[n] for n in effect_names]
+    base = fx.base_class(base_name)
+    effs = [fx.effect_class(n) for n in effect_names]
     replaced = {r for e in effs for r in e.replaces}
     names = [n for n in base.param_names if n not in replaced] + [n for e in effs for n in e.param_names]
     return base, effs, tuple(names)
 
 
+def _port(comps, port: str, *args):
+    """Contributions of the components to one port of the topology (None where they have none)."""
+    return [v for v in (getattr(c, port)(*args) for c in comps) if v is not None]
+
+
 @functools.lru_cache(maxsize=256)
 def equations(base_name: str, effect_names: tuple[str, ...]) -> Equations:
-    """Assemble the CasADi equations of a structure (cached: parameters are symbolic inputs)."""
+    """Assemble the CasADi equations of a structure (cached: parameters are symbolic inputs).
+
+    The components fill the ports of the one topology (:mod:`ventctl.physics.effects`): the airway
+    resistance of the last component that gives one (an effect replaces the base's), the recoil
+    ``V/C`` plus every ``recoil_extra``, the sum of the shunt flows (leaks), of the node compliances and
+    of the series inertances, and the states of the tissue component.
+    """
     base, effs, names = _components(base_name, effect_names)
+    comps = [base] + effs
     P = {n: ca.SX.sym(n) for n in names}
     pvec = ca.vertcat(*[P[n] for n in names])
-    slots = {e.slot: e for e in effs}
-    tissue = slots.get("tissue", base)
-    k1, k2 = fx.rohrer_resistance.coefficients(P) if "airway_resistance" in slots else (P["R"], 0.0)
-    if "elastance" in slots:
-        def recoil(V):
-            return fx.nonlinear_elastance.recoil(V, 1.0 / P["C"], P)
-    else:
-        def recoil(V):
-            return V / P["C"]
-    G = P["G"] if "leak" in slots else 0.0
-    inert = P["I"] if "inertance" in slots else 0.0
+    tissue = next((e for e in effs if issubclass(e, fx.Tissue)), base)
+    k1, k2 = next(r for r in (c.resistance(P) for c in reversed(comps)) if r is not None)
+
+    def recoil(V):
+        return sum(_port(comps, "recoil_extra", V, P), V / P["C"] if "C" in P else 0.0)
+    pn = ca.SX.sym("P_node")
+    shunt_expr = sum(_port(comps, "shunt", pn, P), ca.SX(0.0))
+    shunt = ca.Function("shunt", [pn, pvec], [shunt_expr], ["P", "p"], ["Q_shunt"])
+    dshunt = ca.Function("dshunt", [pn, pvec], [ca.jacobian(shunt_expr, pn)])
+    shunt_affine = not ca.depends_on(ca.jacobian(shunt_expr, pn), pn)
+    cts = _port(comps, "node_compliance", P)
+    inerts = _port(comps, "series_inertance", P)
+    inert = sum(inerts, ca.SX(0.0))
     P0 = P["P0"]
-    circuit = "circuit" in slots
-    inert_state = circuit and "inertance" in slots
+    circuit = bool(cts)
+    inert_state = circuit and bool(inerts)
     nt = len(tissue.states)
     state_names = tuple(tissue.states) + (("P_c",) if circuit else ()) + (("Q_aw",) if inert_state else ())
     x = ca.SX.sym("x", len(state_names))
@@ -123,20 +138,28 @@ def equations(base_name: str, effect_names: tuple[str, ...]) -> Equations:
     px0 = ca.substitute(px_s, qs, ca.SX(0.0))
     kk = k1 + a_t
     if not circuit:
-        # P = P0 + px0 + kk q_aw + k2 q_aw|q_aw| + I dQ/dt with q_aw = Q - G P: solved in closed form
-        r = q - G * (P0 + px0 + inert * qd)
+        # P = P0 + px0 + kk q_aw + k2 q_aw|q_aw| + I dQ/dt with q_aw = Q - shunt(P): closed form for an
+        # affine shunt s0 + G P (exact), Newton from the shunt's tangent at zero airway flow otherwise
+        p_still = P0 + px0 + inert * qd
+        G = dshunt(p_still, pvec)
+        s0 = shunt(p_still, pvec) - G * p_still
+        r = q - s0 - G * p_still
         a, b = G * k2, 1.0 + G * kk
         qaw = 2.0 * r / (b + ca.sqrt(b * b + 4.0 * a * ca.fabs(r)))
-        pout = P0 + px0 + kk * qaw + k2 * qaw * ca.fabs(qaw) + inert * qd
+        for _ in range(0 if shunt_affine else N_NEWTON):
+            pq = p_still + kk * qaw + k2 * qaw * ca.fabs(qaw)
+            res = qaw - q + shunt(pq, pvec)
+            qaw = qaw - res / (1.0 + dshunt(pq, pvec) * (kk + 2.0 * k2 * ca.fabs(qaw)))
+        pout = p_still + kk * qaw + k2 * qaw * ca.fabs(qaw)
         dx = ca.substitute(dxt_s, qs, qaw)
     else:
-        pc, ct = x[nt], P["Ct"]
+        pc, ct = x[nt], sum(cts)
         if inert_state:
             qaw = x[nt + 1]
             dqaw = (pc - P0 - px0 - kk * qaw - k2 * qaw * ca.fabs(qaw)) / inert
         else:
-            qaw = fx._q_solve(pc - P0 - px0, kk, k2)
-        dx = ca.vertcat(ca.substitute(dxt_s, qs, qaw), (q - G * pc - qaw) / ct)
+            qaw = fx.q_solve(pc - P0 - px0, kk, k2)
+        dx = ca.vertcat(ca.substitute(dxt_s, qs, qaw), (q - shunt(pc, pvec) - qaw) / ct)
         if inert_state:
             dx = ca.vertcat(dx, dqaw)
         pout = pc
@@ -158,8 +181,8 @@ def equations(base_name: str, effect_names: tuple[str, ...]) -> Equations:
     h_cmd = ca.Function("h_cmd", cargs, [h(x, Q, qd, pvec)])
     q_cmd = ca.Function("q_cmd", cargs, [Q])
     resistance = ca.Function("resistance", [pvec], [kk, k2 + 0.0 * P0])
-    improper = (not circuit) and "inertance" in slots
-    return Equations(names, state_names, f, h, q_aw, jac, f_cmd, h_cmd, q_cmd, resistance, improper)
+    improper = (not circuit) and bool(inerts)
+    return Equations(names, state_names, f, h, q_aw, jac, f_cmd, h_cmd, q_cmd, resistance, improper, shunt)
 
 
 @functools.lru_cache(maxsize=256)
@@ -233,7 +256,7 @@ class LungModel:
         ``single_compartment``, ``parallel_two_compartment``, ``series_two_compartment`` or
         ``viscoelastic`` (a name, class or instance of :mod:`ventctl.physics.effects`).
     effects : sequence of str or Effect
-        Effects by name, class or instance (``leak(G=0.02)``); each slot at most once.
+        Effects by name, class or instance (``Leak(G=0.02)``); each slot at most once.
     params : dict, optional
         Parameter values in user units (R cmH2O/(L/s), C mL/cmH2O, P0 cmH2O, K1, K2, E2, I, R2, C2,
         Ct, G, delay; see :data:`ventctl.physics.effects.PARAMS`); they override the components' values.
@@ -248,7 +271,7 @@ class LungModel:
     Notes
     -----
     ``model + effect`` returns a new model with the effect added (``model + "leak"``,
-    ``model + leak(G=0.02)``); :meth:`with_params` a new model with changed values. Parameters are
+    ``model + Leak(G=0.02)``); :meth:`with_params` a new model with changed values. Parameters are
     readable as attributes (``model.R``, ``model.C``, ``model.P0``).
     """
 
@@ -372,8 +395,8 @@ class LungModel:
 
     @property
     def delay(self) -> float:
-        """Sensor delay, s (0 without ``sensor_delay``)."""
-        return float(self._params.get("delay", 0.0))
+        """Delay of the measured pressure, s (0 without a component that delays it)."""
+        return float(sum(c.output_delay(self._params) for c in (self._base,) + self._effects))
 
     @property
     def is_linear(self) -> bool:
@@ -404,23 +427,40 @@ class LungModel:
         return f"LungModel({self.name!r}, {dict(self._params)})"
 
     # ------------------------------------------------------------ rest states
+    def _internal(self) -> dict:
+        """Parameter values in internal units, by name."""
+        return dict(zip(self._params, self.param_vector()))
+
     def state_at_pressure(self, p) -> np.ndarray:
         """Resting states with every compartment at pressure ``p`` (cmH2O), no airway flow; (..., nx).
 
-        For one compartment ``V = C (p - P0)`` (inverting the nonlinear elastance when present); the
+        For one compartment ``V = C (p - P0)`` (inverting the recoil when a component changes it); the
         circuit pressure is p; the airway flow state (if any) is 0.
+
+        Raises
+        ------
+        ModelError
+            When the model cannot rest at ``p``: the recoil never reaches it on its rising branch (a
+            nonlinear elastance with E2 < 0 whose recoil peaks below ``p``).
         """
         p = np.asarray(p, dtype=float)
         v = self._params
         dp = p - v["P0"]
         e1 = 1.0 / compliance_to_internal(v["C"]) if "C" in v else None
-        if "E2" in v:
-            def volume(d):
-                return fx.nonlinear_elastance.volume(d, e1, v["E2"])
-        else:
-            def volume(d):
-                return d / e1 if e1 is not None else d * 0.0
+        comps = (self._base,) + self._effects
+        inverses = [c for c in comps if c.recoil_volume is not fx.Component.recoil_volume]
+
+        def volume(d):
+            if e1 is None:
+                return d * 0.0
+            return inverses[0].recoil_volume(d, e1, v) if inverses else np.asarray(d, dtype=float) / e1
         cols = self.tissue.rest(dp, v, volume)
+        if e1 is not None and inverses:
+            vol = np.asarray(volume(dp), dtype=float)
+            bad = ~np.isfinite(vol)
+            if np.any(bad):
+                raise ModelError(f"model {self.name}: no resting state at {np.asarray(p)[bad].ravel()[0]:g} cmH2O: "
+                                 f"the elastic recoil never reaches it while rising with volume ({self._params})")
         names = self.state_names
         if "P_c" in names:
             cols.append(p * 1.0)
@@ -430,16 +470,16 @@ class LungModel:
 
     def state_at_output(self, p, Q=0.0) -> np.ndarray:
         """States at which the model reads pressure ``p`` (cmH2O) while the ventilator delivers flow ``Q``
-        (L/s), quasi-statically: the airway carries ``Q_aw = Q - G p`` (no circuit charging), every
+        (L/s), quasi-statically: the airway carries ``Q_aw = Q - Q_shunt(p)`` (no circuit charging), every
         compartment sits at the alveolar pressure ``p - k1 Q_aw - k2 Q_aw |Q_aw|``; (..., nx).
 
-        With ``Q = G p`` (no airway flow) this is :meth:`state_at_pressure`. Used to start each simulated
-        breath consistently with its first measured sample (exact for models without a circuit
+        With ``Q = Q_shunt(p)`` (no airway flow) this is :meth:`state_at_pressure`. Used to start each
+        simulated breath consistently with its first measured sample (exact for models without a circuit
         compliance: ``h(x, Q) = p``; with one, the airway flow is taken as 0: exact for a breath that
         starts from rest, the usual case).
         """
         p, Q = np.broadcast_arrays(np.asarray(p, dtype=float), np.asarray(Q, dtype=float))
-        q_aw = Q - self._params.get("G", 0.0) * p
+        q_aw = Q - self.rest_flow(p)
         if "P_c" in self.state_names:
             # with a circuit compliance the sensor reads the circuit node, which does not jump with the
             # flow: a breath that starts from rest has not yet pushed flow through the airway
@@ -454,13 +494,18 @@ class LungModel:
         return x
 
     def rest_flow(self, p=None):
-        """Ventilator flow (L/s) that holds the model at rest at pressure ``p`` (default P0): ``G p``."""
-        p = self._params["P0"] if p is None else p
-        return self._params.get("G", 0.0) * np.asarray(p, dtype=float)
+        """Ventilator flow (L/s) that holds the model at rest at pressure ``p`` (default P0): what the
+        leaks take (``G p`` for a linear leak)."""
+        p = np.asarray(self._params["P0"] if p is None else p, dtype=float)
+        f = self.equations.shunt
+        pv = self.param_vector()
+        out = np.array([float(f(x, pv)) for x in p.ravel()]).reshape(p.shape)
+        return out if out.ndim else float(out)
 
     def static_compliance(self) -> float:
         """Total static compliance at rest (lung + circuit), L/cmH2O."""
-        return self.C_L + compliance_to_internal(self._params.get("Ct", 0.0))
+        internal = self._internal()
+        return self.C_L + sum(float(c) for c in _port((self._base,) + self._effects, "node_compliance", internal))
 
     # ------------------------------------------------------------ numeric evaluation
     def derivative(self, x, Q, Qdot=0.0) -> np.ndarray:

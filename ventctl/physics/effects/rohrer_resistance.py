@@ -1,0 +1,48 @@
+"""Flow-dependent (Rohrer) airway resistance ``ΔP = K1·Q + K2·Q·|Q|``."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ventctl.physics.effects._core import Effect, Param
+
+
+class RohrerResistance(Effect):
+    """Flow-dependent (Rohrer) airway resistance ``ΔP = K1·Q + K2·Q·|Q|``.
+
+    Laminar (K1) plus turbulent / orifice (K2) pressure drop across the airway; test-lung resistors are
+    orifices, so K2 dominates on a QuickLung. Replaces the base's airway resistance R (K1 plays its
+    role; R is not a parameter of the combined model). The limit K2 = 0, K1 = R is the plain model.
+
+    Linear part: linearised at zero flow the resistance is K1 (``dΔP/dQ = K1 + 2 K2 |Q|``).
+    """
+
+    name = "rohrer_resistance"
+    params = (Param("K1", "cmH2O/(L/s)", 10.0, 0.1, 500.0, "laminar (Rohrer) resistance coefficient"),
+              Param("K2", "cmH2O/(L/s)^2", 10.0, 0.0, 1000.0, "turbulent (Rohrer) resistance coefficient"))
+    slot = "airway_resistance"
+    replaces = ("R",)
+    linear = False
+    exact_regression = True
+    physics = "ΔP_aw = K1·Q_aw + K2·Q_aw·|Q_aw|"
+    linear_part = "K1 (the slope at zero flow); at flow Q0 the small-signal resistance is K1 + 2 K2 |Q0|"
+    meaning = ("the airway resistance grows with flow (turbulent / orifice flow, ΔP = K1·Q + K2·Q·|Q|): "
+               "test-lung resistors are orifices")
+    vanishing = {"K2": 0.0}
+    near_vanishing = {"K2": 0.0}
+
+    @staticmethod
+    def resistance(p):
+        return p["K1"], p["K2"]
+
+    @staticmethod
+    def regressors(sig):
+        return {"K1": sig["Q"], "K2": sig["Q"] * np.abs(sig["Q"])}
+
+    @classmethod
+    def guess(cls, start, data):
+        return {} if "K1" in start else {"K1": data.R}
+
+    @staticmethod
+    def signature(sig):
+        return sig["Q"] * np.abs(sig["Q"])
