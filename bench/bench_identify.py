@@ -62,8 +62,8 @@ def run(quick: bool = False) -> list[Result]:
     reps = 3 if quick else 7
     t_lin = timed(lambda: fit("single_compartment+rohrer_resistance", r), repeats=reps)
     t_sc = timed(lambda: fit("single_compartment", r), repeats=reps)
-    t_diag = timed(lambda: diagnose(r), repeats=1 if quick else 3)
-    d = diagnose(r)
+    t_diag = timed(lambda: diagnose("single_compartment", r), repeats=1 if quick else 3)
+    d = diagnose("single_compartment", r)
     sc = fit("single_compartment", r)
     sc_mae = offset_mae(sc.model, r)
     t_grid = timed(lambda: grid_search(r), repeats=1, warmup=0)

@@ -78,7 +78,7 @@ def test_model_plus_effect_adopts_and_refits(two_effects):
     from ventctl.io import read_replay
 
     replay = read_replay(two_effects[0])
-    a = adopt(replay, "single_compartment+circuit_compliance", "rohrer_resistance")
+    a = adopt("single_compartment+circuit_compliance", replay, "rohrer_resistance")
     assert a.after.model.name == "single_compartment+circuit_compliance+rohrer_resistance"
     assert a.improvement > 0.5
     m = LungModel("single_compartment") + "rohrer_resistance"
@@ -154,7 +154,7 @@ def test_real_baseline_compliance_and_r50_diagnosis(respiraworks, folder):
         if _test_number(r) in (6, 7):
             # the single compartment is visibly wrong on the R50 tests: its R is far below the label
             assert base.params["R"] < 0.7 * r.meta.R
-            d = diagnose(r)
+            d = diagnose("single_compartment", r)
             assert d.recommended != "none"
             best = max((c for c in d.candidates if c.fit is not None), key=lambda c: c.improvement)
             # target >= 25 %; measured 21-39 % (docs/real-data.md): assert the floor we reach everywhere

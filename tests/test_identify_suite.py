@@ -64,7 +64,7 @@ def _run(effect, with_flow):
     out = []
     for i in range(N_EACH):
         r = recording(effect, i, with_flow)
-        d = diagnose(r)
+        d = diagnose("single_compartment", r)
         row = {"recommended": d.recommended, "baseline": d.baseline.mae, "floor": d.noise_floor}
         if effect != "none":
             # --add EFFECT is fit(base + effect): diagnose has just done exactly that refit

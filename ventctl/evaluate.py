@@ -191,7 +191,7 @@ def identify_lung(spec: DesignSpec, valve) -> tuple[LungModel, dict, dict | None
         # diagnose the stated model before the adopted effects: which effect is missing from it, and
         # does the spec's `add` list include it? (Diagnosing the extended model again is
         # `ventctl diagnose FILE --model CHAIN`: each further candidate is a nonlinear fit.)
-        d = diagnose(replay, LungModel.from_chain(ls.model, ls.params or None), valve=valve, r_exhale=spec.r_exhale)
+        d = diagnose(LungModel.from_chain(ls.model, ls.params or None), replay, valve=valve, r_exhale=spec.r_exhale)
         diagnosis = dict(d.to_dict(), diagnosed_model=ls.model, adopted=list(ls.add),
                          recommendation_adopted=d.recommended in ls.add or (d.recommended == "none" and not ls.add))
     return result.model, info, diagnosis, replay

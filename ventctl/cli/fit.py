@@ -121,16 +121,16 @@ def diagnose_cmd(file: str, model: str, add: tuple, report_dir: str | None, as_j
     adoptions = []
     before = None
     for name in add:
-        a = adopt(replay, lung, name, before=before)
+        a = adopt(lung, replay, name, before=before)
         adoptions.append(a)
         lung, before = a.after.model, a.after
     n_candidates = len(candidate_effects(lung))
     if tty and not as_json:
         with Progress(console=console, transient=True) as bar:
             task = bar.add_task("fitting candidates", total=n_candidates)
-            d = diagnose(replay, lung, progress=lambda name: bar.advance(task))
+            d = diagnose(lung, replay, progress=lambda name: bar.advance(task))
     else:
-        d = diagnose(replay, lung)
+        d = diagnose(lung, replay)
     out = d.to_dict()
     if adoptions:
         out["added"] = [a.to_dict() for a in adoptions]

@@ -11,18 +11,21 @@ misfit's sharp edges inflate the estimate; the best model's residual is closest 
 - **information criterion**: ``ΔBIC = BIC(candidate) - BIC(baseline)`` (negative: the extra parameters
   pay for themselves; each costs ln n);
 - **physical plausibility**: fitted parameters inside their bounds and not pinned to one, determined
-  by the data (relative standard error), and effect-specific sanity (a circuit compliance smaller than
-  the lung's, a Maxwell branch whose time constant lies between a few samples and the record);
+  by the data (relative standard error), and the effect's own rules (:meth:`Component.plausibility`:
+  e.g. a circuit compliance smaller than the lung's);
 - **residual signature**: the partial correlation of the baseline residual with the shape the effect
-  would add (``Q|Q|`` for Rohrer, ``V|V|`` for the elastance, ``dQ/dt`` for inertance and, with the
-  opposite sign, for a circuit compliance, ``-dP/dt`` for a delay, ``-∫P`` for a leak, low-passed
-  flow for a viscoelastic tissue), computed after projecting out the base model's own regressors.
+  would add (:meth:`Component.signature`, e.g. ``Q|Q|`` for Rohrer), computed after projecting out the
+  base model's own regressors.
+
+Everything effect-specific (meaning, vanishing limit for restarts, plausibility, signature, models it
+cannot be told from) lives in the effect's class (:mod:`ventctl.physics.effects`); this module loops
+over the catalogue.
 
 A candidate **earns its parameters** when it is plausible, lowers the BIC by more than
 ``BIC_MARGIN``, improves the MAE by at least ``MIN_IMPROVEMENT``, and the baseline is not already at
 the noise floor (MAE above ``FLOOR_MARGIN`` × floor). The recommendation is the earning candidate with
-the lowest BIC, or ``"none"``. viscoelastic and parallel_two_compartment are the same answer from
-airway-opening data (:data:`EQUIVALENT`).
+the lowest BIC, or ``"none"``. Components that cannot be told apart from airway-opening data
+(``equivalent_to``: viscoelastic and parallel_two_compartment) are the same answer (:func:`same_answer`).
 """
 
 from __future__ import annotations
@@ -32,10 +35,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ventctl.errors import FitError, ModelError, VentctlError
-from ventctl.identify.fit import FitResult, as_model, breath_volume, fit
+from ventctl.identify.fit import FitResult, as_model, breath_volume, fit, fit_data
 from ventctl.identify.residuals import flow_signal, noise_floor
 from ventctl.physics import effects as fx
-from ventctl.physics.lung import LungModel
+from ventctl.physics.lung import LungModel, flow_derivative
 from ventctl.replay import Replay
 
 #: a candidate must lower the BIC by more than this (strong evidence on the Kass-Raftery scale)
@@ -44,35 +47,6 @@ BIC_MARGIN = 10.0
 MIN_IMPROVEMENT = 0.05
 #: ... and the baseline MAE must exceed the noise floor by this factor
 FLOOR_MARGIN = 1.15
-#: effects that are the same answer from airway-opening data
-EQUIVALENT = {"viscoelastic": ("viscoelastic", "parallel_two_compartment")}
-#: low-pass time constant of the viscoelastic residual signature, s
-VISCO_SIGNATURE_TAU_S = 0.3
-#: plausible Maxwell-branch time constants, in samples (lower) and as a share of the record (upper)
-VISCO_TAU_MIN_SAMPLES, VISCO_TAU_MAX_SHARE = 1.0, 0.5
-#: a circuit compliance larger than this share of the lung's is not tubing
-CT_MAX_SHARE = 0.5
-
-#: parameter values (user units) at which each effect (nearly) vanishes: the restart point of a refit
-VANISHING = {"rohrer_resistance": {"K2": 0.0}, "nonlinear_elastance": {"E2": 0.0}, "inertance": {"I": 1e-3},
-             "viscoelastic": {"R2": 10.0, "C2": 0.5}, "circuit_compliance": {"Ct": 0.3}, "leak": {"G": 1e-4},
-             "sensor_delay": {"delay": 0.0}}
-
-#: one sentence of physical meaning per effect
-MEANING = {
-    "rohrer_resistance": "the airway resistance grows with flow (turbulent / orifice flow, ΔP = K1·Q + K2·Q·|Q|): "
-                         "test-lung resistors are orifices",
-    "nonlinear_elastance": "the lung stiffens (or recruits) with volume, E(V) = E1 + E2·V: overdistension at high volume",
-    "inertance": "the gas column has inertia, ΔP = I·dQ/dt: pressure spikes where the flow changes fast",
-    "viscoelastic": "the tissue relaxes (a Maxwell element R2–C2 beside the static compliance; from the airway "
-                    "opening the same as a parallel two-compartment lung): pressure keeps falling after the flow stops",
-    "circuit_compliance": "the tubing between the sensor and the airway stores gas (Ct): the pressure has no "
-                          "instantaneous jump at a flow step and part of the volume never reaches the lung",
-    "leak": "gas escapes at the airway opening (Q_leak = G·P): the lung receives less than the ventilator delivers, "
-            "more so at high pressure",
-    "sensor_delay": "the measured pressure lags the lung (transport in the sensing line, filtering)",
-}
-
 
 @dataclass(frozen=True)
 class Candidate:
@@ -202,89 +176,69 @@ def candidate_effects(model: LungModel) -> list[str]:
     for name, cls in fx.EFFECTS.items():
         if name in model.effect_names or cls.slot in taken:
             continue
-        if cls.slot == "tissue" and model.base.name != "single_compartment":
-            continue
         if cls.applies_to and model.base.name not in cls.applies_to:
             continue
         out.append(name)
     return out
 
 
-def _lowpass(x: np.ndarray, dt: float, tau: float, bidx: np.ndarray) -> np.ndarray:
-    from scipy.signal import lfilter
-
-    a = np.exp(-dt / tau)
-    y = np.empty_like(x)
-    for b in np.unique(bidx):
-        m = bidx == b
-        y[m] = lfilter([1 - a], [1, -a], x[m])
-    return y
-
-
 def signatures(replay: Replay, baseline: FitResult) -> dict[str, float]:
-    """Partial correlation of the baseline residual with each effect's signature (see module docstring)."""
+    """Partial correlation of the baseline residual with each effect's signature
+    (:meth:`Component.signature`), after projecting out the base model's own regressors (flow, volume)."""
     dt = replay.dt
     bidx = replay.breath_index()
     counts = np.bincount(bidx).astype(float)
     q = flow_signal(replay)
     v = breath_volume(replay, q)
-    p = replay.pressure
-    sig = {
-        "rohrer_resistance": q * np.abs(q),
-        "nonlinear_elastance": v * np.abs(v),
-        "inertance": np.gradient(q, dt),
-        "circuit_compliance": -np.gradient(q, dt),
-        "sensor_delay": -np.gradient(baseline.prediction, dt),
-        "leak": -np.cumsum(p - p[replay.breath_starts()][bidx]) * dt,
-        "viscoelastic": _lowpass(q, dt, VISCO_SIGNATURE_TAU_S, bidx),
-    }
+    sig = {"Q": q, "V": v, "P": replay.pressure, "Qdot": flow_derivative(q, dt), "prediction": baseline.prediction,
+           "dt": dt, "breath_index": bidx, "breath_starts": replay.breath_starts()}
 
     def within(x):
         return x - (np.bincount(bidx, weights=x) / counts)[bidx]
     X = np.column_stack([within(q), within(v)])
     r = within(baseline.residual)
     out = {}
-    for name, s in sig.items():
-        s = within(s)
+    for name, cls in fx.EFFECTS.items():
+        s = cls.signature(sig)
+        if s is None:
+            continue
+        s = within(np.asarray(s, dtype=float))
         s = s - X @ np.linalg.lstsq(X, s, rcond=None)[0]
         den = np.sqrt((s @ s) * (r @ r))
         out[name] = float(s @ r / den) if den > 0 else 0.0
     return out
 
 
-def _plausibility(effect: str, res: FitResult, replay: Replay) -> list[str]:
-    """Reasons why the fitted effect is not physically plausible (empty: plausible)."""
-    reasons = []
-    own = fx.EFFECTS[effect].param_names
-    for w in res.warnings:
-        if any(w.startswith(n + " ") for n in own):
-            reasons.append(w)
-    p = res.params
-    if effect == "circuit_compliance" and p["Ct"] > CT_MAX_SHARE * res.model.C_L * 1000.0:
-        reasons.append(f"Ct = {p['Ct']:.3g} mL/cmH2O is not tubing (more than {CT_MAX_SHARE:.0%} of the lung's C)")
-    if effect == "viscoelastic":
-        c, c2 = p["C"] / 1000.0, p["C2"] / 1000.0
-        tau = p["R2"] * c2 * c / (c + c2)
-        if not (VISCO_TAU_MIN_SAMPLES * replay.dt <= tau <= VISCO_TAU_MAX_SHARE * replay.duration):
-            reasons.append(f"Maxwell time constant {tau:.3g} s is outside [{VISCO_TAU_MIN_SAMPLES * replay.dt:.3g}, "
-                           f"{VISCO_TAU_MAX_SHARE * replay.duration:.3g}] s")
-    if effect == "sensor_delay" and p["delay"] < 0.5 * replay.dt:
-        reasons.append(f"delay {p['delay'] * 1000:.3g} ms is below half a sample")
-    if effect == "leak" and p["G"] <= 0.0:
-        reasons.append("G = 0: no leak")
-    return reasons
+def _plausibility(effect: str, res: FitResult, data: fx.FitData) -> list[str]:
+    """Reasons why the fitted effect is not physically plausible (empty: plausible): its parameters'
+    warnings (on a bound, poorly determined) and the effect's own rules."""
+    cls = fx.EFFECTS[effect]
+    reasons = [w for w in res.warnings if any(w.startswith(n + " ") for n in cls.param_names)]
+    return reasons + cls.plausibility(res.params, res.model, data)
 
 
-def diagnose(replay: Replay, base="single_compartment", *, mode: str | None = None, effects=None,
-             progress=None, **fit_kw) -> Diagnosis:
+def _restart(model: LungModel, effect: str, baseline: FitResult) -> dict:
+    """Start of a refit of ``model + effect`` at the effect's near-vanishing point, the base at its fit:
+    a parameter the effect replaces hands its value to the effect's first parameter (R -> K1)."""
+    cls = fx.EFFECTS[effect]
+    start = {**baseline.params, **cls.near_vanishing}
+    for r in cls.replaces:
+        if r in baseline.params:
+            start[cls.param_names[0]] = baseline.params[r]
+    return start
+
+
+def diagnose(base, replay: Replay, *, mode: str | None = None, effects=None, progress=None,
+             **fit_kw) -> Diagnosis:
     """Try every effect on top of ``base``, refit, and rank by evidence (see the module docstring).
 
     Parameters
     ----------
+    base : LungModel or str
+        The model to extend (a base or a chain: diagnose finds the next missing effect), e.g.
+        ``"single_compartment"``. Model first, data second, as :func:`~ventctl.identify.fit.fit`.
     replay : Replay
         The recording.
-    base : LungModel or str
-        The model to extend (a base or a chain: diagnose finds the next missing effect).
     mode : {"flow", "command"}, optional
         Default: the replay's (flow when it carries flow or volume).
     effects : sequence of str, optional
@@ -306,10 +260,7 @@ def diagnose(replay: Replay, base="single_compartment", *, mode: str | None = No
             if res.stage == "nonlinear" and res.mae > baseline.mae:
                 # a nested model cannot be worse than its base: restart from the base at the effect's
                 # vanishing limit
-                start = {**baseline.params, **VANISHING.get(name, {})}
-                if "R" in baseline.params and name == "rohrer_resistance":
-                    start["K1"] = baseline.params["R"]
-                res2 = fit(model + name, replay, mode=baseline.mode, start=start, **fit_kw)
+                res2 = fit(model + name, replay, mode=baseline.mode, start=_restart(model, name, baseline), **fit_kw)
                 res = res2 if res2.mae < res.mae else res
             fits[name] = res
         except VentctlError as e:
@@ -321,15 +272,16 @@ def diagnose(replay: Replay, base="single_compartment", *, mode: str | None = No
     floor = min([noise_floor(baseline.residual, bidx)] +
                 [noise_floor(f.residual, bidx) for f in fits.values() if isinstance(f, FitResult)])
     at_floor = baseline.mae <= FLOOR_MARGIN * floor
+    data = fit_data(replay, flow_signal(replay))
     cands = []
     for name, res in fits.items():
         if isinstance(res, str):
             cands.append(Candidate(name, None, float("nan"), float("nan"), float("nan"), sig.get(name, 0.0),
-                                   False, False, [res], MEANING.get(name, ""), error=res))
+                                   False, False, [res], fx.EFFECTS[name].meaning, error=res))
             continue
         improvement = 1.0 - res.mae / baseline.mae if baseline.mae > 0 else 0.0
         dbic = res.bic - baseline.bic
-        reasons = _plausibility(name, res, replay)
+        reasons = _plausibility(name, res, data)
         plausible = not reasons
         why = []
         if at_floor:
@@ -340,7 +292,7 @@ def diagnose(replay: Replay, base="single_compartment", *, mode: str | None = No
             why.append(f"MAE improves by only {100 * improvement:.1f} %")
         earns = plausible and not why
         cands.append(Candidate(name, res, res.mae, improvement, dbic, sig.get(name, 0.0), plausible, earns,
-                               reasons + (why if plausible else []), MEANING.get(name, "")))
+                               reasons + (why if plausible else []), fx.EFFECTS[name].meaning))
     earning = sorted((c for c in cands if c.earns), key=lambda c: c.fit.bic)
     rest = sorted((c for c in cands if not c.earns), key=lambda c: (np.inf if c.fit is None else c.mae))
     ranked = earning + rest
@@ -369,8 +321,9 @@ class Adoption:
                 "improvement": self.improvement}
 
 
-def adopt(replay: Replay, model, effect, *, before: FitResult | None = None, **fit_kw) -> Adoption:
-    """Add ``effect`` to ``model`` (``model + effect``), refit, and return the before/after fits.
+def adopt(model, replay: Replay, effect, *, before: FitResult | None = None, **fit_kw) -> Adoption:
+    """Add ``effect`` to ``model`` (``model + effect``), refit to ``replay``, and return the before/after
+    fits (model first, data second, as :func:`~ventctl.identify.fit.fit`).
 
     Repeatable: pass ``adoption.after.model`` back in to add the next effect.
     """
@@ -387,9 +340,14 @@ def adopt(replay: Replay, model, effect, *, before: FitResult | None = None, **f
     return Adoption(name, before, after)
 
 
+def _equivalents(name: str) -> tuple[str, ...]:
+    cls = fx.EFFECTS.get(name) or fx.BASES.get(name)
+    return (name,) + (tuple(cls.equivalent_to) if cls is not None else ())
+
+
 def same_answer(found: str, truth: str) -> bool:
     """True when ``found`` names the effect ``truth`` or one input-output equivalent to it."""
-    return found == truth or found in EQUIVALENT.get(truth, ()) or truth in EQUIVALENT.get(found, ())
+    return found in _equivalents(truth) or truth in _equivalents(found)
 
 
 __all__ = ["diagnose", "adopt", "Diagnosis", "Candidate", "Adoption", "candidate_effects", "signatures",

@@ -41,32 +41,24 @@ from ventctl.identify.linear import linear_fit
 from ventctl.identify.nonlinear import simulate, simulate_with_jacobian
 from ventctl.metrics import prediction_errors
 from ventctl.physics import effects as fx
-from ventctl.physics.lung import LungModel
+from ventctl.physics.lung import LungModel, flow_derivative
 from ventctl.physics.valve import TanhValve, flow_sequence
 from ventctl.replay import Replay
 from ventctl.sim.openloop import R_EXHALE_DEFAULT, batch_breaths, exhalation_convention
-from ventctl.units import ML_PER_L
 
 #: fewest breaths a fit accepts
 MIN_BREATHS = 2
 #: a parameter whose standard error exceeds this fraction of its value is flagged as poorly excited
 POOR_EXCITATION_RSE = 0.5
-#: longest sensor delay the start-value scan tries, s
-DELAY_SCAN_MAX_S = 0.3
 #: iterations (function evaluations) of the nonlinear stage
 MAX_NFEV = 30
 #: nonlinear stage stops when the cost changes by less than this fraction
 FTOL = 1e-5
 #: nonlinear stage stops when the step changes the parameters by less than this fraction
 XTOL = 1e-8
-#: RK4 sub-steps are sized at the start with this margin (so every evaluation uses the same step)
-SUBSTEP_MARGIN = 1
-#: most RK4 sub-steps per sample the nonlinear stage accepts (a stiffer model is refused, not crawled through)
-MAX_SUBSTEPS = 64
-#: start values of the parameters stage 1 does not give (user units)
-START = {"Ct": 1.0, "delay": 0.0}
-#: start time constant of the viscoelastic (Maxwell) branch, s, and its compliance as a share of C
-START_VISCO_TAU_S, START_VISCO_C2_SHARE = 0.3, 0.3
+#: most RK4 sub-steps per sample: sub-steps follow the current parameters at every evaluation; a start
+#: stiffer than this is refused (not crawled through), and a trial step beyond it is integrated with it
+MAX_SUBSTEPS = 256
 #: below this the pressure (cmH2O) or flow (L/s) range counts as no excitation at all
 MIN_PRESSURE_RANGE, MIN_FLOW_RANGE = 1e-3, 1e-4
 
@@ -204,23 +196,30 @@ def _check_replay(replay: Replay, mode: str) -> None:
 
 
 # ================================================================================ stage 1
-#: effects whose regression form stage 1 uses
-_REGRESSION_EFFECTS = ("rohrer_resistance", "nonlinear_elastance", "inertance", "leak")
+def _components(model: LungModel) -> list:
+    return [type(model.base)] + [type(e) for e in model.effects]
+
+
+def _overrides(model: LungModel, port: str) -> bool:
+    """True when a component of ``model`` contributes to ``port`` of the topology."""
+    return any(getattr(c, port) is not getattr(fx.Component, port) for c in _components(model))
 
 
 @dataclass
 class _Linear:
-    params: dict          # user units, for the single compartment + regression effects
+    params: dict          # user units, for the regression base + the effects with a regression form
     stderr: dict
     offsets: np.ndarray   # per-breath pressure offset, cmH2O
     prediction: np.ndarray
     condition: float
     rss: float
     n_coef: int
+    R: float              # coefficient of the flow column (R, or K1 with a Rohrer resistance), cmH2O/(L/s)
 
 
-def _linear_stage(replay: Replay, q: np.ndarray, effects: tuple, shift: int = 0) -> _Linear:
-    """Equation-error fit of the single compartment plus the regression-form ``effects``.
+def _linear_stage(replay: Replay, q: np.ndarray, model: LungModel, shift: int = 0) -> _Linear:
+    """Equation-error fit of the regression base (the single compartment) plus the components of
+    ``model`` that have a regression form (:meth:`Component.regressors`).
 
     ``shift`` (samples): fit the pressure ``shift`` samples later (a sensor delay)."""
     what = _name(replay)
@@ -229,84 +228,79 @@ def _linear_stage(replay: Replay, q: np.ndarray, effects: tuple, shift: int = 0)
     p = replay.pressure
     if shift:
         p = p[np.minimum(np.arange(len(p)) + shift, len(p) - 1)]
-    v = _breath_integral(replay, q)
-    sig = {"Q": q, "V": v, "Qdot": np.gradient(q, replay.dt), "P": p, "intP": _breath_integral(replay, p)}
+    sig = {"Q": q, "V": _breath_integral(replay, q), "Qdot": flow_derivative(q, replay.dt), "P": p,
+           "intP": _breath_integral(replay, p)}
+    replaced = {r for e in model.effects for r in e.replaces}
+    reg_base = type(model.base).regression_base()
     cols: dict[str, np.ndarray] = {}
-    rohrer = "rohrer_resistance" in effects
-    for name, col in fx.single_compartment.regressors(sig).items():
-        if name == "P0" or (rohrer and name == "R"):
+    bounds: dict[str, tuple] = {}
+    used = []
+    for c in [reg_base] + _components(model)[1:]:
+        r = c.regressors(sig)
+        if r is None:
             continue
-        cols[name] = col
-    for e in effects:
-        if e in _REGRESSION_EFFECTS:
-            cols.update(fx.EFFECTS[e].regressors(sig))
-    bounds = {"R": (fx.PARAMS["R"].lower, fx.PARAMS["R"].upper),
-              "E": (ML_PER_L / fx.PARAMS["C"].upper, ML_PER_L / fx.PARAMS["C"].lower),
-              "RG": (0.0, np.inf), "EG": (0.0, np.inf)}
+        used.append(c)
+        cb = c.coefficient_bounds()
+        for n, col in r.items():
+            if c is reg_base and n in replaced:
+                continue
+            cols[n], bounds[n] = col, cb.get(n, (-np.inf, np.inf))
     names = list(cols)
-    lo = [bounds[n][0] if n in bounds else fx.PARAMS[n].lower for n in names]
-    hi = [bounds[n][1] if n in bounds else fx.PARAMS[n].upper for n in names]
     X = np.column_stack([cols[n] for n in names])
     Xw, yw = _within(X, bidx, counts), _within(p, bidx, counts)
-    lf = linear_fit(Xw, yw, names, lower=lo, upper=hi, what=what)
+    lf = linear_fit(Xw, yw, names, lower=[bounds[n][0] for n in names], upper=[bounds[n][1] for n in names],
+                    what=what)
     coef = dict(zip(names, lf.coef))
-    se = dict(zip(names, lf.stderr * np.sqrt((len(yw) - len(names)) / max(len(yw) - len(names) - len(counts), 1))))
+    dof = len(yw) - len(names)
+    se = dict(zip(names, lf.stderr * np.sqrt(dof / max(dof - len(counts), 1))))
     fitted = X @ lf.coef
     offsets = np.bincount(bidx, weights=p - fitted) / counts
-    E = coef["E"]
-    out = {"C": ML_PER_L / E, "P0": float(np.median(offsets))}
-    err = {"C": ML_PER_L * se["E"] / E ** 2, "P0": float(np.std(offsets) / np.sqrt(len(offsets)))}
-    for n in ("R", "K1", "K2", "E2", "I"):
-        if n in coef:
-            out[n], err[n] = coef[n], se[n]
-    if "leak" in effects:
-        g = coef["EG"] / E
-        out["G"] = float(np.clip(g, fx.PARAMS["G"].lower, fx.PARAMS["G"].upper))
-        err["G"] = se["EG"] / E
+    out = {"P0": float(np.median(offsets))}
+    err = {"P0": float(np.std(offsets) / np.sqrt(len(offsets)))}
+    for c in used:
+        o, e = c.from_regression(coef, se)
+        out.update(o)
+        err.update(e)
     res = yw - Xw @ lf.coef
-    return _Linear(out, err, offsets, fitted + offsets[bidx], lf.condition, float(res @ res), len(names))
+    r_flow = float(sum(coef[n] for n in names if cols[n] is q))
+    return _Linear(out, err, offsets, fitted + offsets[bidx], lf.condition, float(res @ res), len(names), r_flow)
 
 
-def _delay_scan(replay: Replay, q: np.ndarray, effects: tuple) -> tuple[float, _Linear]:
-    """Whole-sample sensor delay (s) that minimises stage 1's residual, and that fit."""
+def _delay_scan(replay: Replay, q: np.ndarray, model: LungModel, max_s: float) -> tuple[float, _Linear]:
+    """Whole-sample sensor delay (s, up to ``max_s``) that minimises stage 1's residual, and that fit."""
     best = None
-    for k in range(0, int(round(DELAY_SCAN_MAX_S / replay.dt)) + 1):
-        lin = _linear_stage(replay, q, effects, shift=k)
+    for k in range(0, int(round(max_s / replay.dt)) + 1):
+        lin = _linear_stage(replay, q, model, shift=k)
         if best is None or lin.rss < best[1].rss:
             best = (k * replay.dt, lin)
     return best
 
 
+def fit_data(replay: Replay, flow: np.ndarray | None = None, shift_s: float = 0.0, R: float = np.nan,
+             C: float = np.nan) -> fx.FitData:
+    """What the components' :meth:`guess` and :meth:`plausibility` see of ``replay``."""
+    v = breath_volume(replay, flow)
+    return fx.FitData(dt=replay.dt, duration=replay.duration, volume_range=(float(v.min()), float(v.max())),
+                      shift_s=shift_s, R=R, C=C)
+
+
 # ================================================================================ stage 2
-def _start_values(model: LungModel, lin: _Linear, delay0: float) -> dict:
-    """Start of the nonlinear stage (user units): stage 1 where it applies, physics-based guesses else."""
+def _start_values(model: LungModel, lin: _Linear, data: fx.FitData) -> dict:
+    """Start of the nonlinear stage (user units): stage 1 where it applies, then each component's
+    :meth:`guess` in chain order."""
     p = dict(model.params)
-    s = lin.params
-    R, C = s.get("R", s.get("K1", p.get("R", 10.0))), s["C"]
-    base = model.base.name
-    for n in ("R", "C", "P0", "K1", "K2", "E2", "I", "G"):
-        if n in p and n in s:
-            p[n] = s[n]
-    if "rohrer_resistance" in model.effect_names and "K1" not in s:
-        p["K1"] = R
-    if "R" in p and "R" not in s and "K1" in s:
-        p["R"] = s["K1"]
-    if base == "parallel_two_compartment":
-        p.update(R=0.5 * R, R1=R, R2=R, C1=0.5 * C, C2=0.5 * C)
-    elif base == "series_two_compartment":
-        p.update(R=R, C1=0.1 * C, R2=0.5 * R, C2=0.9 * C)
-    if model.tissue is fx.viscoelastic or base == "viscoelastic":
-        c2 = START_VISCO_C2_SHARE * C
-        p["C"] = C * (1.0 - START_VISCO_C2_SHARE) if "C" in p else p.get("C")
-        p["C2"] = c2
-        # tau = R2 C2 C / (C + C2)  ->  R2
-        p["R2"] = START_VISCO_TAU_S * (p["C"] + c2) / (p["C"] * c2) * ML_PER_L
-    if "Ct" in p:
-        p["Ct"] = START["Ct"]
-    if "delay" in p:
-        p["delay"] = delay0
+    p.update({n: v for n, v in lin.params.items() if n in p})
+    for c in _components(model):
+        p.update({n: v for n, v in c.guess(p, data).items() if n in p})
     info = {q.name: q for q in model.parameters()}
     return {n: float(np.clip(v, info[n].lower, info[n].upper)) for n, v in p.items()}
+
+
+def substeps(model: LungModel, dt: float, g: float = 0.0) -> int:
+    """RK4 sub-steps for ``model`` at its current parameters (:meth:`LungModel.substeps`), rounded up to
+    a power of two (few distinct CasADi graphs over a fit) and capped at ``MAX_SUBSTEPS``."""
+    n = model.substeps(dt, g)
+    return min(MAX_SUBSTEPS, 1 << int(np.ceil(np.log2(max(n, 1)))))
 
 
 class _Problem:
@@ -324,28 +318,32 @@ class _Problem:
         eqs = model.equations
         if mode == "flow":
             q = replay.flow_or_derived()[self.idx]
-            qd = np.gradient(q, dt, axis=1) if eqs.improper else np.zeros_like(q)
+            qd = flow_derivative(q, dt, axis=1) if eqs.improper else np.zeros_like(q)
             self.inputs = [q, qd]
             self.sim_mode = "flow"
-            self.n_sub = SUBSTEP_MARGIN * model.substeps(dt)
+            self.g_sub = 0.0
         else:
             peep = replay.peep()
             u_out = replay.u_out if replay.u_out is not None else (~replay.inspiration()).astype(float)
             qv = flow_sequence(valve, replay.u_in, dt)[self.idx]
             uo = u_out[self.idx]
-            qd = np.gradient(qv, dt, axis=1) if eqs.improper else np.zeros_like(qv)
+            qd = flow_derivative(qv, dt, axis=1) if eqs.improper else np.zeros_like(qv)
             self.inputs = [qv, uo / r_exhale, np.full_like(qv, peep), qd]
             conv = exhalation_convention(model, dt, r_exhale, peep)
             self.sim_mode = "command" if conv == "held" else "command_continuous"
-            self.n_sub = SUBSTEP_MARGIN * model.substeps(dt, 1.0 / r_exhale if conv != "held" else 0.0)
+            self.g_sub = 1.0 / r_exhale if conv != "held" else 0.0
             # each breath starts at rest at PEEP, the state the open exhalation limb drives the lung to
             self.p_start = np.full(nb, peep)
-        if self.n_sub > MAX_SUBSTEPS:
+        n0 = model.substeps(dt, self.g_sub)
+        if n0 > MAX_SUBSTEPS:
             raise FitError(f"{_name(replay)}: {model.name} is too stiff to fit at dt = {dt:g} s "
-                           f"({self.n_sub} RK4 sub-steps per sample, at most {MAX_SUBSTEPS})")
+                           f"({n0} RK4 sub-steps per sample, at most {MAX_SUBSTEPS})")
+        # the parameter of the component that delays the measured pressure (shifted, not simulated)
+        self.delay = next((n for c in _components(model) if c.output_delay is not fx.Component.output_delay
+                           for n in c.param_names), None)
         names = list(model.params)
-        self.cols = [names.index(n) for n in free if n != "delay"]
-        self.scale = np.array([self.info[n].scale for n in free if n != "delay"])
+        self.cols = [names.index(n) for n in free if n != self.delay]
+        self.scale = np.array([self.info[n].scale for n in free if n != self.delay])
         self._key = None
 
     def model_at(self, theta) -> LungModel:
@@ -364,29 +362,29 @@ class _Problem:
             return self._out
         m = self.model_at(theta)
         x0 = self._x0(m)
+        n_sub = substeps(m, self.dt, self.g_sub)    # from the current parameters, at every evaluation
         if not jac:
-            y = simulate(m, self.sim_mode, self.dt, self.n_sub, x0, self.inputs)
+            y = simulate(m, self.sim_mode, self.dt, n_sub, x0, self.inputs)
             y = _shift(y, m.delay, self.dt)
             r = y - self.meas
             if self.mode == "flow":
                 r = self._demean(r)
             self._key, self._out = key, (y, r[self.valid], None)
             return self._out
-        y, jp, jx = simulate_with_jacobian(m, self.sim_mode, self.dt, self.n_sub, x0, self.inputs)
+        y, jp, jx = simulate_with_jacobian(m, self.sim_mode, self.dt, n_sub, x0, self.inputs)
         J = jp[:, :, self.cols] * self.scale
         # initial states that depend on the parameters (rest at the measured start pressure): chain rule
         dx = []
-        for n in (f for f in self.free if f != "delay"):
+        for n in (f for f in self.free if f != self.delay):
             v = float(theta[self.free.index(n)])
             h = 1e-6 * max(abs(v), 1e-3)
             h = -h if v + h > self.info[n].upper else h
             dx.append((self._x0(m.with_params(**{n: v + h})) - x0) / h)
         if dx:
             J = J + np.einsum("btx,bxk->btk", jx, np.stack(dx, axis=-1))
-        if "delay" in self.free:
-            d = float(theta[self.free.index("delay")])
-            y, J, jd = _delay(y, J, d, self.dt)
-            k = self.free.index("delay")
+        if self.delay in self.free:
+            k = self.free.index(self.delay)
+            y, J, jd = _delay(y, J, float(theta[k]), self.dt)
             J = np.concatenate([J[..., :k], jd[..., None], J[..., k:]], axis=-1)
         else:
             y = _shift(y, m.delay, self.dt)
@@ -473,28 +471,29 @@ def fit(model, replay: Replay, *, mode: str | None = None, free=None, valve=None
         raise FitError(f"mode must be 'flow' or 'command', not {mode!r}")
     _check_replay(replay, mode)
     valve = valve or TanhValve()
-    effects = model.effect_names
     if mode == "flow":
         q = replay.flow_or_derived()
     else:
         u_out = replay.u_out if replay.u_out is not None else (~replay.inspiration()).astype(float)
         q = flow_sequence(valve, replay.u_in, replay.dt) - u_out * (replay.pressure - replay.peep()) / r_exhale
-    lin_effects = tuple(e for e in effects if e in _REGRESSION_EFFECTS)
-    if "sensor_delay" in effects:
-        delay0, lin = _delay_scan(replay, q, lin_effects)
+    scan = [c.delay_scan_max_s for c in _components(model) if c.delay_scan_max_s is not None]
+    if scan:
+        delay0, lin = _delay_scan(replay, q, model, max(scan))
     else:
-        delay0, lin = 0.0, _linear_stage(replay, q, lin_effects)
-    if lin.params["C"] <= fx.PARAMS["C"].lower * 1.0001 or lin.params["C"] >= fx.PARAMS["C"].upper * 0.9999:
+        delay0, lin = 0.0, _linear_stage(replay, q, model)
+    c_par = fx.PARAMS["C"]
+    if lin.params["C"] <= c_par.lower * 1.0001 or lin.params["C"] >= c_par.upper * 0.9999:
         raise FitError(f"{_name(replay)}: the data do not determine the compliance (fit on its bound "
                        f"{lin.params['C']:.4g} mL/cmH2O): no volume excitation")
     all_names = tuple(model.params)
-    # P0 cancels with the per-breath offsets unless a leak makes the absolute pressure matter
-    free = tuple(n for n in all_names if n != "P0" or "G" in all_names) if free is None else tuple(free)
+    # P0 cancels with the per-breath offsets unless a leak (a shunt at the sensor node) makes the
+    # absolute pressure matter
+    leaks = _overrides(model, "shunt")
+    free = tuple(n for n in all_names if n != "P0" or leaks) if free is None else tuple(free)
     unknown = [n for n in free if n not in all_names]
     if unknown:
         raise ModelError(f"fit of {model.name}: unknown parameter(s) {', '.join(unknown)}; valid: {', '.join(all_names)}")
-    linear_only = (mode == "flow" and model.base.name == "single_compartment"
-                   and all(e in _REGRESSION_EFFECTS and e != "leak" for e in effects)
+    linear_only = (mode == "flow" and all(c.exact_regression for c in _components(model))
                    and set(free) >= set(all_names) - {"P0"})
     if linear_only:
         params = {n: float(lin.params[n]) for n in all_names}
@@ -505,17 +504,19 @@ def fit(model, replay: Replay, *, mode: str | None = None, free=None, valve=None
         return FitResult(model=fitted, params=params, stderr=stderr, mode=mode, prediction=lin.prediction,
                          n_params=n_params, condition=lin.condition, warnings=warnings, stage="linear",
                          nfev=0, free=free, **score(replay, lin.prediction, n_params))
-    return _nonlinear(model, replay, mode, free, lin, delay0, valve, r_exhale, max_nfev, start)
+    data = fit_data(replay, q, shift_s=delay0, R=lin.R, C=lin.params["C"])
+    return _nonlinear(model, replay, mode, free, lin, data, valve, r_exhale, max_nfev, start)
 
 
-def _nonlinear(model, replay, mode, free, lin, delay0, valve, r_exhale, max_nfev, override=None) -> FitResult:
-    start = _start_values(model, lin, delay0)
+def _nonlinear(model, replay, mode, free, lin, data, valve, r_exhale, max_nfev, override=None) -> FitResult:
+    start = _start_values(model, lin, data)
     info0 = {q.name: q for q in model.parameters()}
     for n, v in (override or {}).items():
         if n in start:
             start[n] = float(np.clip(v, info0[n].lower, info0[n].upper))
-    if mode == "command":
-        start["P0"] = replay.peep() if "G" in start or "E2" in start else start["P0"]
+    if mode == "command" and (_overrides(model, "shunt") or _overrides(model, "recoil_extra")):
+        # the absolute pressure (leak) or volume (recoil) matters: the limb holds the lung at PEEP
+        start["P0"] = replay.peep()
     m0 = model.with_params(**start)
     prob = _Problem(m0, replay, mode, free, valve, r_exhale)
     info = prob.info

@@ -607,6 +607,21 @@ def delay_tf(delay: float, dt: float) -> control.TransferFunction:
     return control.tf([1.0 - f, f], [1.0] + [0.0] * (n + 1), dt)
 
 
+def flow_derivative(q, dt: float, axis: int = -1) -> np.ndarray:
+    """dQ/dt (L/s²) of sampled flows ``q`` (L/s) along ``axis``: the one derivative convention of ventctl.
+
+    The backward difference ``(Q_k - Q_k-1)/dt``, the only one a causal (closed-loop) simulation can
+    use, so that the fit, the open-loop and the closed-loop simulators and the regressors agree. The
+    first sample takes the slope of the first interval (the record says nothing about what came before).
+    """
+    q = np.asarray(q, dtype=float)
+    if q.shape[axis] < 2:
+        return np.zeros_like(q)
+    d = np.diff(q, axis=axis) / dt
+    first = np.take(d, [0], axis=axis)
+    return np.concatenate([first, d], axis=axis)
+
+
 def shift_delay(y: np.ndarray, delay: float, dt: float) -> np.ndarray:
     """Delay signals ``y`` (..., n_steps) by ``delay`` s along the last axis: whole samples exactly, a
     fractional remainder by linear interpolation; before the start the first sample is held."""

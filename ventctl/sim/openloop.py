@@ -38,7 +38,7 @@ import control
 import numpy as np
 
 from ventctl.errors import ModelError
-from ventctl.physics.lung import LungModel, rk4_step, shift_delay
+from ventctl.physics.lung import LungModel, flow_derivative, rk4_step, shift_delay
 from ventctl.physics.valve import TanhValve, flow_sequence
 from ventctl.metrics import prediction_errors
 from ventctl.replay import Replay
@@ -242,7 +242,7 @@ def flow_driven_batch(lung: LungModel, q: np.ndarray, p_start: np.ndarray, dt: f
     """
     q = np.atleast_2d(np.asarray(q, dtype=float))
     nb, nt = q.shape
-    qdot = np.gradient(q, dt, axis=1) if nt > 1 else np.zeros_like(q)
+    qdot = flow_derivative(q, dt, axis=1)
     if x0 is None:
         x0 = lung.state_at_output(np.asarray(p_start, dtype=float) * np.ones(nb), q[:, 0])
     x0 = np.broadcast_to(np.asarray(x0, dtype=float), (nb, len(lung.state_names)))
@@ -290,7 +290,7 @@ def command_driven_batch(lung: LungModel, q_valve: np.ndarray, u_out: np.ndarray
         u = np.stack([qv, np.ones_like(qv)], axis=-1)
         y = simulate_switched(systems, (uo > 0.5).astype(int), u, x0) + lung.P0
     elif method in ("rk4", "auto"):
-        qdot = np.gradient(qv, dt, axis=1) if (improper and nt > 1) else np.zeros_like(qv)
+        qdot = flow_derivative(qv, dt, axis=1) if improper else np.zeros_like(qv)
         mode = "command" if exhalation == "held" else "command_continuous"
         y = _run_rk4(lung, mode, dt, x0, [qv, uo / r_exhale, np.full_like(qv, peep), qdot],
                      g_max=1.0 / r_exhale)

@@ -162,6 +162,8 @@ class Component:
     near_vanishing: ClassVar[dict] = {}
     #: the regressors (:meth:`regressors`) determine the parameters exactly (no nonlinear stage needed)
     exact_regression: ClassVar[bool] = False
+    #: components that airway-opening data cannot tell from this one (the same answer in a diagnosis)
+    equivalent_to: ClassVar[tuple[str, ...]] = ()
     #: longest sensor delay (s) the linear stage scans in whole samples for this component (None: no scan)
     delay_scan_max_s: ClassVar[float | None] = None
 

@@ -34,6 +34,7 @@ class Viscoelastic(Effect, Tissue):
     linear_part = "itself (linear)"
     meaning = ("the tissue relaxes (a Maxwell element R2–C2 beside the static compliance; from the airway "
                "opening the same as a parallel two-compartment lung): pressure keeps falling after the flow stops")
+    equivalent_to = ("parallel_two_compartment",)
     vanishing = {"R2": np.inf}
     near_vanishing = {"R2": 10.0, "C2": 0.5}
     states = ViscoelasticLung.states
