@@ -229,7 +229,7 @@ def _linear_stage(replay: Replay, q: np.ndarray, model: LungModel, shift: int = 
     if shift:
         p = p[np.minimum(np.arange(len(p)) + shift, len(p) - 1)]
     sig = {"Q": q, "V": _breath_integral(replay, q), "Qdot": flow_derivative(q, replay.dt), "P": p,
-           "intP": _breath_integral(replay, p)}
+           "intP": _breath_integral(replay, p), "integral": lambda x: _breath_integral(replay, x)}
     replaced = {r for e in model.effects for r in e.replaces}
     reg_base = type(model.base).regression_base()
     cols: dict[str, np.ndarray] = {}

@@ -258,7 +258,8 @@ class Component:
 
         ``sig`` holds numpy arrays: ``Q`` (flow into the airway, L/s), ``V`` (volume, L, integral of
         Q), ``Qdot`` (L/s², :func:`ventctl.physics.lung.flow_derivative`), ``P`` (airway pressure,
-        cmH2O), ``intP`` (integral of P, cmH2O·s). Returns ``{coefficient name: column}`` in internal
+        cmH2O), ``intP`` (integral of P, cmH2O·s) and ``integral`` (a function: the integral of any
+        signal since each breath's start, held like V). Returns ``{coefficient name: column}`` in internal
         units, or None when the component has no regression form.
         """
         return None
