@@ -27,12 +27,13 @@ def z_single(R, C, w=W):
 # ------------------------------------------------------------------ vocabulary
 def test_registry_has_the_public_names():
     assert set(fx.EFFECTS) == {"rohrer_resistance", "nonlinear_elastance", "inertance", "viscoelastic",
-                               "circuit_compliance", "leak", "sensor_delay"}
+                               "circuit_compliance", "leak", "orifice_leak", "sensor_delay"}
     assert set(fx.BASES) == {"single_compartment", "parallel_two_compartment", "series_two_compartment",
                              "viscoelastic"}
     units = {p.name: p.unit for c in fx.EFFECTS.values() for p in c.parameters()}
     assert units == {"K1": "cmH2O/(L/s)", "K2": "cmH2O/(L/s)^2", "E2": "cmH2O/L^2", "I": "cmH2O*s^2/L",
-                     "R2": "cmH2O/(L/s)", "C2": "mL/cmH2O", "Ct": "mL/cmH2O", "G": "L/s/cmH2O", "delay": "s"}
+                     "R2": "cmH2O/(L/s)", "C2": "mL/cmH2O", "Ct": "mL/cmH2O", "G": "L/s/cmH2O", "Go": "L/s/cmH2O^0.5",
+                     "delay": "s"}
     for c in list(fx.EFFECTS.values()) + list(fx.BASES.values()):
         assert c.__doc__ and c.physics and c.linear_part and c.meaning
         for p in c.parameters():
@@ -234,3 +235,56 @@ def test_sensor_delay_is_a_sample_shift_and_pade_in_continuous_time():
     ra = control.forced_response(base.c2d(DT), U=u).outputs
     rb = control.forced_response(m.c2d(DT), U=u).outputs
     np.testing.assert_allclose(rb[5:], ra[:-5], atol=1e-12)
+
+
+# ------------------------------------------------------------------ discrete-time nesting
+def _raw_run(base: str, effects: tuple, values: dict, q: np.ndarray, x0, n_sub: int = 4) -> np.ndarray:
+    """Flow-driven RK4 run of a structure at raw parameter values (vanishing limits may lie outside the
+    fitting bounds, e.g. I = 0 or R2 = inf), undelayed pressure then the structure's delay."""
+    from ventctl.physics.lung import _components, flow_derivative, rk4_step, shift_delay
+
+    _, comps, names = _components(base, effects)
+    scale = {p.name: p.scale for c in [fx.BASES[base], *comps] for p in c.params}
+    pvec = np.array([values[n] * scale[n] for n in names])
+    step = rk4_step(base, effects, "flow", DT, n_sub).mapaccum(q.size)
+    _, y = step(x0, q[None, :], flow_derivative(q, DT)[None, :], pvec)
+    delay = sum(c.output_delay(values) for c in comps)
+    return shift_delay(np.asarray(y).ravel(), delay, DT)
+
+
+@pytest.mark.parametrize("effect", sorted(fx.EFFECTS))
+def test_every_effect_at_its_vanishing_limit_is_the_base_model_in_discrete_time(effect):
+    """The nested-model property the diagnosis relies on, in discrete time (to 1e-6 cmH2O)."""
+    cls = fx.EFFECTS[effect]
+    if effect == "circuit_compliance":
+        pytest.xfail("Ct -> 0: with the flow held over each sample the circuit pressure (a state) sees "
+                     "Q[k-1] while the base reads R*Q[k]; nesting needs a flow convention without jumps "
+                     "(centered hold / first-order hold) shared with the open-loop and sampled plant")
+    rng = np.random.default_rng(7)
+    q = np.cumsum(rng.normal(0, 0.05, 300))
+    base = SingleCompartment(12.0, 30.0, 4.0)
+    values = {**base.params, **{p.name: p.default for p in cls.params}, **cls.vanishing}
+    for r in cls.replaces:
+        values[cls.param_names[0]] = values.pop(r)      # Rohrer's K1 takes over R
+    rest = LungModel("single_compartment", (effect,), {"P0": 4.0}).state_at_pressure(4.0)  # volumes 0
+    y_base = _raw_run("single_compartment", (), dict(base.params), q, base.state_at_pressure(4.0))
+    y_eff = _raw_run("single_compartment", (effect,), values, q, rest)
+    np.testing.assert_allclose(y_eff, y_base, atol=1e-6)
+
+
+# ------------------------------------------------------------------ physical guards
+def test_unreachable_rest_pressure_is_an_error_not_a_wrong_state():
+    """E2 = -100 cmH2O/L^2 with C = 50 mL/cmH2O: the recoil E1 V + E2 V^2 peaks 1 cmH2O above P0, so no
+    resting state reads P0 + 10 (it silently returned one that read -75 cmH2O)."""
+    m = LungModel.from_chain("single_compartment+nonlinear_elastance", {"R": 10.0, "C": 50.0, "E2": -100.0, "P0": 5.0})
+    x = m.state_at_pressure(5.9)                       # below the peak: fine, and it reads 5.9
+    assert m.pressure(x, 0.0) == pytest.approx(5.9, abs=1e-9)
+    with pytest.raises(ModelError, match="no resting state at 15 cmH2O"):
+        m.state_at_pressure(15.0)
+
+
+def test_negative_elastance_over_the_recorded_volume_is_implausible():
+    ne = fx.NonlinearElastance
+    data = fx.FitData(dt=0.01, duration=10.0, volume_range=(0.0, 0.5))
+    assert ne.plausibility({"C": 50.0, "E2": -100.0}, None, data)   # E1 + 2 E2 V = 20 - 100 < 0 at 0.5 L
+    assert not ne.plausibility({"C": 50.0, "E2": 10.0}, None, data)

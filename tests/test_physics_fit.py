@@ -31,8 +31,8 @@ def excitation_flow(rng, n_breaths=N_BREATHS):
     return np.concatenate(out)
 
 
-def synth(model, seed=0):
-    """A flow-driven replay synthesised from ``model``, with Gaussian pressure noise."""
+def synth(model, seed=0, noise=NOISE_CMH2O):
+    """A flow-driven replay synthesised from ``model``, with Gaussian pressure noise (sd ``noise``, cmH2O)."""
     rng = np.random.default_rng(seed)
     q = excitation_flow(rng)
     n = q.size
@@ -42,7 +42,7 @@ def synth(model, seed=0):
     y = flow_driven_batch(model, q[idx], np.full(idx.shape[0], model.P0), DT)
     p = np.empty(n)
     p[idx[valid]] = y[valid]
-    return r.with_(pressure=p + rng.normal(0, NOISE_CMH2O, n))
+    return r.with_(pressure=p + rng.normal(0, noise, n))
 
 
 CASES = {
@@ -69,3 +69,26 @@ def test_fit_recovers_the_parameters_of_each_effect(effect):
             continue                  # not fitted: P0 cancels with the per-breath rest start
         assert result.model.params[name] == pytest.approx(value, rel=0.10), (name, dict(result.model.params))
     assert result.rmse < 2 * NOISE_CMH2O
+
+
+def test_fit_started_at_Ct_1_reaches_a_true_Ct_of_0_03():
+    """RK4 sub-steps follow the current parameters at every evaluation: started at Ct = 1 mL/cmH2O (4
+    sub-steps per sample), the fit reaches Ct = 0.03 (32 sub-steps); with the step count frozen at the
+    start the simulation blew up on the way (issue 12)."""
+    truth = LungModel.from_chain("single_compartment+circuit_compliance", {"R": 50.0, "C": 20.0, "Ct": 0.03, "P0": 5.0})
+    data = synth(truth, seed=3, noise=0.002)
+    result = fit(truth.with_params(Ct=1.0, R=40.0, C=25.0), data)
+    assert result.params["Ct"] == pytest.approx(0.03, rel=0.10), result.params
+    assert result.params["R"] == pytest.approx(50.0, rel=0.02)
+    assert result.rmse < 1.5 * 0.002
+
+
+def test_inertance_in_closed_loop_data_uses_the_same_flow_derivative():
+    """The closed-loop simulator differentiates the flow backwards; the fit uses the same convention
+    (:func:`ventctl.physics.lung.flow_derivative`), so I = 0.1 is recovered (it came out as 0.038 when
+    the fit used np.gradient)."""
+    from ventctl.synth import SynthConfig, synthesize
+
+    r = synthesize(SynthConfig(R=20, C=20, dt=0.01, breaths=6, seed=3, effects=("inertance",),
+                               effect_params={"I": 0.1}, pressure_noise=0.02, flow_noise=0.0))
+    assert fit("single_compartment+inertance", r).params["I"] == pytest.approx(0.1, rel=0.10)
