@@ -252,14 +252,19 @@ def _raw_run(base: str, effects: tuple, values: dict, q: np.ndarray, x0, n_sub: 
     return shift_delay(np.asarray(y).ravel(), delay, DT)
 
 
-@pytest.mark.parametrize("effect", sorted(fx.EFFECTS))
+#: not yet nested (strict: the test fails as soon as the limit holds, so that this entry is removed)
+NOT_NESTED = {"circuit_compliance": "Ct -> 0 is singular (Ct dP/dt = ...) and, with the flow held over each "
+                                    "sample, the circuit pressure (a state) sees Q[k-1] where the base reads "
+                                    "R*Q[k]: nesting needs a flow convention without jumps (centred or "
+                                    "first-order hold) shared with the simulators, and an exact (exponential) "
+                                    "treatment of the circuit node"}
+
+
+@pytest.mark.parametrize("effect", [pytest.param(e, marks=pytest.mark.xfail(strict=True, reason=NOT_NESTED[e]))
+                                    if e in NOT_NESTED else e for e in sorted(fx.EFFECTS)])
 def test_every_effect_at_its_vanishing_limit_is_the_base_model_in_discrete_time(effect):
     """The nested-model property the diagnosis relies on, in discrete time (to 1e-6 cmH2O)."""
     cls = fx.EFFECTS[effect]
-    if effect == "circuit_compliance":
-        pytest.xfail("Ct -> 0: with the flow held over each sample the circuit pressure (a state) sees "
-                     "Q[k-1] while the base reads R*Q[k]; nesting needs a flow convention without jumps "
-                     "(centered hold / first-order hold) shared with the open-loop and sampled plant")
     rng = np.random.default_rng(7)
     q = np.cumsum(rng.normal(0, 0.05, 300))
     base = SingleCompartment(12.0, 30.0, 4.0)
