@@ -53,3 +53,12 @@ def test_fit_recovers_the_orifice_coefficient_within_10_percent():
     for name in ("R", "C", "Go"):
         assert result.params[name] == pytest.approx(truth.params[name], rel=0.10), (name, result.params)
     assert result.rmse < 2 * NOISE_CMH2O
+
+
+def test_the_walkthrough_shows_the_module_as_it_is():
+    """docs/adding-an-effect.md shows orifice_leak.py verbatim (the docs test executes that block)."""
+    from pathlib import Path
+
+    import ventctl.physics.effects.orifice_leak as mod
+    root = Path(__file__).resolve().parent.parent
+    assert Path(mod.__file__).read_text() in (root / "docs" / "adding-an-effect.md").read_text()

@@ -88,7 +88,9 @@ EFFECTS: dict[str, type] = {}
 
 def _register(cls) -> None:
     table = BASES if cls.kind == "base" else EFFECTS
-    if cls.name in table and table[cls.name] is not cls:
+    old = table.get(cls.name)
+    if old is not None and old is not cls and old.__qualname__ != cls.__qualname__:
+        # a re-definition of the same class (a reload, a notebook cell, a documentation block) replaces it
         raise TypeError(f"{cls.kind} name {cls.name!r} registered twice ({table[cls.name].__name__}, {cls.__name__})")
     for p in cls.params:
         known = PARAMS.get(p.name)
