@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ventctl.control.pid import PID
-from ventctl.errors import ModelError
+from ventctl.physics.effects import effect_class
 from ventctl.physics.lung import LungModel, SingleCompartment
 from ventctl.replay import Replay, ReplayMeta
 from ventctl.sim.closed_loop import simulate_closed_loop
@@ -40,10 +40,6 @@ CONTROLLER_COLUMNS = ("pi_kp", "pi_ki", "pi_bias", "u_excitation")
 PRESSURE_DECIMALS = 3
 #: decimals the recorded flow is rounded to (sensor resolution 0.0001 L/s)
 FLOW_DECIMALS = 4
-#: flow at which a Rohrer resistor's effective resistance (K1 + K2 |Q|) equals the labelled R, L/s
-ROHRER_NOMINAL_FLOW = 0.5
-#: share of the labelled R that is laminar (K1) when only R is given (an orifice is mostly turbulent)
-ROHRER_LAMINAR_FRACTION = 0.4
 #: circuit compliance of a QuickLung's tubing in the bundled set, mL/cmH2O
 BUNDLED_CT = 1.0
 #: effects every bundled replay carries (what a real QuickLung shows; not written in the files)
@@ -95,12 +91,12 @@ class SynthConfig:
     with_flow : bool
         Write the flow column (False: a command-driven recording with u_in only).
     effects : tuple of str
-        Hidden physical effects of the reference lung (names of :data:`ventctl.physics.effects.EFFECTS`).
+        Hidden physical effects of the reference lung (chain names of :data:`ventctl.physics.effects.EFFECTS`).
     effect_params : dict
         Their parameter values, user units (e.g. ``{"K2": 30.0}``, ``{"Ct": 2.0}``); omitted ones take
-        the effect's default. With ``rohrer_resistance``, K1 and K2 default to a split of R:
-        ``K1 + K2 ROHRER_NOMINAL_FLOW = R`` with ``K1 = ROHRER_LAMINAR_FRACTION R`` (or ``K1 = R - K2
-        ROHRER_NOMINAL_FLOW`` when only K2 is given).
+        the effect's default, or what the effect derives from the labels R and C
+        (:meth:`~ventctl.physics.effects.Component.from_labels`: ``rohrer_resistance`` splits R into K1
+        and K2).
     """
 
     R: float
@@ -143,15 +139,8 @@ class SynthConfig:
             Unknown effect or parameter name, or a value outside its bounds.
         """
         params = {"R": self.R, "C": self.C, "P0": self.peep, **self.effect_params}
-        if "rohrer_resistance" in self.effects:
-            r = params.pop("R")
-            if "K1" not in params:
-                k2 = params.get("K2")
-                params["K1"] = ROHRER_LAMINAR_FRACTION * r if k2 is None else r - k2 * ROHRER_NOMINAL_FLOW
-                if params["K1"] <= 0:
-                    raise ModelError(f"rohrer_resistance: K2 = {k2:g} cmH2O/(L/s)^2 leaves no laminar part of "
-                                     f"R = {r:g} (K1 = R - K2·{ROHRER_NOMINAL_FLOW:g} L/s must be > 0); give K1")
-            params.setdefault("K2", (1.0 - ROHRER_LAMINAR_FRACTION) * r / ROHRER_NOMINAL_FLOW)
+        for name in self.effects:
+            params = effect_class(name).from_labels(params)
         return LungModel("single_compartment", tuple(self.effects), params)
 
 

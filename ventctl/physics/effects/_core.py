@@ -253,6 +253,13 @@ class Component:
         """Pure delay of the measured pressure, s (numeric, user-unit ``values``)."""
         return 0.0
 
+    @classmethod
+    def from_labels(cls, params: dict) -> dict:
+        """The model's parameters (user units) when this component joins a lung described by a base's
+        labelled values (a QuickLung's R and C): ``params`` holds the labels and any values the user
+        gave; the component replaces what it takes over and fills what it needs. Default: unchanged."""
+        return params
+
     # ------------------------------------------------------------ identification
     @staticmethod
     def regressors(sig: dict) -> dict | None:

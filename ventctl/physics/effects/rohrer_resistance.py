@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from ventctl.errors import ModelError
 from ventctl.physics.effects._core import Effect, Param
+
+#: flow at which a Rohrer resistor's effective resistance (K1 + K2 |Q|) equals the labelled R, L/s
+NOMINAL_FLOW = 0.5
+#: share of the labelled R that is laminar (K1) when only R is given (an orifice is mostly turbulent)
+LAMINAR_FRACTION = 0.4
 
 
 class RohrerResistance(Effect):
@@ -34,6 +40,21 @@ class RohrerResistance(Effect):
     @staticmethod
     def resistance(p):
         return p["K1"], p["K2"]
+
+    @classmethod
+    def from_labels(cls, params):
+        """Split a labelled R (cmH2O/(L/s)) into ``K1 + K2·NOMINAL_FLOW = R``: ``K1 = LAMINAR_FRACTION·R``,
+        or ``K1 = R - K2·NOMINAL_FLOW`` when only K2 is given."""
+        params = dict(params)
+        r = params.pop("R")
+        if "K1" not in params:
+            k2 = params.get("K2")
+            params["K1"] = LAMINAR_FRACTION * r if k2 is None else r - k2 * NOMINAL_FLOW
+            if params["K1"] <= 0:
+                raise ModelError(f"rohrer_resistance: K2 = {k2:g} cmH2O/(L/s)^2 leaves no laminar part of "
+                                 f"R = {r:g} (K1 = R - K2·{NOMINAL_FLOW:g} L/s must be > 0); give K1")
+        params.setdefault("K2", (1.0 - LAMINAR_FRACTION) * r / NOMINAL_FLOW)
+        return params
 
     @staticmethod
     def regressors(sig):
