@@ -2,20 +2,23 @@
 
 Two stages:
 
-1. **Linear least squares** wherever the model is linear in its parameters. The single-compartment
-   equation of motion ``P = R Q + V/C + P0`` and the effects with a regression form
-   (:meth:`Component.regressors`: Rohrer ``K1 Q + K2 Q|Q|``, nonlinear elastance ``E2 V|V|``, inertance
-   ``I dQ/dt``, leak ``-(R G) P - (E G) ∫P dt``) are one bounded solve (:func:`linear_fit`). Volume is
-   the integral of measured flow from the start of each breath, and every breath gets its own pressure
-   offset (real flow sensors drift and integrated flow wanders); the offsets are eliminated by
-   demeaning each breath, so the solve stays a few columns wide whatever the number of breaths.
+1. **Linear least squares** wherever the model is linear in its parameters: the regressors of the
+   base (``P = R Q + V/C + P0`` of the single compartment, which also starts the other bases) and of
+   every component that has a regression form (:meth:`Component.regressors`, e.g. ``K2 Q|Q|``) in one
+   bounded solve (:func:`linear_fit`); each component turns the coefficients back into its parameters
+   (:meth:`Component.from_regression`). Volume is the integral of measured flow from the start of each
+   breath, and every breath gets its own pressure offset (real flow sensors drift and integrated flow
+   wanders); the offsets are eliminated by demeaning each breath, so the solve stays a few columns wide
+   whatever the number of breaths. A component that delays the measured pressure asks for a scan of
+   whole-sample delays with stage 1 (``delay_scan_max_s``).
 2. **Nonlinear least squares** (``scipy.optimize.least_squares``, trust-region reflective, within the
-   parameters' physical bounds) on the simulation error where the model is not linear in its
-   parameters (circuit compliance, viscoelastic time constant, sensor delay, the exact leak, the
-   two-compartment bases, every command-driven fit), started from stage 1. The simulation is the
-   model's own CasADi RK4 over the breath batch; CasADi differentiates it exactly
-   (:mod:`ventctl.identify.nonlinear`). A sensor delay is started from a scan of whole-sample delays
-   with stage 1.
+   parameters' physical bounds) on the simulation error unless every component's regression is exact
+   (``exact_regression``) and the fit is flow-driven, started from stage 1 and each component's
+   :meth:`Component.guess`. The simulation is the model's own CasADi RK4 over the breath batch, its
+   sub-steps chosen from the current parameters at every evaluation (:func:`substeps`); CasADi
+   differentiates it exactly (:mod:`ventctl.identify.nonlinear`).
+
+The fit names no effect: it loops over the model's components (:mod:`ventctl.physics.effects`).
 
 Flow-driven: the measured flow drives the model; each breath starts at rest at P0 and keeps its own
 offset. Command-driven: the recorded valve command drives the valve (default
