@@ -44,6 +44,7 @@ from ventctl.physics import effects as fx
 from ventctl.physics.lung import LungModel
 from ventctl.physics.valve import TanhValve, flow_sequence
 from ventctl.replay import Replay
+from ventctl.sim.delay import delay_indices, shift_delay
 from ventctl.sim.openloop import R_EXHALE_DEFAULT, batch_breaths, exhalation_convention
 from ventctl.units import ML_PER_L
 
@@ -410,25 +411,14 @@ class _Problem:
         return self.evaluate(theta)[2]
 
 
-def _shift_index(delay: float, dt: float, nt: int):
-    m = delay / dt
-    n = int(np.floor(m + 1e-9))
-    f = m - n if m - n > 1e-9 else 0.0
-    t = np.arange(nt)
-    return np.clip(t - n, 0, nt - 1), np.clip(t - n - 1, 0, nt - 1), f
-
-
 def _shift(a: np.ndarray, delay: float, dt: float) -> np.ndarray:
-    """Delay along axis 1 (whole samples exactly, fractions interpolated; the first sample held)."""
-    if delay <= 0.0:
-        return a
-    i0, i1, f = _shift_index(delay, dt, a.shape[1])
-    return (1.0 - f) * a[:, i0] + f * a[:, i1]
+    """Delay along axis 1 (the delay line, :func:`ventctl.sim.delay.shift_delay`)."""
+    return shift_delay(a, delay, dt, axis=1)
 
 
 def _delay(y, J, delay, dt):
     """Delayed ``y`` and ``J`` and the derivative of the delayed ``y`` with respect to the delay."""
-    i0, i1, f = _shift_index(delay, dt, y.shape[1])
+    i0, i1, f = delay_indices(delay, dt, y.shape[1])
     yd = (1.0 - f) * y[:, i0] + f * y[:, i1]
     Jd = (1.0 - f) * J[:, i0] + f * J[:, i1]
     return yd, Jd, (y[:, i1] - y[:, i0]) / dt

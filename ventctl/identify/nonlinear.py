@@ -1,6 +1,6 @@
 """Output-error simulation of any lung model over a breath batch, with exact parameter Jacobians.
 
-The model's own CasADi RK4 step (:func:`ventctl.physics.lung.rk4_step`: the shared sampled-data
+The model's own CasADi RK4 step (:func:`ventctl.sim.rk4.rk4_step`: the shared sampled-data
 convention, the flow held over each sample) is accumulated over the steps of a breath
 (``Function.mapaccum``) and mapped over the breaths (``Function.map``); CasADi's algorithmic
 differentiation of that graph gives ``dP/dparams`` and ``dP/dx0`` in the same call. This is what the
@@ -14,14 +14,14 @@ import functools
 import casadi as ca
 import numpy as np
 
-from ventctl.physics.lung import rk4_step
-from ventctl.sim.openloop import MAP_THREADS
+from ventctl.sim.rk4 import MAP_THREADS, rk4_step
+from ventctl.sim.rk4 import rollout as simulate  # noqa: F401 (the fit's plain rollout)
 
 
 @functools.lru_cache(maxsize=64)
 def rollout(base: str, effects: tuple, mode: str, dt: float, n_sub: int, nb: int, nt: int) -> ca.Function:
-    """CasADi functions ``F(x0, *inputs, p, s) -> (y, dy/dp, dy/ds)`` and ``F_y(x0, *inputs, p) -> y`` of a
-    (nb breaths x nt steps) batch.
+    """CasADi function ``F(x0, *inputs, p, s) -> (y, dy/dp, dy/ds)`` of a (nb breaths x nt steps) batch
+    (without the Jacobians: :func:`ventctl.sim.rk4.rollout`, imported here as ``simulate``).
 
     ``x0`` (nx, nb) initial states; ``inputs`` each (1, nb*nt), breath-major (flow mode: ``Q``,
     ``Qdot``; command modes: ``Q_valve``, ``g``, ``PEEP``, ``Qdot``); ``p`` the model's internal
@@ -41,17 +41,7 @@ def rollout(base: str, effects: tuple, mode: str, dt: float, n_sub: int, nb: int
     S = ca.MX.sym("s", nx)
     _, y = sim(X0 + ca.repmat(S, 1, nb), *U, P)
     yv = ca.reshape(y, nb * nt, 1)
-    _, y_only = sim(X0, *U, P)
-    return (ca.Function("rollout", [X0, *U, P, S], [y, ca.jacobian(yv, P), ca.jacobian(yv, S)]),
-            ca.Function("rollout_y", [X0, *U, P], [y_only]))
-
-
-def simulate(model, mode: str, dt: float, n_sub: int, x0: np.ndarray, inputs: list[np.ndarray]) -> np.ndarray:
-    """Undelayed pressure (nb, nt), cmH2O, of the batch (as :func:`simulate_with_jacobian`, no Jacobian)."""
-    nb, nt = inputs[0].shape
-    _, F = rollout(model.base.name, model.effect_names, mode, float(dt), int(n_sub), nb, nt)
-    args = [np.ascontiguousarray(x0.T)] + [np.reshape(u, (1, nb * nt)) for u in inputs]
-    return np.asarray(F(*args, model.param_vector())).reshape(nb, nt)
+    return ca.Function("rollout", [X0, *U, P, S], [y, ca.jacobian(yv, P), ca.jacobian(yv, S)])
 
 
 def simulate_with_jacobian(model, mode: str, dt: float, n_sub: int, x0: np.ndarray, inputs: list[np.ndarray]):
@@ -74,7 +64,7 @@ def simulate_with_jacobian(model, mode: str, dt: float, n_sub: int, x0: np.ndarr
         Its derivative with respect to the breath's own initial state.
     """
     nb, nt = inputs[0].shape
-    F, _ = rollout(model.base.name, model.effect_names, mode, float(dt), int(n_sub), nb, nt)
+    F = rollout(model.base.name, model.effect_names, mode, float(dt), int(n_sub), nb, nt)
     nx = x0.shape[1]
     args = [np.ascontiguousarray(x0.T)] + [np.reshape(u, (1, nb * nt)) for u in inputs]
     y, jp, jx = F(*args, model.param_vector(), np.zeros(nx))

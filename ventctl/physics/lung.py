@@ -34,6 +34,7 @@ import numpy as np
 
 from ventctl.errors import ModelError
 from ventctl.physics import effects as fx
+from ventctl.sim.delay import delay_split
 from ventctl.units import compliance_to_internal
 
 #: default order of the Padé approximation of the sensor delay in continuous time
@@ -160,55 +161,6 @@ def equations(base_name: str, effect_names: tuple[str, ...]) -> Equations:
     resistance = ca.Function("resistance", [pvec], [kk, k2 + 0.0 * P0])
     improper = (not circuit) and "inertance" in slots
     return Equations(names, state_names, f, h, q_aw, jac, f_cmd, h_cmd, q_cmd, resistance, improper)
-
-
-@functools.lru_cache(maxsize=256)
-def rk4_step(base_name: str, effect_names: tuple, mode: str, dt: float, n_sub: int) -> ca.Function:
-    """One sample period of the model as a CasADi function (fixed-step RK4 with ``n_sub`` sub-steps).
-
-    Sampled-data convention (shared with the linear path, the fit and the closed-loop simulator): the
-    flow at the sensor is computed at each sample and **held** over the sample period.
-
-    - ``mode="flow"``: ``(x, Q_k, Qdot_k, p) -> (x_k+1, P_k)``, the measured flow held.
-    - ``mode="command"``: ``(x, Q_valve, g, PEEP, Qdot, p) -> (x_k+1, P_k)``: the held flow solves the
-      exhalation loop at the sample, ``Q_k = Q_valve - g (P(x_k, Q_k) - PEEP)`` (Newton).
-    - ``mode="command_continuous"``: same inputs; the loop is solved at every RK4 stage (the exhalation
-      limb acts continuously: exact, and stable for exhalation modes faster than the sample period).
-
-    ``P_k`` is the output at the start of the period.
-    """
-    eq = equations(base_name, effect_names)
-    nx, npar = len(eq.state_names), len(eq.param_names)
-    x, pv = ca.SX.sym("x", nx), ca.SX.sym("p", npar)
-    hstep = dt / n_sub
-    qd = ca.SX.sym("Qdot")
-    if mode == "flow":
-        q0 = ca.SX.sym("Q")
-
-        def rhs(xx):
-            return eq.f(xx, q0, qd, pv)
-        ins, y = [x, q0, qd, pv], eq.h(x, q0, qd, pv)
-    elif mode in ("command", "command_continuous"):
-        qv, g, peep = ca.SX.sym("Qv"), ca.SX.sym("g"), ca.SX.sym("PEEP")
-        ins, y = [x, qv, g, peep, qd, pv], eq.h_cmd(x, qv, g, peep, qd, pv)
-        if mode == "command":
-            qk = eq.q_cmd(x, qv, g, peep, qd, pv)
-
-            def rhs(xx):
-                return eq.f(xx, qk, qd, pv)
-        else:
-            def rhs(xx):
-                return eq.f_cmd(xx, qv, g, peep, qd, pv)
-    else:
-        raise ValueError(f"mode must be 'flow', 'command' or 'command_continuous', not {mode!r}")
-    xk = x
-    for _ in range(n_sub):
-        k1 = rhs(xk)
-        k2 = rhs(xk + 0.5 * hstep * k1)
-        k3 = rhs(xk + 0.5 * hstep * k2)
-        k4 = rhs(xk + hstep * k3)
-        xk = xk + (hstep / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-    return ca.Function(f"{mode}_step", ins, [xk, y])
 
 
 # ============================================================================ the model
@@ -554,29 +506,10 @@ def _clean(c: np.ndarray, rel: float = 1e-12) -> np.ndarray:
 def delay_tf(delay: float, dt: float) -> control.TransferFunction:
     """Discrete delay of ``delay`` seconds at sample time ``dt``: ``z^-n ((1-f) + f z^-1)`` with
     ``n + f = delay/dt`` (exact for a whole number of samples)."""
-    m = delay / dt
-    n = int(np.floor(m + 1e-9))
-    f = m - n if m - n > 1e-9 else 0.0
+    n, f = delay_split(delay, dt)
     if f == 0.0:
         return control.tf([1.0], [1.0] + [0.0] * n, dt)
     return control.tf([1.0 - f, f], [1.0] + [0.0] * (n + 1), dt)
-
-
-def shift_delay(y: np.ndarray, delay: float, dt: float) -> np.ndarray:
-    """Delay signals ``y`` (..., n_steps) by ``delay`` s along the last axis: whole samples exactly, a
-    fractional remainder by linear interpolation; before the start the first sample is held."""
-    if delay <= 0.0:
-        return y
-    m = delay / dt
-    n = int(np.floor(m + 1e-9))
-    f = m - n if m - n > 1e-9 else 0.0
-    nt = y.shape[-1]
-    t = np.arange(nt)
-    a = y[..., np.clip(t - n, 0, nt - 1)]
-    if f == 0.0:
-        return a
-    b = y[..., np.clip(t - n - 1, 0, nt - 1)]
-    return (1.0 - f) * a + f * b
 
 
 def SingleCompartment(R: float, C: float, P0: float = 0.0) -> LungModel:

@@ -275,7 +275,7 @@ class ValveDynamics:
     def flow_sequence(self, u, dt: float) -> np.ndarray:
         """Flow (L/s) along command sequences ``u`` (..., n_steps) sampled every ``dt`` s; each row starts
         in steady state at its first command."""
-        from ventctl.physics.lung import shift_delay
+        from ventctl.sim.delay import shift_delay
 
         u = shift_delay(np.asarray(u, dtype=float), self.dead_time, dt)
         s = flow_sequence(self.valve, u, dt)
