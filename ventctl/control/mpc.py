@@ -492,6 +492,12 @@ class PressureMPC:
         self._target, self._seg_end, self._seg_pip = target, seg_end, seg_pip
         self._k = np.arange(self.horizon)
 
+    def to_nlsys(self, name: str = "mpc"):
+        """This MPC (one loop) as a discrete ``control.nlsys`` (:func:`ventctl.control.systems.mpc_nlsys`)."""
+        from ventctl.control.systems import mpc_nlsys
+
+        return mpc_nlsys(self, name)
+
     def init(self, n: int) -> MPCState:
         """Fresh state for ``n`` loops (sets up one OSQP solver per loop)."""
         if self._target is not None and self._target.shape[0] != n:

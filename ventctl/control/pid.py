@@ -98,6 +98,12 @@ class PID:
         if self.tf is not None and not (self.tf >= 0):
             raise InvalidGainsError(f"PID tf must be >= 0 s, got {self.tf!r}")
 
+    def to_nlsys(self, name: str = "pid"):
+        """This PID (scalar gains) as a discrete ``control.nlsys`` (:func:`ventctl.control.systems.pid_nlsys`)."""
+        from ventctl.control.systems import pid_nlsys
+
+        return pid_nlsys(self, name)
+
     def init(self, n: int) -> PIDState:
         """Reset state for ``n`` loops."""
         z = np.zeros(n)
