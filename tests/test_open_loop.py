@@ -70,3 +70,17 @@ def test_single_compartment_step_response_is_analytic():
     # the transfer function is R + 1/(C s)
     s = 2j
     assert lung.to_tf()(s) == pytest.approx(R + 1 / (C / 1000 * s), rel=1e-12)
+
+
+def test_open_loop_replay_as_a_time_response():
+    replay = synthesize(SynthConfig(R=15.0, C=25.0, seed=2))
+    res = simulate_command_driven(SingleCompartment(15.0, 25.0, replay.meta.PEEP), replay)
+    resp = res.to_response()
+    assert resp.output_labels == ["pressure", "measured"] and resp.input_labels == ["u_in", "u_out"]
+    np.testing.assert_allclose(resp.time, replay.time)
+    np.testing.assert_array_equal(resp.outputs[0], res.pressure)
+    np.testing.assert_array_equal(resp.outputs[1], replay.pressure)
+    np.testing.assert_array_equal(resp.inputs[0], replay.u_in)
+    flow = simulate_flow_driven(SingleCompartment(15.0, 25.0, replay.meta.PEEP), replay).to_response()
+    assert flow.input_labels == ["flow"]
+    np.testing.assert_array_equal(flow.inputs[0], replay.flow_or_derived())

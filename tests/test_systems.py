@@ -87,17 +87,3 @@ def test_mpc_nlsys_in_an_interconnection_reproduces_ventctls_closed_loop():
 def test_controller_systems_run_one_loop():
     with pytest.raises(InvalidGainsError, match="one loop"):
         pid_nlsys(PID(kp=np.array([1.0, 2.0]), ki=0.0, kd=0.0, dt=DT))
-
-
-def test_open_loop_replay_as_a_time_response():
-    from ventctl.sim.openloop import simulate_command_driven
-    from ventctl.synth import SynthConfig, synthesize
-
-    replay = synthesize(SynthConfig(R=R, C=C_ML, seed=2))
-    res = simulate_command_driven(SingleCompartment(R, C_ML, replay.meta.PEEP), replay)
-    resp = res.to_response()
-    assert resp.output_labels == ["pressure", "measured"] and resp.input_labels == ["u_in", "u_out"]
-    np.testing.assert_allclose(resp.time, replay.time)
-    np.testing.assert_array_equal(resp.outputs[0], res.pressure)
-    np.testing.assert_array_equal(resp.outputs[1], replay.pressure)
-    np.testing.assert_array_equal(resp.inputs[0], replay.u_in)
