@@ -140,15 +140,14 @@ def simulate_closed_loop(lung, controller, target: np.ndarray, u_out: np.ndarray
     target_t = np.ascontiguousarray(target.T)
     exc_t = None if u_excitation is None else np.ascontiguousarray(np.asarray(u_excitation, float).T)
     stable = np.ones(nb, bool)
-    y = peep_b
-    p = peep_b
+    y = p_seen = peep_b
     qv_prev = None
     for t in range(nt):
         active = active_t[t]
         u = controller.step(ctrl_state, target_t[t], y, active)
         if exc_t is not None:
             u = np.where(active, np.clip(u + exc_t[t], 0.0, 100.0), u)
-        qv, g, p_ref = actuator.inputs(act_state, u, u_out_t[t], p)
+        qv, g, p_ref = actuator.inputs(act_state, u, u_out_t[t], p_seen)
         qdot = None
         if plant.improper:
             qv = np.asarray(qv, dtype=float)
@@ -161,6 +160,9 @@ def simulate_closed_loop(lung, controller, target: np.ndarray, u_out: np.ndarray
             stable &= ok
             p = np.where(bad, np.nan, p)
             x = plant.reset(x, bad, peep_b)
+            p_seen = np.where(bad, peep_b, p)       # the next step's actuator sees the lung at rest
+        else:
+            p_seen = p
         out["pressure"][t] = p
         out["flow"][t] = q
         out["u_in"][t] = u

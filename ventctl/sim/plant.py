@@ -33,7 +33,7 @@ import control
 import numpy as np
 
 from ventctl.errors import ModelError
-from ventctl.sim.actuator import R_EXHALE_DEFAULT, FlowSource, ValveAndLimb
+from ventctl.sim.actuator import PEEP_DEFAULT_CMH2O, R_EXHALE_DEFAULT, ValveAndLimb
 from ventctl.sim.rk4 import MAP_THREADS, rk4_step, rollout
 
 #: the held-flow exhalation convention is used while the fastest expiratory mode spans at least this
@@ -52,7 +52,8 @@ def _fastest_exhale_mode(lung, g: float) -> float:
     return float(np.max(np.abs(ev))) if ev.size else 0.0
 
 
-def exhalation_convention(lung, dt: float, r_exhale: float = R_EXHALE_DEFAULT, peep: float = 5.0) -> str:
+def exhalation_convention(lung, dt: float, r_exhale: float = R_EXHALE_DEFAULT,
+                          peep: float = PEEP_DEFAULT_CMH2O) -> str:
     """``"held"`` (the shared sampled-data convention) when the fastest expiratory mode of the lung plus
     an exhale path of resistance ``r_exhale`` (cmH2O/(L/s)) lasts at least ``HELD_MIN_TAU_SAMPLES``
     samples of ``dt`` s, else ``"continuous"``. (The modes are those at rest; ``peep`` is accepted for
@@ -164,7 +165,7 @@ class SampledPlant:
     """
 
     def __init__(self, lung, dt: float, actuator=None, *, valve=None, r_exhale: float = R_EXHALE_DEFAULT,
-                 peep=5.0, backend: str = "auto", exhalation: str = "auto", n_sub: int | None = None):
+                 peep=PEEP_DEFAULT_CMH2O, backend: str = "auto", exhalation: str = "auto", n_sub: int | None = None):
         if backend not in BACKENDS:
             raise ValueError(f"backend must be one of {', '.join(BACKENDS)}, not {backend!r}")
         self.lung, self.dt = lung, float(dt)
