@@ -310,16 +310,20 @@ class SampledPlant:
             return rollout(self.lung, self.mode, self.dt, self.n_sub, self.lung_states(x0), inputs)
         if self.exhalation == "continuous":
             return self._run_continuous(x0, qv, full(g_exhale), p_ref)
+        def per_step(v):
+            """Time-major rows, a row that is the same for every loop as a float (the cheap path)."""
+            if v is None:
+                return [0.0] * nt
+            vt = np.ascontiguousarray(full(v).T)
+            same = (vt == vt[:, :1]).all(axis=1)
+            return [float(vt[t, 0]) if same[t] else vt[t] for t in range(nt)]
         qv_t = np.ascontiguousarray(qv.T)
-        g_t = None if g_exhale is None else np.ascontiguousarray(full(g_exhale).T)
-        pr_t = None if p_ref is None else np.ascontiguousarray(full(p_ref).T)
+        g_t, pr_t = per_step(g_exhale), per_step(p_ref)
         qd_t = None if qdot is None else np.ascontiguousarray(full(qdot).T)
         y = np.empty((nt, nb))
         x = x0
         for t in range(nt):
-            g = 0.0 if g_t is None or not g_t[t].any() else g_t[t]
-            x, y[t], _ = self._exact_step(x, qv_t[t], g, 0.0 if pr_t is None else pr_t[t],
-                                          None if qd_t is None else qd_t[t])
+            x, y[t], _ = self._exact_step(x, qv_t[t], g_t[t], pr_t[t], None if qd_t is None else qd_t[t])
         return y.T
 
     def _run_continuous(self, x0, qv, g, p_ref):
