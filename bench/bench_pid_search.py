@@ -1,5 +1,6 @@
 """Closed-loop PID search throughput (issue 5): many PID candidates x breaths on the nonlinear plant
-(tanh valve + single compartment), batched, against a per-candidate Python loop of the same simulator.
+(tanh valve + single compartment: the one closed-loop driver on :class:`~ventctl.sim.plant.SampledPlant`'s
+exact backend), batched, against a per-candidate Python loop of the same simulator.
 
 Target: 10,000 candidates x 10 breaths in < 2 s, >= 30x faster than the per-candidate loop (timed on
 a subset of candidates and scaled). Figures: wall time, controller-steps/s of both.
@@ -13,6 +14,7 @@ from bench.common import Result, peak_memory_mb, timed
 from ventctl.control.pid import PID
 from ventctl.physics.lung import SingleCompartment
 from ventctl.sim.closed_loop import simulate_closed_loop
+from ventctl.sim.plant import SampledPlant
 from ventctl.sim.waveform import target_batch
 
 #: control period, s (the thesis's rigs)
@@ -64,7 +66,8 @@ def run(quick: bool = False) -> list[Result]:
                met=None if quick else t_batch < 2.0, baseline=t_loop, baseline_name="per-candidate loop (scaled)",
                ratio=t_loop / t_batch, peak_mem_mb=mem,
                extra={"controller_steps_per_s": steps / t_batch, "loop_controller_steps_per_s": steps / t_loop,
-                      "loop_subset": m, "trajectories_identical": bool(same)}),
+                      "loop_subset": m, "trajectories_identical": bool(same),
+                      "plant_backend": SampledPlant(lung, DT).backend}),
         Result("PID search speed-up vs per-candidate loop", t_loop / t_batch, "x", target=">= 30x",
                met=None if quick else t_loop / t_batch >= 30),
     ]
