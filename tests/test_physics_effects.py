@@ -241,7 +241,9 @@ def test_sensor_delay_is_a_sample_shift_and_pade_in_continuous_time():
 def _raw_run(base: str, effects: tuple, values: dict, q: np.ndarray, x0, n_sub: int = 4) -> np.ndarray:
     """Flow-driven RK4 run of a structure at raw parameter values (vanishing limits may lie outside the
     fitting bounds, e.g. I = 0 or R2 = inf), undelayed pressure then the structure's delay."""
-    from ventctl.physics.lung import _components, flow_derivative, rk4_step, shift_delay
+    from ventctl.physics.lung import _components, flow_derivative
+    from ventctl.sim.delay import shift_delay
+    from ventctl.sim.rk4 import rk4_step
 
     _, comps, names = _components(base, effects)
     scale = {p.name: p.scale for c in [fx.BASES[base], *comps] for p in c.params}
