@@ -91,3 +91,42 @@ def test_nlsys_response_matches_the_open_loop_simulator():
     ref = command_driven_batch(lung, TanhValve().flow(u)[None], np.zeros((1, n)), None, dt, 5.0, x0=x0)[0]
     # zoh of the command: compare at samples where the command has been constant for a while
     np.testing.assert_allclose(resp.outputs[1:60], ref[1:60], atol=1e-4)
+
+
+@pytest.mark.parametrize("u0", [35.0, 40.0, 45.0])
+def test_rise_point_with_circuit_compliance_is_where_the_nonlinear_plant_goes(u0):
+    """Circuit compliance + Rohrer: the valve flow splits between the circuit and the airway, so the
+    Rohrer resistance is linearised at K1 + 2 K2 |Q_aw| with Q_aw = Q_v C/(C + Ct), not at K1; the point
+    is the one a constant valve flow from PEEP really passes through, and the linearisation there equals
+    a finite-difference linearisation of the nonlinear plant at that simulated state (1e-4)."""
+    lung = LungModel.from_chain("single_compartment+rohrer_resistance+circuit_compliance",
+                                {"K1": 8.0, "K2": 15.0, "C": 20.0, "Ct": 4.0, "P0": 5.0})
+    plant = Plant(lung)
+    p = 15.0
+    op = plant.operating_point(u0, pressure=p)
+    K1, K2, C, Ct = (lung.params[k] for k in ("K1", "K2", "C", "Ct"))
+    C, Ct = C * 1e-3, Ct * 1e-3
+    assert op.pressure == pytest.approx(p, abs=1e-9)
+    assert op.lung_flow == pytest.approx(op.flow * C / (C + Ct), rel=1e-9)
+    Rd = K1 + 2 * K2 * op.lung_flow
+    s = 1j * np.array([0.5, 5.0, 50.0])
+    z = 1.0 / (Ct * s + 1.0 / (Rd + 1.0 / (C * s)))
+    np.testing.assert_allclose(np.asarray(plant.linearize(op)(s)).ravel(), op.valve_gain * z, rtol=1e-9)
+    # the nonlinear plant under this constant valve command, from rest far below p (so that its
+    # transient has died out, the model is valid for any pressure), until it passes p
+    x0 = lung.state_at_pressure(p - 150.0)
+    t = np.linspace(0.0, 12.0, 12001)
+    resp = control.input_output_response(plant.nlsys(), t, np.full_like(t, u0), x0, solve_ivp_method="LSODA",
+                                         solve_ivp_kwargs={"rtol": 1e-11, "atol": 1e-13, "max_step": 2e-2})
+    y = resp.outputs
+    i = int(np.argmax(y >= p))
+    assert 0 < i, "the plant never reached the pressure"
+    f = (p - y[i - 1]) / (y[i] - y[i - 1])
+    x_sim = resp.states[:, i - 1] + f * (resp.states[:, i] - resp.states[:, i - 1])
+    assert _rel(x_sim, op.state) < 1e-4
+    fd = control.linearize(plant.nlsys(), x_sim, [u0])
+    exact = plant.linearize(op, delays=False)
+    for m in ("A", "B", "C", "D"):
+        assert np.linalg.norm(getattr(exact, m) - getattr(fd, m)) <= 1e-4 * max(np.linalg.norm(getattr(exact, m)), 1.0), m
+    # the rest-state (K1) linearisation of the old operating point differs: this test fails there
+    assert abs(Rd - K1) > 1.0

@@ -11,12 +11,14 @@ into one set of CasADi equations ``dx/dt = F(x, u_in)``, ``P = H(x, u_in)``, han
 **Operating points.** The valve's small-signal gain varies by > 100× over its range (tanh valve), so
 the plant is linearised where it operates:
 
-- :meth:`Plant.operating_point` at a command u0: valve flow ``Q_v = q(u0)``. With a leak or an open
-  exhalation limb the plant has an equilibrium ``G P + (P - PEEP)/r_exhale = Q_v`` and that is the
-  default pressure. Without either there is none (the lung fills while the valve delivers flow), so a
-  pressure must be given: the point is then the **quasi-static rise** through that pressure — the valve
-  flow minus the leak goes through the airway, every compartment sits at the alveolar pressure
-  ``P - ΔP_aw(Q_aw)``.
+- :meth:`Plant.operating_point` at a command u0, solved on the plant's own equations ``F``, ``H``
+  (every effect, the circuit compliance included). With a leak or an open exhalation limb the plant
+  has an equilibrium ``F(x, u0) = 0`` and that is the default point. Without either there is none (the
+  lung fills while the valve delivers flow), so a pressure must be given: the point is then the
+  **quasi-static rise** through that pressure -- the state a constant valve flow carries the plant to
+  after its fast transient, where every compartment and the circuit rise at one rate: the valve flow
+  minus the leak splits between the circuit compliance and the airway (``Q_aw = Q_v C/(C + Ct)`` for
+  one compartment), and a Rohrer resistance is linearised at ``K1 + 2 K2 |Q_aw|``.
 - :meth:`Plant.operating_point_at_pressure` at a plateau pressure P: during a plateau the lung volume is
   constant, so the valve supplies exactly what leaves — the leak ``G P`` plus the exhalation flow. With
   no leak and the exhalation valve closed that is 0 and the valve is closed (gain 0): this raises, and
@@ -148,24 +150,73 @@ class Plant:
 
     # ------------------------------------------------------------ operating points
     def operating_point(self, u0: float, pressure: float | None = None) -> OperatingPoint:
-        """Operating point at command ``u0`` (%): the equilibrium when there is one (leak or open
-        exhalation limb), else the quasi-static rise through ``pressure`` (required then)."""
+        """Operating point at command ``u0`` (%), solved on the plant's own equations.
+
+        - ``pressure`` None: the **equilibrium** ``F(x, u0) = 0`` (needs a leak or an open exhalation
+          limb; else the lung fills and there is none).
+        - ``pressure`` given: the **quasi-static rise** through that pressure: the state x with
+          ``H(x, u0) = pressure`` whose motion is a uniform rise, ``F(x, u0) = rate · dx_rest/dP`` (every
+          compartment and the circuit rising at the same rate, the airway flow and the valve flow
+          steady). This is where a constant valve flow carries the plant after its fast transient: the
+          valve flow minus the leak splits between the circuit compliance and the airway, so a Rohrer
+          resistance is linearised at the airway flow it really carries.
+
+        Both are solved with :func:`scipy.optimize.root` from the rest state (exact CasADi Jacobian).
+
+        Raises
+        ------
+        ModelError
+            No equilibrium (no leak, exhalation valve closed) and no ``pressure``; or the solver
+            does not converge.
+        """
         lung = self.lung
         qv = float(self.valve.flow(u0))
         G = float(lung.params.get("G", 0.0))
-        if pressure is None:
-            if G + self.g <= 0.0:
-                raise ModelError(f"plant with {lung.name}: no steady state at u_in = {u0:g} % (no leak and the "
-                                 f"exhalation valve closed: the lung fills); give pressure= (the pressure of "
-                                 f"the rise to linearise at)")
-            pressure = (qv + self.g * self.peep) / (G + self.g)
-        p = float(pressure)
-        q_sensor = qv - self.g * (p - self.peep)
-        q_aw = q_sensor - G * p
-        x = lung.state_at_output(p, q_sensor)
-        if self.dynamic:
-            x = np.append(x, qv)
-        return OperatingPoint(float(u0), qv, p, float(self.valve.gain(u0)), q_aw, x)
+        if pressure is None and G + self.g <= 0.0:
+            raise ModelError(f"plant with {lung.name}: no steady state at u_in = {u0:g} % (no leak and the "
+                             f"exhalation valve closed: the lung fills); give pressure= (the pressure of "
+                             f"the rise to linearise at)")
+        p_guess = (qv + self.g * self.peep) / (G + self.g) if pressure is None else float(pressure)
+        x = self._solve_point(float(u0), qv, p_guess, rise=pressure is not None)
+        p = self.output(x, u0)
+        nl = len(lung.state_names)
+        q_sensor = float(lung.equations.q_cmd(x[:nl], qv, self.g, self.peep, 0.0, lung.param_vector()))
+        q_aw = float(lung.equations.q_aw(x[:nl], q_sensor, 0.0, lung.param_vector()))
+        return OperatingPoint(float(u0), qv, float(p), float(self.valve.gain(u0)), q_aw, x)
+
+    def _rest_state(self, p: float, qv: float) -> np.ndarray:
+        x = np.asarray(self.lung.state_at_pressure(p), dtype=float)
+        return np.append(x, qv) if self.dynamic else x
+
+    def _solve_point(self, u0: float, qv: float, p: float, rise: bool) -> np.ndarray:
+        """State of the equilibrium (``rise`` False) or of the quasi-static rise through ``p``."""
+        from scipy import optimize
+
+        n = len(self.state_names)
+        # direction of a uniform rise: the derivative of the rest states with pressure (compartment
+        # volumes by their compliance, the circuit pressure 1, airway and valve flows 0)
+        h = 1e-4 * max(1.0, abs(p))
+        direction = (self._rest_state(p + h, qv) - self._rest_state(p - h, qv)) / (2 * h)
+        x0 = self._rest_state(p, qv)
+        scale = np.maximum(np.abs(direction) * max(1.0, abs(p)), 1e-3)
+
+        if rise:
+            def res(z):
+                x, rate = z[:n] * scale, z[n]
+                return np.append((self.dynamics(x, u0) - rate * direction) / scale, self.output(x, u0) - p)
+
+            z0 = np.append(x0 / scale, 0.0)
+        else:
+            def res(z):
+                return self.dynamics(z * scale, u0) / scale
+
+            z0 = x0 / scale
+        sol = optimize.root(res, z0, method="hybr", tol=1e-13)
+        if not sol.success or np.max(np.abs(res(sol.x))) > 1e-8:
+            what = f"the rise through {p:g} cmH2O" if rise else "the equilibrium"
+            raise ModelError(f"plant with {self.lung.name}: no operating point at u_in = {u0:g} % ({what} "
+                             f"did not converge: {sol.message})")
+        return np.asarray(sol.x[:n] * scale, dtype=float)
 
     def operating_point_at_pressure(self, pressure: float, flow: float | None = None) -> OperatingPoint:
         """Operating point on a pressure plateau at ``pressure`` (cmH2O).
