@@ -4,9 +4,11 @@ import numpy as np
 import pytest
 
 from ventctl.control.schedule import ScheduledPID, setpoint_schedule, u_schedule
-from ventctl.control.tuning import TuningError, analyse, design, linearize, loop, margins
+from ventctl.control.tuning import LinearPlant, TuningError, analyse, design, loop, margins, pi_loop_ms
+from ventctl.control.tuning import single_compartment_plant as linearize
 from ventctl.metrics import closed_loop_metrics
-from ventctl.physics.lung import SingleCompartment
+from ventctl.physics.lung import LungModel, SingleCompartment
+from ventctl.physics.plant import Plant
 from ventctl.sim.closed_loop import simulate_closed_loop
 from ventctl.sim.waveform import target_batch
 
@@ -71,11 +73,13 @@ def test_design_errors_are_ventctl_errors():
     with pytest.raises(TuningError):
         linearize(-1.0, 20.0)
     with pytest.raises(TuningError):
+        linearize(20.0, 20.0, dt=0.0)
+    with pytest.raises(TuningError):
         design("bogus", linearize(20.0, 20.0))
 
 
 def test_gain_schedule_margins_at_and_between_points():
-    s = u_schedule(20.0, 20.0, DT)
+    s = u_schedule(Plant(SingleCompartment(20.0, 20.0, PEEP)), DT, pressure=15.0)
     assert len(s.table()) == len(s.points)
     for row in s.table():
         assert row["margins"]["stable"] and row["margins"]["ms"] < 2.0
@@ -85,5 +89,30 @@ def test_gain_schedule_margins_at_and_between_points():
     assert all(f["margins"]["stable"] for f in frozen)
     res = sim(20.0, 20.0, ScheduledPID(s, DT), np.array([15.0, 25.0, 35.0]))
     assert res.stable.all()
-    sp = setpoint_schedule(20.0, 20.0, DT, PEEP, [10.0, 20.0, 30.0])
+    sp = setpoint_schedule(Plant(SingleCompartment(20.0, 20.0, PEEP)), [10.0, 20.0, 30.0], DT)
     assert np.all(np.diff(sp.u0) >= 0) and all(r["margins"]["stable"] for r in sp.table())
+
+
+@pytest.mark.parametrize("u0", [35.0, 43.3, 50.0])
+def test_effective_r_and_c_of_a_single_compartment_are_its_own(u0):
+    """The rules' k_R, k_I are derived from Plant.linearize: for one compartment g R and g / C at any
+    frequency, so the effective R and C are the lung's."""
+    for w in (None, 1.0, 30.0):
+        p = LinearPlant.from_plant(Plant(SingleCompartment(20.0, 30.0, PEEP)), u0, pressure=15.0, dt=DT, w_ref=w)
+        assert p.R == pytest.approx(20.0, rel=1e-9) and p.C == pytest.approx(30.0, rel=1e-9)
+        assert p.k_R == pytest.approx(p.g * 20.0, rel=1e-9) and p.tau_z == pytest.approx(20.0 * 0.030, rel=1e-9)
+
+
+def test_rules_see_the_rohrer_resistance_at_the_flow_of_the_operating_point():
+    """Circuit compliance + Rohrer: the effective R grows with the valve flow (K1 + 2 K2 |Q_aw|, not K1
+    at every point), and the vectorised PI loop equals the exact loop's margins on the same plant."""
+    lung = LungModel.from_chain("single_compartment+rohrer_resistance+circuit_compliance",
+                                {"K1": 8.0, "K2": 15.0, "C": 20.0, "Ct": 2.0, "P0": PEEP})
+    plants = [LinearPlant.from_plant(Plant(lung), u, pressure=15.0, dt=DT) for u in (35.0, 40.0, 45.0)]
+    R = [p.R for p in plants]
+    assert R[0] > 8.0 + 1.0 and np.all(np.diff(R) > 1.0)
+    for p in plants:
+        d = design("simc", p)
+        stable, ms = pi_loop_ms(p, [d.kp], [d.ki], n_freq=4000)
+        assert stable[0] == d.margins.stable
+        assert ms[0] == pytest.approx(d.margins.ms, rel=2e-3)

@@ -57,3 +57,7 @@ class SpecError(VentctlError):
 
 class DataNotFoundError(VentctlError):
     """Real data that were asked for but are not present."""
+
+
+class TuningError(VentctlError):
+    """A design that cannot be computed for this plant (e.g. a non-positive gain results)."""

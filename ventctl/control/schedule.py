@@ -3,13 +3,14 @@
 The valve's small-signal gain ``g(u0)`` changes by more than 100x over u_in, so the loop gain of a
 fixed command-domain PID does too: a PID tuned at the steep middle is sluggish where the valve is
 nearly closed, one tuned there is unstable in the middle. A schedule designs one PID per operating
-point from the family of linearisations (:func:`ventctl.control.tuning.linearize`) and interpolates
+point from the family of linearisations of the whole plant (:meth:`ventctl.control.tuning.LinearPlant.from_plant`,
+at the plant's own operating point) and interpolates
 the gains between them on a scheduling variable:
 
 - ``"u"``: the controller's own previous command u_in (%), the operating point itself;
 - ``"setpoint"``: the pressure target (cmH2O), mapped to an operating point through the valve command
-  that delivers the mean rise flow ``C (r - PEEP) / rise_time`` (the flow that carries the lung to
-  ``r`` in ``rise_time``).
+  that delivers the mean rise flow :meth:`~ventctl.physics.plant.Plant.rise_flow` (the flow that
+  carries the lung and circuit to ``r`` in ``rise_time``).
 
 The scheduled controller keeps the PID law of :class:`~ventctl.control.pid.PID` (integral stored in %,
 so a gain change does not bump the output). Margins are reported at every design point, and "frozen"
@@ -23,15 +24,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from ventctl.control.pid import PID, PIDState, U_MAX_PCT, U_MIN_PCT
-from ventctl.control.tuning import Design, analyse, design, linearize
+from ventctl.control.tuning import LinearPlant, TunedPID, analyse, design
+from ventctl.defaults import DT_S
 from ventctl.errors import VentctlError
-from ventctl.physics.valve import TanhValve
-from ventctl.units import compliance_to_internal
+from ventctl.physics.plant import RISE_TIME_DEFAULT_S, Plant
 
 #: default operating points of a u-schedule, % (from nearly closed to nearly saturated)
 U_POINTS_DEFAULT = (27.0, 31.0, 35.0, 39.0, 43.3, 47.0, 51.0)
-#: default rise time that maps a set point to its operating point, s
-RISE_TIME_DEFAULT_S = 0.3
 
 
 @dataclass(frozen=True)
@@ -48,7 +47,7 @@ class Schedule:
         Operating point (valve command, %) of each row.
     kp, ki, kd : ndarray
         Gains per row, %/cmH2O, %/(cmH2O s), % s/cmH2O.
-    designs : list of Design
+    designs : list of TunedPID
         The design at each point (margins, predicted step).
     """
 
@@ -85,34 +84,29 @@ class Schedule:
         return out
 
 
-def setpoint_operating_point(r, peep: float, C: float, rise_time: float = RISE_TIME_DEFAULT_S, valve=None):
-    """Valve command (%) that delivers the mean rise flow ``C (r - PEEP) / rise_time`` (C mL/cmH2O)."""
-    valve = valve or TanhValve()
-    q = compliance_to_internal(C) * (np.asarray(r, float) - peep) / rise_time
-    return valve.inverse(np.maximum(q, 1e-4))
-
-
-def u_schedule(R: float, C: float, dt: float, method: str = "simc", points=U_POINTS_DEFAULT, valve=None,
-               **kw) -> Schedule:
-    """Schedule on u_in: one ``method`` design per operating point in ``points`` (%)."""
+def u_schedule(plant: Plant, dt: float = DT_S, method: str = "simc", points=U_POINTS_DEFAULT,
+               pressure: float | None = None, **kw) -> Schedule:
+    """Schedule on u_in: one ``method`` design per operating point in ``points`` (%), each on the whole
+    plant linearised there (on the rise through ``pressure``, cmH2O, for a lung without a leak)."""
     pts = np.asarray(sorted(points), float)
-    designs = [design(method, linearize(R, C, u, dt, valve), **kw) for u in pts]
+    designs = [design(method, LinearPlant.from_plant(plant, float(u), pressure, dt), **kw) for u in pts]
     return _schedule("u", pts, pts, designs)
 
 
-def setpoint_schedule(R: float, C: float, dt: float, peep: float, pressures, method: str = "simc",
-                      rise_time: float = RISE_TIME_DEFAULT_S, valve=None, **kw) -> Schedule:
-    """Schedule on the pressure set point: the design at each pressure in ``pressures`` (cmH2O) uses
-    the operating point :func:`setpoint_operating_point`."""
+def setpoint_schedule(plant: Plant, pressures, dt: float = DT_S, method: str = "simc",
+                      rise_time: float = RISE_TIME_DEFAULT_S, **kw) -> Schedule:
+    """Schedule on the pressure set point: the design at each pressure in ``pressures`` (cmH2O) on the
+    plant linearised on the rise through it at the mean rise flow (:meth:`Plant.rise_flow`)."""
     pts = np.asarray(sorted(pressures), float)
-    if np.any(pts <= peep):
-        raise VentctlError(f"set-point schedule: every pressure must exceed PEEP ({peep:g} cmH2O)")
-    u0 = setpoint_operating_point(pts, peep, C, rise_time, valve)
-    designs = [design(method, linearize(R, C, float(u), dt, valve), **kw) for u in u0]
-    return _schedule("setpoint", pts, u0, designs)
+    if np.any(pts <= plant.peep):
+        raise VentctlError(f"set-point schedule: every pressure must exceed PEEP ({plant.peep:g} cmH2O)")
+    ops = [plant.operating_point_at_pressure(float(p), flow=plant.rise_flow(float(p), rise_time=rise_time))
+           for p in pts]
+    designs = [design(method, LinearPlant.from_plant(plant, op, dt=dt), **kw) for op in ops]
+    return _schedule("setpoint", pts, [op.u0 for op in ops], designs)
 
 
-def _schedule(var, pts, u0, designs: list[Design]) -> Schedule:
+def _schedule(var, pts, u0, designs: list[TunedPID]) -> Schedule:
     return Schedule(variable=var, points=pts, u0=np.asarray(u0, float),
                     kp=np.array([d.kp for d in designs]), ki=np.array([d.ki for d in designs]),
                     kd=np.array([d.kd for d in designs]), designs=designs)

@@ -29,7 +29,7 @@ import numpy as np
 from scipy import optimize
 
 from ventctl.control.pid import PID
-from ventctl.control.tuning import LinearPlant, analyse, linearize
+from ventctl.control.tuning import U0_DEFAULT_PCT, LinearPlant, analyse, pi_loop_ms
 from ventctl.metrics import closed_loop_metrics
 from ventctl.physics.lung import SingleCompartment
 from ventctl.physics.valve import TanhValve
@@ -73,7 +73,8 @@ class Scenario:
         Control period, s.
     lung : LungModel, optional
         The plant's lung when it is more than the single compartment (R, C) -- e.g. an identified
-        model with Rohrer resistance and circuit compliance; R and C still set the linearisation.
+        model with Rohrer resistance and circuit compliance; the robustness constraint is checked on
+        this lung's whole linearised plant.
     ff_gain : float, optional
         Run every candidate behind the valve's inverse characteristic (feed-forward), with its gains
         scaled by this valve gain, (L/s)/% (the design point's): gains stay in command units.
@@ -207,9 +208,12 @@ def grid_search(sc: Scenario, kp_values=None, ki_values=None, valve=None, u0: fl
 
 
 def _plant(sc: Scenario, u0, valve) -> LinearPlant:
-    from ventctl.control.tuning import U0_DEFAULT_PCT
+    """The scenario's whole plant linearised at ``u0`` on the rise half-way to the mean PIP."""
+    from ventctl.physics.plant import Plant
 
-    return linearize(sc.R, sc.C, U0_DEFAULT_PCT if u0 is None else u0, sc.dt, valve)
+    lung = sc.lung if sc.lung is not None else SingleCompartment(sc.R, sc.C, P0=sc.peep)
+    p_mid = sc.peep + 0.5 * (float(np.mean(sc.pips)) - sc.peep)
+    return LinearPlant.from_plant(Plant(lung, valve), U0_DEFAULT_PCT if u0 is None else u0, p_mid, sc.dt)
 
 
 def _margins(best: dict, plant: LinearPlant) -> dict:
@@ -228,32 +232,9 @@ def cost(s: Scores, margin_pen: np.ndarray | None = None, l1_cap: float = np.inf
 
 
 def loop_ms(plant: LinearPlant, kp, ki, n_freq: int = MS_FREQ_POINTS) -> tuple[np.ndarray, np.ndarray]:
-    """Vectorised over candidates: (stable, Ms) of the sampled PI loop linearised at ``plant``.
-
-    ``L(z) = (kp + ki dt/(z-1)) z^-1 (k_R + k_I dt/(z-1))`` -- the same loop as
-    :func:`ventctl.control.tuning.loop` for kd = 0. Stability from the roots of the closed-loop
-    characteristic polynomial ``z (z-1)^2 + (kp (z-1) + ki dt)(k_R (z-1) + k_I dt)``; ``Ms`` the peak
-    of ``|1/(1+L)|`` on a log frequency grid up to the Nyquist frequency.
-    """
-    kp = np.atleast_1d(np.asarray(kp, float))
-    ki = np.atleast_1d(np.asarray(ki, float))
-    dt, kR, kI = plant.dt, plant.k_R, plant.k_I
-    # (kp (z-1) + ki dt)(kR (z-1) + kI dt) = a2 (z-1)^2 + a1 (z-1) + a0
-    a2, a1, a0 = kp * kR, kp * kI * dt + ki * dt * kR, ki * dt * kI * dt
-    # z (z-1)^2 = z^3 - 2 z^2 + z ; (z-1)^2 = z^2 - 2z + 1 ; (z-1) = z - 1
-    c3 = np.ones_like(kp)
-    c2 = -2.0 + a2
-    c1 = 1.0 - 2.0 * a2 + a1
-    c0 = a2 - a1 + a0
-    comp = np.zeros((len(kp), 3, 3))
-    comp[:, 0, :] = -np.stack([c2, c1, c0], axis=1) / c3[:, None]
-    comp[:, 1, 0] = comp[:, 2, 1] = 1.0
-    stable = np.max(np.abs(np.linalg.eigvals(comp)), axis=1) < 1.0 - 1e-9
-    w = np.logspace(np.log10(np.pi / dt) - 4, np.log10(0.999 * np.pi / dt), n_freq)
-    z = np.exp(1j * w * dt)[None, :]
-    L = (kp[:, None] + ki[:, None] * dt / (z - 1)) / z * (kR + kI * dt / (z - 1))
-    ms = np.max(np.abs(1.0 / (1.0 + L)), axis=1)
-    return stable, ms
+    """Vectorised over candidates: (stable, Ms) of the sampled PI loop on the linearised whole plant
+    (:func:`ventctl.control.tuning.pi_loop_ms`, the same loop as :func:`ventctl.control.tuning.loop`)."""
+    return pi_loop_ms(plant, kp, ki, n_freq)
 
 
 def _margin_penalty(plant: LinearPlant, kp, ki, max_ms: float) -> np.ndarray:

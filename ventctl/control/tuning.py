@@ -1,19 +1,23 @@
-"""Analytic PID tuning on the lung-plus-valve plant linearised at an operating point.
+"""Analytic PID tuning on the whole plant linearised at a consistent operating point.
 
 The plant
 ---------
-A single-compartment lung fed by the inspiratory valve, linearised at the valve command ``u0`` (%)::
+:class:`LinearPlant` is :meth:`ventctl.physics.plant.Plant.linearize` (valve + every effect of the
+lung, exact CasADi Jacobian) at the plant's own operating point, the quasi-static rise through a
+pressure (circuit compliance, Rohrer resistance at the flow it carries, leak, delays included). The
+analytic rules work on its single-compartment form at the reference frequency ``w_ref``::
 
-    G(s) = g Z(s) = g (R C s + 1) / (C s) = k_R + k_I / s,     k_R = g R,  k_I = g / C,  tau_z = R C
+    G(s) ~ k_R + k_I / s = g (R C s + 1) / (C s),     k_R = g R,  k_I = g / C,  tau_z = k_R / k_I
 
-with ``g = valve.gain(u0)`` ((L/s)/%), R in cmH2O/(L/s), C in L/cmH2O: a resistive feed-through k_R
-(cmH2O/%) in parallel with an integrator k_I (cmH2O/(% s)); equivalently an integrator with a lead
-zero at ``-1/tau_z``. The sampled loop adds the one-sample computation delay ``theta = dt`` (the
-command ``u[t]`` is computed from ``p[t-1]``, see :mod:`ventctl.sim.closed_loop`); the feed-through
-path reacts within the sample, so the zero-order hold adds nothing to it.
+(exact for one compartment; for any other lung the effective R and C the valve sees there), with
+``g = valve.gain(u0)`` ((L/s)/%): a resistive feed-through k_R (cmH2O/%) in parallel with an
+integrator k_I (cmH2O/(% s)); equivalently an integrator with a lead zero at ``-1/tau_z``. The sampled
+loop adds the one-sample computation delay; ``theta = dt`` plus the plant's own pure delays (sensor
+delay, valve dead time). The feed-through path reacts within the sample, so the zero-order hold adds
+nothing to it.
 
 Every design is then checked on the **exact sampled loop** ``L(z) = K(z) z^-1 P(z)`` with
-``P(z) = c2d(g Z, dt, zoh)`` and ``K(z)`` the discrete PID exactly as :class:`~ventctl.control.pid.PID`
+``P(z) = c2d(sys, dt, zoh)`` of the whole linearised plant and ``K(z)`` the discrete PID exactly as :class:`~ventctl.control.pid.PID`
 implements it (integral of past errors, derivative of the filtered measurement): margins (gain,
 phase, delay via ``control.stability_margins``; disk margins via ``control.disk_margins``), the
 sensitivity peak ``Ms = max |1/(1+L)|``, closed-loop poles, and the predicted set-point step (via
@@ -46,7 +50,7 @@ sensor noise)
   ``theta (s + p3)(s^2 + 2 zeta w s + w^2)``: three equations linear in (kp, ki, p3), solved exactly.
   Assumption: the lag stands for the one-sample delay (valid for ``w theta`` below ~0.5).
 
-Units: gains in %/cmH2O, %/(cmH2O s), % s/cmH2O (command domain). :meth:`Design.pid` with
+Units: gains in %/cmH2O, %/(cmH2O s), % s/cmH2O (command domain). :meth:`TunedPID.pid` with
 ``feedforward=True`` gives the same design in the flow domain (gains times ``g``) behind the valve's
 inverse characteristic (:class:`~ventctl.control.pid.PID` ``valve=``): the static valve nonlinearity
 is then cancelled and the linear design holds on the nonlinear plant at every operating point, up to
@@ -65,9 +69,12 @@ import control
 import numpy as np
 
 from ventctl.control.pid import PID
-from ventctl.errors import VentctlError
+from ventctl.defaults import DT_S, PEEP_CMH2O
+from ventctl.errors import TuningError
 from ventctl.physics.lung import SingleCompartment
+from ventctl.physics.plant import OperatingPoint, Plant
 from ventctl.physics.valve import TanhValve
+from ventctl.units import compliance_to_user
 
 #: default design point: the tanh valve's steepest command, % (the largest gain: conservative)
 U0_DEFAULT_PCT = TanhValve().u_mid
@@ -93,92 +100,139 @@ FREQ_POINTS = 2000
 STEP_HORIZON_S = 1.0
 
 
-class TuningError(VentctlError):
-    """A design that cannot be computed for this plant (e.g. a non-positive gain results)."""
-
-
 @dataclass(frozen=True)
 class LinearPlant:
-    """The lung-plus-valve plant linearised at a valve command.
+    """The whole plant (valve + every effect of the lung) linearised at one operating point, as the
+    tuning rules and the loop analysis see it.
+
+    Built by :meth:`from_plant` from :meth:`ventctl.physics.plant.Plant.linearize` at the plant's own
+    operating point (:meth:`~ventctl.physics.plant.Plant.operating_point`). The margins are always
+    computed on ``sys`` itself (every state, delays as Padé); the analytic rules need the
+    single-compartment form ``G(s) ~ k_R + k_I/s``, which is **derived** from the delay-free
+    linearisation at the reference frequency ``w_ref``: ``k_R = Re G(j w_ref)``,
+    ``k_I = -w_ref Im G(j w_ref)`` (exact at every frequency for a single compartment, where
+    ``k_R = g R`` and ``k_I = g / C``); the effective R and C are ``k_R / g`` and ``g / k_I``.
 
     Attributes
     ----------
-    R : float
-        Resistance, cmH2O/(L/s).
-    C : float
-        Compliance, mL/cmH2O.
-    u0 : float
-        Operating point (valve command), %.
-    g : float
-        Valve small-signal gain at u0, (L/s)/%.
+    sys : control.StateSpace
+        Continuous plant, u_in deviation (%) -> P deviation (cmH2O), delays as Padé.
     dt : float
         Sample period, s.
+    op : OperatingPoint
+        Where it was linearised (u0 %, valve gain (L/s)/%, pressure cmH2O, flows L/s).
+    delay : float
+        The plant's pure delays (sensor delay + valve dead time), s.
+    k_R : float
+        Resistive (instantaneous) gain, cmH2O/%.
+    k_I : float
+        Integrating gain, cmH2O/(% s).
+    w_ref : float
+        Frequency k_R and k_I are taken at, rad/s.
     """
 
-    R: float
-    C: float
-    u0: float
-    g: float
+    sys: control.StateSpace
     dt: float
+    op: OperatingPoint
+    delay: float
+    k_R: float
+    k_I: float
+    w_ref: float
+
+    @classmethod
+    def from_plant(cls, plant: Plant, u0, pressure: float | None = None, dt: float = DT_S,
+                   w_ref: float | None = None) -> "LinearPlant":
+        """Linearise ``plant`` at command ``u0`` (%) -- or at an :class:`OperatingPoint` -- on the rise
+        through ``pressure`` (cmH2O; see :meth:`~ventctl.physics.plant.Plant.operating_point`).
+
+        ``w_ref`` (rad/s) defaults to the SIMC design crossover ``1/((TAU_C_THETA + 1) theta)``.
+
+        Raises
+        ------
+        TuningError
+            Non-positive dt, u0 outside [0, 100] %, a valve gain of 0 at u0 (closed or saturated
+            valve: no linear model to design on), or a plant that does not integrate at ``w_ref``.
+        """
+        if not (np.isfinite(dt) and dt > 0):
+            raise TuningError(f"dt={dt!r} s must be > 0")
+        if isinstance(u0, OperatingPoint):
+            op = u0
+        else:
+            if not (0.0 <= u0 <= 100.0):
+                raise TuningError(f"operating point u0={u0!r} % must be in [0, 100]")
+            g = float(plant.valve.gain(u0))
+            if not g > 1e-9:
+                raise TuningError(f"the valve's gain at u0={u0:g} % is {g:g} (L/s)/%: no linear plant there; "
+                                  f"choose an operating point where the valve is neither closed nor saturated")
+            op = plant.operating_point(float(u0), pressure)
+        delay = plant.lung.delay + (plant.valve.dead_time if plant.dynamic else 0.0)
+        w = 1.0 / ((TAU_C_THETA + 1.0) * (dt + delay)) if w_ref is None else float(w_ref)
+        G = complex(np.asarray(plant.linearize(op, delays=False)(1j * w)).ravel()[0])
+        k_R, k_I = max(G.real, 0.0), -w * G.imag
+        if not k_I > 0:
+            raise TuningError(f"plant with {plant.lung.name} at u0={op.u0:g} %: no integrating action at "
+                              f"{w:.3g} rad/s (k_I = {k_I:.3g}); the analytic rules need a filling lung")
+        return cls(sys=plant.linearize(op), dt=float(dt), op=op, delay=float(delay), k_R=float(k_R),
+                   k_I=float(k_I), w_ref=float(w))
 
     @property
-    def C_L(self) -> float:
-        """Compliance, L/cmH2O."""
-        return self.C / 1000.0
+    def u0(self) -> float:
+        """Operating point (valve command), %."""
+        return self.op.u0
 
     @property
-    def k_R(self) -> float:
-        """Resistive (instantaneous) gain, cmH2O/%."""
-        return self.g * self.R
+    def g(self) -> float:
+        """Valve small-signal gain at u0, (L/s)/%."""
+        return self.op.valve_gain
 
     @property
-    def k_I(self) -> float:
-        """Integrating gain, cmH2O/(% s)."""
-        return self.g / self.C_L
+    def R(self) -> float:
+        """Effective resistance the valve sees, cmH2O/(L/s)."""
+        return self.k_R / self.g
+
+    @property
+    def C(self) -> float:
+        """Effective compliance the valve fills, mL/cmH2O."""
+        return compliance_to_user(self.g / self.k_I)
 
     @property
     def tau_z(self) -> float:
-        """Time constant of the plant's zero, R C, s."""
-        return self.R * self.C_L
+        """Time constant of the plant's zero, ``k_R / k_I`` (R C for one compartment), s."""
+        return self.k_R / self.k_I
 
     @property
     def theta(self) -> float:
-        """Loop delay: the one-sample computation delay, s."""
-        return self.dt
+        """Loop delay: the one-sample computation delay plus the plant's pure delays, s."""
+        return self.dt + self.delay
 
     def tf(self) -> control.TransferFunction:
-        """Continuous plant ``g Z(s)``, %-> cmH2O (no delay)."""
-        return self.g * SingleCompartment(self.R, self.C).to_tf()
+        """Continuous plant, %-> cmH2O (delays as Padé)."""
+        return control.tf(self.sys)
 
     def discrete(self) -> control.TransferFunction:
-        """Sampled plant from u[t] to p[t] (zoh), ``P(z) = k_R + k_I dt / (z - 1)``."""
-        return control.c2d(control.ss(self.tf()), self.dt, method="zoh")
+        """Sampled plant from u[t] to p[t] (zoh) as a transfer function in z."""
+        return control.ss2tf(control.c2d(self.sys, self.dt, method="zoh"))
 
 
-def linearize(R: float, C: float, u0: float = U0_DEFAULT_PCT, dt: float = 0.03, valve=None) -> LinearPlant:
-    """The single-compartment lung behind ``valve`` (default tanh) linearised at command ``u0`` (%).
+def single_compartment_plant(R: float, C: float, u0: float = U0_DEFAULT_PCT, dt: float = DT_S, valve=None,
+                             peep: float = PEEP_CMH2O) -> LinearPlant:
+    """:class:`LinearPlant` of the single compartment (R cmH2O/(L/s), C mL/cmH2O, rest at ``peep``)
+    behind ``valve`` (default tanh) at command ``u0`` (%): a shorthand of :meth:`LinearPlant.from_plant`.
 
     Raises
     ------
     TuningError
-        Non-positive R, C or dt, or a valve gain of 0 at u0 (closed or saturated valve: no linear
-        model to design on).
+        Non-positive R or C (and see :meth:`LinearPlant.from_plant`).
     """
-    if not (R > 0 and C > 0 and dt > 0):
-        raise TuningError(f"R={R!r} cmH2O/(L/s), C={C!r} mL/cmH2O and dt={dt!r} s must all be > 0")
-    if not (0.0 <= u0 <= 100.0):
-        raise TuningError(f"operating point u0={u0!r} % must be in [0, 100]")
-    valve = valve or TanhValve()
-    g = float(valve.gain(u0))
-    if not g > 1e-9:
-        raise TuningError(f"the valve's gain at u0={u0:g} % is {g:g} (L/s)/%: no linear plant there; "
-                          f"choose an operating point where the valve is neither closed nor saturated")
-    return LinearPlant(R=float(R), C=float(C), u0=float(u0), g=g, dt=float(dt))
+    if not (R > 0 and C > 0):
+        raise TuningError(f"R={R!r} cmH2O/(L/s) and C={C!r} mL/cmH2O must both be > 0")
+    # a single compartment's linearisation does not depend on the pressure of the rise
+    return LinearPlant.from_plant(Plant(SingleCompartment(R, C, peep), valve), u0, pressure=peep, dt=dt)
 
 
 # ----------------------------------------------------------------------------- designs
 @dataclass(frozen=True)
-class Design:
+class TunedPID:
     """A tuned PID and its analysis on the sampled linear loop.
 
     Attributes
@@ -209,14 +263,32 @@ class Design:
 
         With ``feedforward`` the flow-domain PID (gains times the valve gain g at u0) behind the
         valve's inverse characteristic (``valve``, default tanh)."""
-        if feedforward:
-            g = self.plant.g
-            return PID(kp=self.kp * g, ki=self.ki * g, kd=self.kd * g, dt=self.plant.dt,
-                       valve=valve or TanhValve(), **kw)
-        return PID(kp=self.kp, ki=self.ki, kd=self.kd, dt=self.plant.dt, **kw)
+        return make_pid(self.gains(), self.plant.dt, self.plant.g if feedforward else None,
+                        valve or TanhValve(), **kw)
 
     def gains(self) -> dict:
         return {"kp": self.kp, "ki": self.ki, "kd": self.kd}
+
+
+def make_pid(gains: dict, dt: float, ff_gain: float | None = None, valve=None, **kw) -> PID:
+    """The :class:`PID` with command-domain ``gains`` (kp %/cmH2O, ki %/(cmH2O s), kd % s/cmH2O).
+
+    With ``ff_gain`` (the valve gain at the design point, (L/s)/%) it is the same loop in the flow
+    domain behind ``valve``'s inverse characteristic: gains times ``ff_gain`` (then ``bias`` is
+    dropped: the inverse replaces it). Keyword arguments (b, bias, tf, ...) pass through."""
+    kp, ki, kd = gains["kp"], gains["ki"], gains.get("kd", 0.0)
+    if ff_gain is not None:
+        kw.pop("bias", None)
+        g = float(ff_gain)
+        return PID(kp=kp * g, ki=ki * g, kd=kd * g, dt=dt, valve=valve or TanhValve(), **kw)
+    return PID(kp=kp, ki=ki, kd=kd, dt=dt, **kw)
+
+
+def feedforward_scale(plant: LinearPlant, ff_gain: float | None) -> float:
+    """Loop-gain factor of a PID behind the valve inverse designed at valve gain ``ff_gain``, on a plant
+    linearised where the valve gain is ``plant.g``: the inverse makes the loop see ``ff_gain / g`` times
+    the plant (1 without feed-forward)."""
+    return 1.0 if ff_gain is None else float(ff_gain) / plant.g
 
 
 def _pi_match(K, w: float) -> tuple[float, float]:
@@ -226,7 +298,7 @@ def _pi_match(K, w: float) -> tuple[float, float]:
     return kp, ki
 
 
-def imc(plant: LinearPlant, lam: float | None = None) -> Design:
+def imc(plant: LinearPlant, lam: float | None = None) -> TunedPID:
     """IMC / lambda PI (see the module docstring); ``lam`` the filter time constant, s
     (default ``LAMBDA_THETA * theta``)."""
     th = plant.theta
@@ -245,7 +317,7 @@ def imc(plant: LinearPlant, lam: float | None = None) -> Design:
     return _finish("imc", kp, ki, 0.0, plant, {"lambda_s": lam, "gamma_s": gamma, "w_c_rad_s": wc})
 
 
-def simc(plant: LinearPlant, tau_c: float | None = None) -> Design:
+def simc(plant: LinearPlant, tau_c: float | None = None) -> TunedPID:
     """SIMC PI (see the module docstring); ``tau_c`` the desired closed-loop time constant, s
     (default ``TAU_C_THETA * theta``)."""
     th = plant.theta
@@ -260,7 +332,7 @@ def simc(plant: LinearPlant, tau_c: float | None = None) -> Design:
     return _finish("simc", kp, ki, 0.0, plant, {"tau_c_s": tau_c, "w_c_rad_s": wc, "x": x})
 
 
-def pole_placement(plant: LinearPlant, zeta: float = POLE_ZETA, w: float | None = None) -> Design:
+def pole_placement(plant: LinearPlant, zeta: float = POLE_ZETA, w: float | None = None) -> TunedPID:
     """PI pole placement on the second-order model (see the module docstring).
 
     Parameters
@@ -314,7 +386,7 @@ def _place(plant: LinearPlant, zeta: float, w: float):
 METHODS = {"imc": imc, "simc": simc, "pole": pole_placement}
 
 
-def design(method: str, plant: LinearPlant, **kw) -> Design:
+def design(method: str, plant: LinearPlant, **kw) -> TunedPID:
     """Run the analytic ``method`` (``imc``, ``simc``, ``pole``) on ``plant``."""
     if method not in METHODS:
         raise TuningError(f"unknown analytic method {method!r}; valid: {', '.join(METHODS)}")
@@ -398,9 +470,12 @@ def controller_tf(kp: float, ki: float, kd: float, dt: float, tf: float | None =
     return K
 
 
-def loop(kp: float, ki: float, kd: float, plant: LinearPlant, tf: float | None = None) -> control.TransferFunction:
-    """Sampled loop transfer function ``L(z) = K(z) z^-1 P(z)``."""
-    P = control.ss2tf(plant.discrete())
+def loop(kp: float, ki: float, kd: float, plant: LinearPlant, tf: float | None = None,
+         scale: float = 1.0) -> control.TransferFunction:
+    """Sampled loop transfer function ``L(z) = K(z) z^-1 scale P(z)``: the PID exactly as implemented,
+    the one-sample computation delay and the zoh-sampled whole plant (``scale``: see
+    :func:`feedforward_scale`)."""
+    P = plant.discrete() * scale
     delay = control.TransferFunction([1], [1, 0], plant.dt)
     return control.minreal(controller_tf(kp, ki, kd, plant.dt, tf) * delay * P, verbose=False)
 
@@ -444,10 +519,41 @@ def margins(L: control.TransferFunction) -> Margins:
                    max_pole_radius=rmax)
 
 
+def pi_loop_ms(plant: LinearPlant, kp, ki, n_freq: int = 400, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Vectorised over PI candidates: (stable, Ms) of :func:`loop` with kd = 0 on ``plant``.
+
+    With the sampled plant ``P(z) = N(z)/D(z)`` the loop is ``(kp (z-1) + ki dt) N / (z (z-1) D)``;
+    stability from the roots of the closed-loop characteristic polynomial
+    ``z (z-1) D + (kp (z-1) + ki dt) scale N`` (one companion matrix per candidate); ``Ms`` the peak of
+    ``|1/(1+L)|`` on a log frequency grid up to the Nyquist frequency.
+    """
+    kp = np.atleast_1d(np.asarray(kp, float))
+    ki = np.atleast_1d(np.asarray(ki, float))
+    dt = plant.dt
+    P = plant.discrete()
+    N, D = (np.atleast_1d(np.asarray(c[0][0], float)) for c in (P.num, P.den))
+    N, D = scale * N / D[0], D / D[0]
+    base = np.polymul([1.0, -1.0, 0.0], D)
+    pa, pb = np.polymul([1.0, -1.0], N), dt * N
+    n = len(base)
+    pad = lambda c: np.concatenate([np.zeros(n - len(c)), c])  # noqa: E731
+    coef = base[None, :] + kp[:, None] * pad(pa)[None, :] + ki[:, None] * pad(pb)[None, :]
+    comp = np.zeros((len(kp), n - 1, n - 1))
+    comp[:, 0, :] = -coef[:, 1:] / coef[:, :1]
+    comp[:, np.arange(1, n - 1), np.arange(n - 2)] = 1.0
+    stable = np.max(np.abs(np.linalg.eigvals(comp)), axis=1) < 1.0 - 1e-9
+    w = np.logspace(np.log10(np.pi / dt) - FREQ_DECADES_BELOW, np.log10(0.999 * np.pi / dt), n_freq)
+    z = np.exp(1j * w * dt)
+    Pz = np.polyval(N, z) / np.polyval(D, z)
+    L = (kp[:, None] + ki[:, None] * dt / (z[None, :] - 1)) / z[None, :] * Pz[None, :]
+    ms = np.max(np.abs(1.0 / (1.0 + L)), axis=1)
+    return stable, ms
+
+
 def setpoint_tf(kp: float, ki: float, kd: float, plant: LinearPlant, b: float = 1.0, tf: float | None = None):
     """Linear closed loop from the set-point r to the airway pressure p (deviations from PEEP):
     ``P (b kp + ki dt/(z-1)) / (1 + K z^-1 P)`` -- the derivative acts on the measurement only."""
-    P = control.ss2tf(plant.discrete())
+    P = plant.discrete()
     Kr = b * kp + ki * plant.dt / (control.TransferFunction([1, 0], [1], plant.dt) - 1)
     L = loop(kp, ki, kd, plant, tf)
     return control.minreal(P * Kr / (1 + L), verbose=False)
@@ -480,9 +586,9 @@ def analyse(kp: float, ki: float, kd: float, plant: LinearPlant, tf: float | Non
     return m, predict_step(kp, ki, kd, plant, tf=tf)
 
 
-def _finish(method: str, kp: float, ki: float, kd: float, plant: LinearPlant, params: dict) -> Design:
+def _finish(method: str, kp: float, ki: float, kd: float, plant: LinearPlant, params: dict) -> TunedPID:
     if not (np.isfinite(kp) and np.isfinite(ki) and ki >= 0):
         raise TuningError(f"{method}: the design gives non-finite or negative gains kp={kp!r}, ki={ki!r}")
     m, pred = analyse(kp, ki, kd, plant)
-    return Design(method=method, kp=float(kp), ki=float(ki), kd=float(kd), plant=plant, params=params,
+    return TunedPID(method=method, kp=float(kp), ki=float(ki), kd=float(kd), plant=plant, params=params,
                   margins=m, predicted=pred)
