@@ -6,7 +6,7 @@ the spec, and the loop with its controller, margins marked.
 
 import argparse
 
-from ventctl.analysis import bode_figure, load_design, margins_table
+from ventctl.analysis import bode_figure, format_margins_row, load_design, margins_table
 
 parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
 parser.add_argument("spec", help="YAML design spec")
@@ -16,6 +16,5 @@ args = parser.parse_args()
 design = load_design(args.spec)
 bode_figure(design).savefig(args.out, dpi=110, bbox_inches="tight")
 for row in margins_table(design):
-    print(f"u_in {row['u_in']:5.1f} %: valve gain {row['valve_gain']:.4f} (L/s)/%, "
-          f"PM {row['phase_margin_deg']} deg, GM {row['gain_margin_db']} dB, Ms {row['ms']}")
+    print(f"valve gain {row['valve_gain']:.4f} (L/s)/%; " + format_margins_row(row))
 print(f"wrote {args.out}")

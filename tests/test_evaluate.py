@@ -71,7 +71,7 @@ def test_default_design_finds_and_uses_the_hidden_effects(default_runs):
 def test_every_synthetic_design_evaluates_with_physical_results(design, tmp_path):
     spec = load_spec(design)
     ev = evaluate(spec)
-    assert ev.closed_loop["stable"]
+    assert ev.closed_loop.stable
     assert len(ev.open_loop) == len([r for p in spec.data for r in read_replays(spec.resolve(p))])
     assert all(r.R_fit > 0 and r.C_fit > 0 and r.mae > 0 for r in ev.open_loop)
     if set(spec.lung.add) >= set(BUNDLED_EFFECTS):
@@ -79,7 +79,7 @@ def test_every_synthetic_design_evaluates_with_physical_results(design, tmp_path
         # them in the model, the identified compliance is the truth, and the open-loop test is near
         # the noise floor on every replay
         truth = load_replay_label(spec.resolve(spec.lung.fit_from))
-        assert ev.lung["params"]["C"] == pytest.approx(truth, rel=0.05)
+        assert ev.lung.params["C"] == pytest.approx(truth, rel=0.05)
         for row in ev.open_loop:
             assert row.C_model == pytest.approx(row.C_label, rel=0.05)
             assert row.mae < 0.5 * row.fit_mae  # the single compartment is visibly worse
@@ -109,7 +109,7 @@ def test_bad_spec_exits_2_and_writes_nothing(tmp_path, capsys):
 
 def test_respiraworks_design_reports_identified_model(respiraworks, tmp_path):
     ev = evaluate(PROJECT_ROOT / "designs" / "respiraworks_fit.yaml")
-    assert ev.lung["source"].startswith("fit:covent_pc_4")
-    assert ev.lung["params"]["C"] == pytest.approx(20, rel=0.15)
-    assert ev.controller["gains"]["ki"] > 0
-    assert ev.comparison and ev.comparison[0]["measured"]["rise_time"] is not None
+    assert ev.lung.source.startswith("fit:covent_pc_4")
+    assert ev.lung.params["C"] == pytest.approx(20, rel=0.15)
+    assert ev.controller.gains["ki"] > 0
+    assert ev.comparison and ev.comparison[0].measured["rise_time"] is not None

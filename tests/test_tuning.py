@@ -112,6 +112,12 @@ def test_rules_see_the_rohrer_resistance_at_the_flow_of_the_operating_point():
     R = [p.R for p in plants]
     assert R[0] > 8.0 + 1.0 and np.all(np.diff(R) > 1.0)
     for p in plants:
+        # the low-frequency expansion: k_I from the static compliance, k_R the Rohrer slope at the airway
+        # flow seen through the circuit compliance's divider (C/(C + Ct))^2
+        frac = 20.0 / 22.0
+        assert p.C == pytest.approx(22.0, rel=1e-6)
+        assert p.R == pytest.approx((8.0 + 2 * 15.0 * p.op.lung_flow) * frac ** 2, rel=1e-6)
+    for p in plants:
         d = design("simc", p)
         stable, ms = pi_loop_ms(p, [d.kp], [d.ki], n_freq=4000)
         assert stable[0] == d.margins.stable

@@ -1,41 +1,22 @@
 """Bode and step analysis of a design spec, for scripts and ``ventctl bode`` / ``ventctl step``.
 
-The same stages as :func:`ventctl.evaluate.evaluate` (lung, valve, controller), without the data, the
-diagnosis or the report: quick to run on any spec.
+The design comes from the factory (:func:`ventctl.design.build_design`, without the diagnosis); the
+figures are the evaluation report's own (:mod:`ventctl.report.evaluation`), so ``ventctl step`` prints
+the same numbers as ``ventctl evaluate`` (the same seeded closed loop).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from pathlib import Path
+
+from ventctl.design import Design, build_design, margins_table
+from ventctl.spec import DesignSpec
 
 
-from ventctl.evaluate import build_controller, build_targets, controller_operating_points, identify_lung, make_valve
-from ventctl.spec import DesignSpec, load_spec
-
-
-@dataclass
-class Design:
-    """A design's lung, valve, controller (and its description) and operating points."""
-
-    spec: DesignSpec
-    lung: object
-    valve: object
-    controller: object
-    info: dict
-    operating_points: list
-
-
-def load_design(spec: DesignSpec | str) -> Design:
-    """Identify (or build) the lung of ``spec``, tune its controller, linearise at its operating
-    points; no diagnosis."""
-    spec = spec if isinstance(spec, DesignSpec) else load_spec(spec)
-    quiet = spec.model_copy(update={"lung": spec.lung.model_copy(update={"diagnose": False})})
-    quiet._path = spec.path
-    valve = make_valve(quiet)
-    lung, _, _, _ = identify_lung(quiet, valve)
-    target, u_out, _ = build_targets(quiet)
-    ctrl, info = build_controller(quiet, lung, valve, target, u_out)
-    return Design(quiet, lung, valve, ctrl, info, controller_operating_points(quiet, lung, valve, ctrl, info))
+def load_design(spec: DesignSpec | str | Path) -> Design:
+    """The design of ``spec`` (lung built or identified, controller tuned, margins at its operating
+    points), without the missing-effect diagnosis."""
+    return build_design(spec, diagnose=False)
 
 
 def bode_figure(design: Design):
@@ -43,42 +24,24 @@ def bode_figure(design: Design):
     PID (margins marked): the figure of the evaluation report."""
     from ventctl.report.evaluation import fig_bode
 
-    return fig_bode(_as_evaluation(design))
+    return fig_bode(design)
 
 
 def simulate(design: Design):
-    """The design's closed loop on its own lung over the spec's target breaths (noise-free).
+    """The design's closed loop on its own lung over the spec's target breaths, as ``ventctl evaluate``
+    runs it (seeded sensor noise). Returns a :class:`~ventctl.evaluate.ClosedLoop`."""
+    from ventctl.evaluate import closed_loop_section
 
-    Returns ``(ClosedLoopResult, per-breath metrics as dicts with target_pip)``."""
-    from ventctl.metrics import closed_loop_metrics
-    from ventctl.sim.closed_loop import simulate_closed_loop
-
-    spec = design.spec
-    target, u_out, pips = build_targets(spec)
-    res = simulate_closed_loop(design.lung, design.controller, target, u_out, spec.dt, valve=design.valve,
-                               peep=spec.target.peep, r_exhale=spec.r_exhale)
-    per_breath = [dict(b.to_dict(), target_pip=float(p)) for b, p in zip(closed_loop_metrics(res).breaths(), pips)]
-    return res, per_breath
+    return closed_loop_section(design)
 
 
 def step_figure(design: Design):
     """Closed-loop breaths of the design on its lung (one per PIP level) with rise, peak and settling
-    marked, and the valve command. Returns ``(figure, per-breath metrics)``."""
+    marked, and the valve command. Returns ``(figure, ClosedLoop)``."""
     from ventctl.report.evaluation import fig_closed_loop
 
-    res, per_breath = simulate(design)
-    ev = _as_evaluation(design, closed_loop={"per_breath": per_breath}, res=res)
-    return fig_closed_loop(ev), per_breath
-
-
-def _as_evaluation(design: Design, closed_loop=None, res=None):
-    from ventctl.evaluate import Evaluation
-
-    ev = Evaluation(spec_name=design.spec.name, spec_path=design.spec.path, lung={}, diagnosis=None, open_loop=[],
-                    operating_points=design.operating_points, controller=design.info,
-                    closed_loop=closed_loop or {}, comparison=[], requirements=[])
-    ev.artefacts = {"spec": design.spec, "valve": design.valve, "lung": design.lung, "closed_loop": res}
-    return ev
+    closed = simulate(design)
+    return fig_closed_loop(design, closed), closed
 
 
 def compare_models_figure(replay, chains: list[str], valve=None):
@@ -111,15 +74,18 @@ def compare_models_figure(replay, chains: list[str], valve=None):
     return fig, rows
 
 
-def margins_table(design: Design) -> list[dict]:
-    """One row per operating point: u_in %, valve gain, and the loop's margins (None for an MPC)."""
-    out = []
-    for op in design.operating_points:
-        m = op.get("margins") or {}
-        out.append({"u_in": op["u_in"], "valve_gain": op["valve_gain"], "stable": m.get("stable"),
-                    "gain_margin_db": m.get("gain_margin_db"), "phase_margin_deg": m.get("phase_margin_deg"),
-                    "delay_margin_s": m.get("delay_margin_s"), "ms": m.get("ms")})
-    return out
+def _num(x, fmt: str) -> str:
+    return "-" if x is None else format(x, fmt)
 
 
-__all__ = ["Design", "bode_figure", "compare_models_figure", "load_design", "margins_table", "simulate", "step_figure"]
+def format_margins_row(row: dict) -> str:
+    """One operating point's margins, with units and sensible precision."""
+    if row["stable"] is None:
+        return f"u_in {row['u_in']:g} %: R_eff {_num(row['R_eff'], '.1f')} cmH2O/(L/s), no PID loop"
+    gm = row["gain_margin_db"]
+    return (f"u_in {row['u_in']:g} %: R_eff {_num(row['R_eff'], '.1f')} cmH2O/(L/s), "
+            f"{'stable' if row['stable'] else 'UNSTABLE'}, PM {_num(row['phase_margin_deg'], '.1f')} deg, "
+            f"GM {'inf' if gm == float('inf') else _num(gm, '.1f')} dB, Ms {_num(row['ms'], '.2f')}")
+
+
+__all__ = ["bode_figure", "compare_models_figure", "format_margins_row", "load_design", "margins_table", "simulate", "step_figure"]

@@ -18,6 +18,7 @@ from typing import Annotated, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator, model_validator
 
+from ventctl.defaults import DT_S, OPERATING_POINTS_PCT, PEEP_CMH2O, R_EXHALE_CMH2O_S_PER_L, RR_PER_MIN, TI_S
 from ventctl.errors import ModelError, SpecError
 
 PositiveFloat = Annotated[float, Field(gt=0)]
@@ -94,11 +95,11 @@ class ValveSpec(_Strict):
 class TargetSpec(_Strict):
     """The target breaths: PEEP -> PIP (held for ti) -> PEEP."""
 
-    peep: NonNegFloat = Field(5.0, description="PEEP, cmH2O.")
+    peep: NonNegFloat = Field(PEEP_CMH2O, description="PEEP, cmH2O.")
     pip: list[PositiveFloat] = Field(default_factory=lambda: [25.0], description="PIP of the target breaths, cmH2O "
                                      "(several values: one set of breaths each).")
-    ti: PositiveFloat = Field(1.0, description="Inspiratory time, s.")
-    rr: PositiveFloat = Field(20.0, description="Respiratory rate, breaths/min.")
+    ti: PositiveFloat = Field(TI_S, description="Inspiratory time, s.")
+    rr: PositiveFloat = Field(RR_PER_MIN, description="Respiratory rate, breaths/min.")
     ramp: NonNegFloat = Field(0.0, description="Rise time of the target from PEEP to PIP, s.")
     breaths: Annotated[int, Field(ge=1, le=10000)] = Field(3, description="Breaths per PIP value.")
 
@@ -130,9 +131,25 @@ class TuningSpec(_Strict):
     method: Literal["imc", "simc", "pole", "grid", "search", "mpc"] = Field(
         "simc", description="Analytic (imc, simc, pole), search (grid, search), or mpc.")
     closed_loop_time_constant: PositiveFloat | None = Field(
-        None, description="Desired closed-loop time constant (IMC lambda / SIMC tau_c), s.")
+        None, description="Desired closed-loop time constant (IMC lambda / SIMC tau_c; pole placement: "
+        "1/w of the dominant pair), s.")
     operating_point: Annotated[float, Field(ge=0, le=100)] | None = Field(
         None, description="Valve command u_in to linearise at, % (default: the first of operating_points).")
+
+
+class MPCWeightsSpec(_Strict):
+    """MPC stage-cost weights (relative: only their ratios matter); omitted ones keep the MPC's
+    defaults (:class:`ventctl.control.mpc.MPCWeights`)."""
+
+    pressure: NonNegFloat | None = Field(None, description="On the squared tracking error, 1/cmH2O^2 (default 1).")
+    flow_rate: NonNegFloat | None = Field(None, description="On the squared valve-flow change per sample, "
+                                          "1/(L/s)^2 (default 50).")
+    flow: NonNegFloat | None = Field(None, description="On the squared deviation of the valve flow from its "
+                                     "steady-state value, 1/(L/s)^2 (default 0).")
+    slack_linear: NonNegFloat | None = Field(None, description="Exact (L1) penalty of a pressure-limit "
+                                             "violation, 1/cmH2O (default 100).")
+    slack_quadratic: NonNegFloat | None = Field(None, description="Quadratic penalty of a pressure-limit "
+                                                "violation, 1/cmH2O^2 (default 10).")
 
 
 class ControllerSpec(_Strict):
@@ -146,8 +163,7 @@ class ControllerSpec(_Strict):
     setpoint_weight: Annotated[float, Field(ge=0, le=1)] = Field(
         1.0, description="Set-point weight b of the proportional term (1: plain PID; lower: less overshoot).")
     horizon: Annotated[int, Field(ge=1, le=500)] = Field(30, description="MPC horizon, steps.")
-    weights: dict[str, NonNegFloat] = Field(default_factory=dict, description="MPC weights: 'pressure' "
-                                            "(per cmH2O^2), 'input' (per (L/s)^2), 'rate' (per (L/s)^2 per step).")
+    weights: MPCWeightsSpec = Field(default_factory=MPCWeightsSpec, description="MPC stage-cost weights.")
     pressure_limit_margin: NonNegFloat = Field(5.0, description="MPC hard pressure limit above PIP, cmH2O.")
 
     @model_validator(mode="after")
@@ -177,12 +193,12 @@ class DesignSpec(_Strict):
 
     name: str = Field(description="Name of the design.")
     description: str = Field("", description="Free text.")
-    dt: PositiveFloat = Field(0.03, description="Control period, s.")
-    r_exhale: PositiveFloat = Field(5.0, description="Open exhalation-limb resistance, cmH2O/(L/s).")
+    dt: PositiveFloat = Field(DT_S, description="Control period, s.")
+    r_exhale: PositiveFloat = Field(R_EXHALE_CMH2O_S_PER_L, description="Open exhalation-limb resistance, cmH2O/(L/s).")
     lung: LungSpec
     valve: ValveSpec = Field(default_factory=ValveSpec)
     operating_points: list[Annotated[float, Field(ge=0, le=100)]] = Field(
-        default_factory=lambda: [35.0, 40.0, 45.0], description="Valve commands u_in to linearise at, %.")
+        default_factory=lambda: list(OPERATING_POINTS_PCT), description="Valve commands u_in to linearise at, %.")
     target: TargetSpec = Field(default_factory=TargetSpec)
     controller: ControllerSpec
     data: list[str] = Field(default_factory=list, description="Replay files or directories to compare with "
@@ -214,6 +230,8 @@ class DesignSpec(_Strict):
 # ------------------------------------------------------------------ loading with line numbers
 def _line_of(node, loc) -> int | None:
     """1-based line of the YAML node at pydantic location ``loc`` (deepest node found)."""
+    if node is None:
+        return None
     line = node.start_mark.line + 1 if node is not None else None
     for key in loc:
         if isinstance(node, yaml.MappingNode):
@@ -280,10 +298,23 @@ def load_spec(path: str | Path) -> DesignSpec:
     if not isinstance(data, dict):
         raise SpecError(f"{p}: a design spec is a YAML mapping (name:, lung:, controller:, ...), "
                         f"not {type(data).__name__}")
+    return validate_spec(data, p, root)
+
+
+def validate_spec(data: dict, path: str | Path = "", root=None) -> DesignSpec:
+    """Validate a spec given as a mapping (e.g. built from CLI options); ``path`` is where relative
+    paths in it are resolved from and what error messages name (``root``: its YAML node, for lines).
+
+    Raises
+    ------
+    SpecError
+        One line per bad field, ``path[:line]: field.path: what is wrong``.
+    """
+    p = str(path)
     try:
         spec = DesignSpec.model_validate(data)
     except ValidationError as e:
-        messages = _format_errors(p, root, e)
+        messages = _format_errors(p or "spec", root, e)
         raise SpecError("; ".join(messages), messages) from None
     spec._path = p
     return spec

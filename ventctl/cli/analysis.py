@@ -4,9 +4,13 @@ from __future__ import annotations
 
 import click
 
-from ventctl.analysis import bode_figure, load_design, margins_table, step_figure
+from ventctl.analysis import bode_figure, format_margins_row, load_design, margins_table, step_figure
 from ventctl.cli.app import cli
 from ventctl.report.html import png_bytes, write_atomic
+
+
+def _num(x, fmt: str) -> str:
+    return "-" if x is None else format(x, fmt)
 
 
 @cli.command("bode")
@@ -17,7 +21,7 @@ def bode(spec, out) -> None:
     design = load_design(spec)
     write_atomic(out, png_bytes(bode_figure(design)))
     for row in margins_table(design):
-        click.echo(f"u_in {row['u_in']:g} %: PM {row['phase_margin_deg']} deg, GM {row['gain_margin_db']} dB, Ms {row['ms']}")
+        click.echo(format_margins_row(row))
     click.echo(f"wrote {out}")
 
 
@@ -26,9 +30,9 @@ def bode(spec, out) -> None:
 @click.option("--out", default="step.png", show_default=True, type=click.Path(dir_okay=False), help="PNG file.")
 def step(spec, out) -> None:
     """Closed-loop breaths of the design SPEC, with rise, overshoot and settling marked."""
-    fig, breaths = step_figure(load_design(spec))
+    fig, closed = step_figure(load_design(spec))
     write_atomic(out, png_bytes(fig))
-    for b in breaths:
-        click.echo(f"PIP {b['target_pip']:g} cmH2O: rise {b['rise_time']} s, overshoot {b['overshoot']} %, "
-                   f"settling {b['settling_5']} s")
+    for p, s in closed.by_pip.items():
+        click.echo(f"PIP {p} cmH2O: rise {_num(s['rise_time'], '.3f')} s, overshoot {_num(s['overshoot'], '.1f')} %, "
+                   f"plateau error {_num(s['sse'], '+.2f')} cmH2O, settling (5 %) {_num(s['settling_5'], '.3f')} s")
     click.echo(f"wrote {out}")

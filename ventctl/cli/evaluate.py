@@ -11,10 +11,11 @@ from rich.table import Table
 
 from ventctl.cli.app import cli
 from ventctl.evaluate import evaluate as run_evaluate
-from ventctl.report.evaluation import results_json, write_outputs
+from ventctl.analysis import format_margins_row, margins_table
+from ventctl.report.evaluation import results_json, verdict_text, write_outputs
 
 #: stages of an evaluation, for the progress bar
-STAGES = ("data", "lung", "open-loop test", "controller", "closed loop", "metrics")
+STAGES = ("data", "lung", "open-loop test", "closed loop", "metrics")
 
 
 def _num(x, fmt=".3g") -> str:
@@ -22,40 +23,45 @@ def _num(x, fmt=".3g") -> str:
 
 
 def print_evaluation(ev, console: Console, out_dir) -> None:
-    """Terminal summary: identified model, open-loop test, controller, closed loop, requirements."""
+    """Terminal summary: verdict, identified model, open-loop test, controller, closed loop, requirements."""
+    verdict = verdict_text(ev)
+    console.print(f"[bold {'green' if ev.passed else 'red'}]{verdict}[/]")
     lung = ev.lung
-    params = ", ".join(f"{k} {v:.4g}" for k, v in lung["params"].items())
-    console.print(f"[bold]{ev.spec_name}[/bold]\nlung {lung['model']} ({lung['source']}): {params}")
+    units = {p.name: p.unit for p in ev.design.lung.parameters()}
+    params = ", ".join(f"{k} {v:.4g} {units.get(k, '')}".rstrip() for k, v in lung.params.items())
+    console.print(f"[bold]{ev.spec.name}[/bold]\nlung {lung.model} ({lung.source}): {params}")
     if ev.diagnosis:
         console.print(f"diagnosis: recommended effect [bold]{ev.diagnosis.get('recommended')}[/bold]")
     if ev.open_loop:
-        t = Table(title="open-loop test (single-compartment fit per replay; units R cmH2O/(L/s), C mL/cmH2O, MAE cmH2O)",
-                  title_justify="left")
+        t = Table(title="open-loop test (R, C: single-compartment fit per replay, R cmH2O/(L/s), C mL/cmH2O; "
+                        "MAE cmH2O: the design's model)", title_justify="left")
         for name in ("replay", "R label", "R fit", "C label", "C fit", "fit MAE", "mode", "open-loop MAE", "MAE insp."):
             t.add_column(name, justify="left" if name in ("replay", "mode") else "right")
         for r in ev.open_loop:
             t.add_row(r.name, _num(r.R_label, "g"), _num(r.R_fit, ".2f"), _num(r.C_label, "g"), _num(r.C_fit, ".2f"),
                       _num(r.fit_mae, ".3f"), r.mode, _num(r.mae, ".3f"), _num(r.mae_inspiration, ".3f"))
         console.print(t)
-    g = ev.controller.get("gains")
-    gains = f": kp {g['kp']:.4g}, ki {g['ki']:.4g}, kd {g['kd']:.4g}" if g else ""
-    console.print(f"controller {ev.controller['type']} ({ev.controller.get('method')}){gains}")
+    info = ev.controller
+    g = info.gains
+    gains = (f": kp {g['kp']:.4g} %/cmH2O, ki {g['ki']:.4g} %/(cmH2O s), kd {g['kd']:.4g} % s/cmH2O" if g else "")
+    console.print(f"controller {info.type} ({info.method}){gains}")
+    for row in margins_table(ev.design):
+        console.print(format_margins_row(row))
     t = Table(title="closed loop, predicted (per PIP level)", title_justify="left")
     for name in ("PIP cmH2O", "rise s", "overshoot %", "settling 5 % s", "plateau err cmH2O", "ringing", "L1 cmH2O s"):
         t.add_column(name, justify="right")
-    for p, s in ev.closed_loop["by_pip"].items():
+    for p, s in ev.closed_loop.by_pip.items():
         t.add_row(p, _num(s["rise_time"]), _num(s["overshoot"]), _num(s["settling_5"]), _num(s["sse"]),
                   _num(s["ring_crossings"]), _num(s["l1"]))
     console.print(t)
     for c in ev.comparison:
-        rl = c.get("recorded_loop")
-        for m, v in (rl or {}).get("models", {}).items():
-            console.print(f"recorded loop of {c['replay']} predicted by {m}: overshoot error "
+        for m, v in (c.recorded_loop or {}).get("models", {}).items():
+            console.print(f"recorded loop of {c.replay} predicted by {m}: overshoot error "
                           f"{_num(v['overshoot_mean_abs_error'])} points, rise-time error {_num(v['rise_time_mean_abs_error'])} s, "
                           f"pressure MAE {_num(v['pressure_mae'])} cmH2O")
     for r in ev.requirements:
         verdict = "[green]PASS[/green]" if r.passed else "[red]FAIL[/red]"
-        console.print(f"{verdict} {r.name}: {_num(r.value)} {r.unit} (limit {r.limit:g}; {r.detail})")
+        console.print(f"{verdict} {r.name}: {_num(r.value)} {r.unit} (limit {r.limit:g}; {r.where})")
     console.print(f"report: {out_dir}/report.html")
 
 

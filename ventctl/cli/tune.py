@@ -1,4 +1,11 @@
-"""``ventctl tune``: tune a PID for a lung (analytic or search) and predict its performance."""
+"""``ventctl tune``: tune a controller for a lung (analytic, search or MPC) and predict its performance.
+
+A thin command over the design factory: the SPEC file, or ``--R``/``--C`` for a single compartment,
+plus the option overrides become one :class:`~ventctl.spec.DesignSpec` (:func:`tune_spec`), which
+:func:`ventctl.design.build_design` turns into a design; the closed loop is simulated on its lung
+(noise-free) and the margins are those of the whole plant linearised at the design point and at each
+operating point.
+"""
 
 from __future__ import annotations
 
@@ -8,156 +15,121 @@ import click
 import numpy as np
 
 from ventctl.cli.app import cli
-from ventctl.control.pid import PID
-from ventctl.control.search import Scenario, evaluate, grid_search, optimise
-from ventctl.control.tuning import U0_DEFAULT_PCT, analyse, design, linearize
-from ventctl.errors import SpecError, VentctlError
-from ventctl.jsonsafe import jsonable
+from ventctl.control.tuning import U0_DEFAULT_PCT
+from ventctl.defaults import PEEP_CMH2O
 
 METHODS = ("imc", "simc", "pole", "grid", "search")
+#: PIP levels scored when neither the spec nor --pip gives them, cmH2O
+TUNE_PIPS_CMH2O = tuple(np.linspace(15.0, 35.0, 5))
 
 
-def simulate_gains(R, C, kp, ki, kd, dt, peep, pips, ti=1.0, rr=20.0, feedforward_design=None) -> dict:
-    """Nonlinear closed-loop metrics (means over the breaths) of one gain set; an unstable loop is
-    reported with ``stable`` False."""
-    sc = Scenario(R=R, C=C, peep=peep, pips=tuple(pips), ti=ti, rr=rr, dt=dt)
-    s = evaluate(sc, [kp], [ki], [kd])
-    row = s.row(0)
-    return {"stable": row["stable"], "l1": row["l1"], "overshoot": row["overshoot"],
-            "ring_crossings": row["ring_crossings"], "rise_time": row["rise_time"], "effort": row["effort"]}
+def tune_spec(spec=None, R=None, C=None, method=None, peep=None, pips=(), dt=None, u0=None, tau=None,
+              gains=None):
+    """The :class:`~ventctl.spec.DesignSpec` ``ventctl tune`` designs: the SPEC file's, or a single
+    compartment with ``R`` cmH2O/(L/s) and ``C`` mL/cmH2O, with the options as overrides.
 
-
-def tune_doc(R: float, C: float, method: str, dt: float, peep: float, pips, u0: float, ti: float, rr: float,
-             tau: float | None = None, gains: dict | None = None) -> dict:
-    """The JSON document of ``ventctl tune``."""
-    if method not in METHODS:
-        raise VentctlError(f"--method {method!r} is not one of {', '.join(METHODS)}")
-    plant = linearize(R, C, u0, dt)
-    extra = {}
-    if gains is not None:
-        kp, ki, kd = gains["kp"], gains["ki"], gains["kd"]
-        PID(kp=kp, ki=ki, kd=kd, dt=dt)  # validates: InvalidGainsError (exit 2)
-        method = "given"
-    elif method in ("imc", "simc", "pole"):
-        kw = {}
-        if tau is not None:
-            kw = {"imc": {"lam": tau}, "simc": {"tau_c": tau}, "pole": {"w": 1.0 / tau}}[method]
-        d = design(method, plant, **kw)
-        kp, ki, kd = d.kp, d.ki, d.kd
-        extra = {"design": d.params, "predicted_linear": d.predicted}
-    else:
-        sc = Scenario(R=R, C=C, peep=peep, pips=tuple(pips), ti=ti, rr=rr, dt=dt)
-        g = grid_search(sc, u0=u0)
-        res = g if method == "grid" else optimise(sc, grid=g, u0=u0)
-        kp, ki, kd = res.best["kp"], res.best["ki"], res.best["kd"]
-        extra = {"evaluations": res.evaluations, "constraints_met": res.constraints_met}
-        if res.grid_best is not None:
-            extra["grid_best"] = res.grid_best
-    m, pred = analyse(kp, ki, kd, plant)
-    sim = simulate_gains(R, C, kp, ki, kd, dt, peep, pips, ti, rr)
-    metrics = dict(sim)
-    metrics["predicted_linear"] = pred
-    doc = {"method": method, "gains": {"kp": kp, "ki": ki, "kd": kd},
-           "margins": dict(m.to_dict(), operating_point_pct=u0, valve_gain_lps_per_pct=plant.g),
-           "metrics": metrics,
-           "plant": {"R": R, "C": C, "dt": dt, "peep": peep, "pip": list(pips), "u0": u0}}
-    doc.update(extra)
-    return jsonable(doc)
-
-
-def _needs_design(path: str) -> bool:
-    """Specs beyond the single compartment with given R and C (a fitted lung, effects, an MPC, a
-    schedule) are tuned through the design pipeline (:func:`ventctl.analysis.load_design`)."""
-    from ventctl.spec import load_spec
-
-    sp = load_spec(path)
-    return (sp.lung.fit_from is not None or sp.lung.model != "single_compartment" or bool(sp.lung.add)
-            or sp.controller.type != "pid")
-
-
-def design_doc(spec, R, C, method, peep, pips, dt) -> dict:
-    """Tune through the design pipeline (any lung, PID tunings, scheduled PID or MPC) and simulate its
-    closed loop: ``{"method", "gains", "margins", "metrics", ...}``."""
-    from ventctl.analysis import load_design, simulate
-    from ventctl.spec import DesignSpec, load_spec
+    Raises
+    ------
+    SpecError
+        An override that makes the spec invalid (named by its field), or neither SPEC nor R and C.
+    """
+    from ventctl.errors import SpecError
+    from ventctl.spec import load_spec, validate_spec
 
     if spec is not None:
         sp = load_spec(spec)
-        d = sp.model_dump()
+        d, path = sp.model_dump(), sp.path
+        if R is not None or C is not None:
+            raise SpecError(f"{spec}: give a SPEC file or --R/--C, not both")
     else:
         if R is None or C is None:
-            raise click.UsageError("give a SPEC file or both --R and --C")
-        d = {"name": f"tune R{R:g} C{C:g}", "lung": {"model": "single_compartment", "params": {"R": R, "C": C, "P0": peep or 5.0}},
+            raise SpecError("ventctl tune: give a SPEC file or both --R and --C")
+        path = ""
+        d = {"name": f"tune R{R:g} C{C:g}",
+             "lung": {"model": "single_compartment",
+                      "params": {"R": R, "C": C, "P0": PEEP_CMH2O if peep is None else peep}},
+             "operating_points": [U0_DEFAULT_PCT if u0 is None else u0],
+             "target": {"pip": list(TUNE_PIPS_CMH2O), "breaths": 1},
              "controller": {"type": "pid", "tuning": {"method": "simc"}}}
+    ctl = d["controller"]
     if method == "mpc":
-        d["controller"] = {"type": "mpc", "horizon": d["controller"].get("horizon", 30)}
-    elif method is not None:
-        d["controller"]["tuning"] = {**(d["controller"].get("tuning") or {}), "method": method}
-        d["controller"]["gains"] = None
+        d["controller"] = {"type": "mpc", "horizon": ctl.get("horizon", 30)}
+    elif gains is not None:
+        d["controller"] = {**ctl, "type": "pid", "gains": gains, "tuning": None}
+    elif method is not None or tau is not None or u0 is not None:
+        t = dict(ctl.get("tuning") or {"method": "simc"})
+        t.update({k: v for k, v in (("method", method), ("closed_loop_time_constant", tau),
+                                    ("operating_point", u0)) if v is not None})
+        d["controller"] = {**ctl, "gains": None, "tuning": t}
     if peep is not None:
-        d.setdefault("target", {})["peep"] = peep
+        d["target"] = {**d.get("target", {}), "peep": peep}
     if pips:
-        d.setdefault("target", {})["pip"] = list(pips)
+        d["target"] = {**d.get("target", {}), "pip": list(pips)}
     if dt is not None:
         d["dt"] = dt
-    sp2 = DesignSpec.model_validate(d)
-    if spec is not None:
-        sp2._path = sp.path
-    design = load_design(sp2)
-    res, breaths = simulate(design)
-    ops = design.operating_points
+    return validate_spec(d, path or "ventctl tune")
+
+
+def tune_doc(design) -> dict:
+    """The JSON document of ``ventctl tune`` for a built design: method, gains, margins at the design
+    point (and per operating point), the noise-free closed-loop metrics (means over the breaths) and
+    the linear prediction."""
+    from ventctl.control.tuning import analyse
+    from ventctl.evaluate import closed_loop_section
+    from ventctl.jsonsafe import jsonable
+
+    info, lp = design.info, design.linear
+    closed = closed_loop_section(design, noise_std=0.0)
+
     def mean(k):
-        vals = [b[k] for b in breaths if b.get(k) is not None]
+        vals = [b[k] for b in closed.per_breath if b.get(k) is not None]
         return float(np.mean(vals)) if vals else None
 
     metrics = {k: mean(k) for k in ("l1", "overshoot", "rise_time", "settling_5", "ring_crossings", "sse")}
-    metrics["stable"] = bool(res.stable.all())
-    return jsonable({"method": "mpc" if design.info["type"] == "mpc" else design.info.get("method"),
-                   "gains": design.info.get("gains"),
-                   "margins": {f"{op['u_in']:g}": op.get("margins") for op in ops},
-                   "metrics": metrics, "lung": design.lung.name, "params": dict(design.lung.params)})
+    metrics["stable"] = closed.stable
+    doc = {"method": info.method, "gains": info.gains, "lung": design.lung.name, "params": dict(design.lung.params),
+           "plant": {"R_eff": lp.R, "C_eff": lp.C, "dt": design.spec.dt, "peep": design.spec.target.peep,
+                     "pip": list(design.spec.target.pip), "u0": lp.u0},
+           "operating_points": {f"{op.u_in:g}": op.margins.to_dict() if op.margins else None
+                                for op in design.operating_points},
+           "metrics": metrics, "margins": None}
+    if info.gains is not None:
+        g = info.gains
+        m, pred = analyse(g["kp"], g["ki"], g["kd"], lp)
+        doc["margins"] = dict(m.to_dict(), operating_point_pct=lp.u0, valve_gain_lps_per_pct=lp.g)
+        metrics["predicted_linear"] = pred
+    if "design" in info.details:
+        doc["design"] = info.details["design"]["params"]
+    if "search" in info.details:
+        s = info.details["search"]
+        doc.update({"evaluations": s["evaluations"], "constraints_met": s["constraints_met"]})
+        if s["grid_best"] is not None:
+            doc["grid_best"] = s["grid_best"]
+    return jsonable(doc)
 
 
-def _print_design_doc(doc: dict, as_json: bool) -> None:
-    if as_json:
-        click.echo(json.dumps(doc, allow_nan=False))
-        return
+def _num(x, fmt: str) -> str:
+    return "-" if x is None else ("inf" if x == "inf" else format(x, fmt))
+
+
+def _print(doc: dict) -> None:
     g = doc["gains"]
     click.echo(f"method {doc['method']} on {doc['lung']}" +
                (f": kp {g['kp']:.4g} %/cmH2O, ki {g['ki']:.4g} %/(cmH2O s), kd {g['kd']:.4g} % s/cmH2O" if g else ""))
-    for u, m in doc["margins"].items():
-        if m:
-            click.echo(f"margins at u_in {u} %: {'stable' if m['stable'] else 'UNSTABLE'}, PM {m['phase_margin_deg']} deg, "
-                       f"GM {m['gain_margin_db']} dB, Ms {m['ms']}")
+    m = doc["margins"]
+    if m:
+        click.echo(f"margins at u0 = {m['operating_point_pct']:g} %: {'stable' if m['stable'] else 'UNSTABLE'}, "
+                   f"GM {_num(m['gain_margin_db'], '.1f')} dB, PM {_num(m['phase_margin_deg'], '.1f')} deg, "
+                   f"delay margin {_num(m['delay_margin_s'], '.3f')} s, disk margin {_num(m['disk_margin'], '.2f')}, "
+                   f"Ms {_num(m['ms'], '.2f')}")
+    for u, om in doc["operating_points"].items():
+        if om:
+            click.echo(f"  at u_in {u} %: PM {_num(om['phase_margin_deg'], '.1f')} deg, "
+                       f"GM {_num(om['gain_margin_db'], '.1f')} dB, Ms {_num(om['ms'], '.2f')}")
     mt = doc["metrics"]
-    click.echo(f"closed loop: {'stable' if mt['stable'] else 'UNSTABLE'}, L1 {mt['l1']} cmH2O s, overshoot {mt['overshoot']} %, "
-               f"rise {mt['rise_time']} s, ringing {mt['ring_crossings']} crossings")
-
-
-def _from_spec(path: str) -> dict:
-    from ventctl.spec import load_spec
-
-    sp = load_spec(path)
-    if sp.lung.fit_from is not None:
-        raise SpecError(f"{path}: lung.fit_from: tuning on a fitted lung is not supported by 'ventctl tune' yet; "
-                        f"give lung.params R and C")
-    if not sp.lung.model.startswith("single_compartment"):
-        raise SpecError(f"{path}: lung.model: 'ventctl tune' designs on the single compartment; "
-                        f"got {sp.lung.model!r}")
-    ctl = sp.controller
-    out = {"R": sp.lung.params["R"], "C": sp.lung.params["C"], "dt": sp.dt, "peep": sp.target.peep,
-           "pips": list(sp.target.pip), "ti": sp.target.ti, "rr": sp.target.rr,
-           "u0": sp.operating_points[0] if sp.operating_points else U0_DEFAULT_PCT}
-    if ctl.gains is not None:
-        out["gains"] = {"kp": ctl.gains.kp, "ki": ctl.gains.ki, "kd": ctl.gains.kd}
-    if ctl.tuning is not None:
-        if ctl.tuning.method == "mpc":
-            raise SpecError(f"{path}: controller.tuning.method: 'mpc' is not a PID tuning method")
-        out["method"] = ctl.tuning.method
-        out["tau"] = ctl.tuning.closed_loop_time_constant
-        if ctl.tuning.operating_point is not None:
-            out["u0"] = ctl.tuning.operating_point
-    return out
+    click.echo(f"nonlinear closed loop: {'stable' if mt['stable'] else 'UNSTABLE'}, L1 {_num(mt['l1'], '.3g')} cmH2O s, "
+               f"overshoot {_num(mt['overshoot'], '.1f')} %, rise {_num(mt['rise_time'], '.3f')} s, "
+               f"plateau error {_num(mt['sse'], '+.2f')} cmH2O, ringing {_num(mt['ring_crossings'], '.1f')} crossings")
 
 
 @cli.command("tune")
@@ -176,40 +148,19 @@ def _from_spec(path: str) -> dict:
 @click.option("--kd", type=float, default=None, help="... % s/cmH2O.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout and nothing else.")
 def tune(spec, R, C, method, peep, pip, dt, u0, tau, kp, ki, kd, as_json):
-    """Tune a PID for a single-compartment lung behind the tanh valve (SPEC: a YAML design spec, or
-    --R/--C) and print gains, margins of the loop linearised at u0 (gain, phase, delay, disk, Ms) and
-    metrics: the linear prediction and the nonlinear closed loop over the scored breaths. With
-    --kp/--ki/--kd the given gains are analysed; an unstable gain set is reported as unstable."""
-    if method == "mpc" or (spec is not None and _needs_design(spec)):
-        doc = design_doc(spec, R, C, method, peep, pip, dt)
-        _print_design_doc(doc, as_json)
-        return
-    cfg = {"R": None, "C": None, "dt": 0.03, "peep": 5.0, "pips": list(np.linspace(15.0, 35.0, 5)), "ti": 1.0,
-           "rr": 20.0, "u0": U0_DEFAULT_PCT, "method": "simc", "tau": None}
-    if spec is not None:
-        cfg.update(_from_spec(spec))
-    for k, v in (("R", R), ("C", C), ("dt", dt), ("peep", peep), ("u0", u0), ("method", method), ("tau", tau)):
-        if v is not None:
-            cfg[k] = v
-    if pip:
-        cfg["pips"] = list(pip)
-    if cfg["R"] is None or cfg["C"] is None:
-        raise click.UsageError("give a SPEC file or both --R and --C")
+    """Tune a controller for the lung of SPEC (a YAML design spec: any lung, fitted or given, PID
+    tunings, scheduled PID or MPC) or of a single compartment (--R/--C) behind the tanh valve, and print
+    gains, margins of the whole plant linearised at u0 and at each operating point (gain, phase, delay,
+    disk, Ms) and metrics: the linear prediction and the nonlinear closed loop over the scored breaths.
+    With --kp/--ki/--kd the given gains are analysed; an unstable gain set is reported as unstable."""
+    from ventctl.design import build_design
+
+    gains = None
     if any(g is not None for g in (kp, ki, kd)):
-        cfg["gains"] = {"kp": kp or 0.0, "ki": ki or 0.0, "kd": kd or 0.0}
-    if any(p <= cfg["peep"] for p in cfg["pips"]):
-        raise VentctlError(f"every --pip must exceed PEEP ({cfg['peep']:g} cmH2O)")
-    if tau is not None and not tau > 0:
-        raise VentctlError(f"--tau must be > 0 s, got {tau:g}")
-    doc = tune_doc(cfg["R"], cfg["C"], cfg["method"], cfg["dt"], cfg["peep"], cfg["pips"], cfg["u0"],
-                   cfg["ti"], cfg["rr"], cfg["tau"], cfg.get("gains"))
+        gains = {"kp": kp or 0.0, "ki": ki or 0.0, "kd": kd or 0.0}
+    sp = tune_spec(spec, R, C, method, peep, pip, dt, u0, tau, gains)
+    doc = tune_doc(build_design(sp, diagnose=False))
     if as_json:
         click.echo(json.dumps(doc, allow_nan=False))
-        return
-    g, m, mt = doc["gains"], doc["margins"], doc["metrics"]
-    click.echo(f"method {doc['method']}: kp {g['kp']:.4g} %/cmH2O, ki {g['ki']:.4g} %/(cmH2O s), kd {g['kd']:.4g} % s/cmH2O")
-    click.echo(f"margins at u0 = {m['operating_point_pct']:g} %: {'stable' if m['stable'] else 'UNSTABLE'}, "
-               f"GM {m['gain_margin']}, PM {m['phase_margin_deg']} deg, delay margin {m['delay_margin_s']} s, "
-               f"disk margin {m['disk_margin']}, Ms {m['ms']}")
-    click.echo(f"nonlinear closed loop: {'stable' if mt['stable'] else 'UNSTABLE'}, L1 {mt['l1']} cmH2O s, "
-               f"overshoot {mt['overshoot']} %, ringing {mt['ring_crossings']} crossings, rise {mt['rise_time']} s")
+    else:
+        _print(doc)

@@ -109,9 +109,12 @@ class LinearPlant:
     operating point (:meth:`~ventctl.physics.plant.Plant.operating_point`). The margins are always
     computed on ``sys`` itself (every state, delays as Padé); the analytic rules need the
     single-compartment form ``G(s) ~ k_R + k_I/s``, which is **derived** from the delay-free
-    linearisation at the reference frequency ``w_ref``: ``k_R = Re G(j w_ref)``,
-    ``k_I = -w_ref Im G(j w_ref)`` (exact at every frequency for a single compartment, where
-    ``k_R = g R`` and ``k_I = g / C``); the effective R and C are ``k_R / g`` and ``g / k_I``.
+    linearisation: for a plant that integrates (no leak) its low-frequency expansion
+    ``G(s) = k_I/s + k_R + O(s)`` (k_I = g / static compliance; a circuit compliance Ct in front of
+    an airway resistance R_aw gives ``k_R = g R_aw (C/(C + Ct))^2``); otherwise (a leak), or with an
+    explicit ``w_ref``, the fit at that frequency, ``k_R = Re G(j w_ref)``, ``k_I = -w_ref Im G(j w_ref)``.
+    Both are exact for a single compartment (``k_R = g R``, ``k_I = g / C``). The effective R and C
+    are ``k_R / g`` and ``g / k_I``.
 
     Attributes
     ----------
@@ -128,7 +131,7 @@ class LinearPlant:
     k_I : float
         Integrating gain, cmH2O/(% s).
     w_ref : float
-        Frequency k_R and k_I are taken at, rad/s.
+        Frequency k_R and k_I are taken at, rad/s (0: the low-frequency expansion).
     """
 
     sys: control.StateSpace
@@ -145,7 +148,8 @@ class LinearPlant:
         """Linearise ``plant`` at command ``u0`` (%) -- or at an :class:`OperatingPoint` -- on the rise
         through ``pressure`` (cmH2O; see :meth:`~ventctl.physics.plant.Plant.operating_point`).
 
-        ``w_ref`` (rad/s) defaults to the SIMC design crossover ``1/((TAU_C_THETA + 1) theta)``.
+        ``w_ref`` (rad/s): where to take k_R, k_I; default the low-frequency expansion of an integrating
+        plant, else the SIMC design crossover ``1/((TAU_C_THETA + 1) theta)``.
 
         Raises
         ------
@@ -166,13 +170,18 @@ class LinearPlant:
                                   f"choose an operating point where the valve is neither closed nor saturated")
             op = plant.operating_point(float(u0), pressure)
         delay = plant.lung.delay + (plant.valve.dead_time if plant.dynamic else 0.0)
-        w = 1.0 / ((TAU_C_THETA + 1.0) * (dt + delay)) if w_ref is None else float(w_ref)
-        G = complex(np.asarray(plant.linearize(op, delays=False)(1j * w)).ravel()[0])
-        k_R, k_I = max(G.real, 0.0), -w * G.imag
+        sys0 = plant.linearize(op, delays=False)
+        split = None if w_ref is not None else _integrator_split(sys0)
+        if split is not None:
+            (k_R, k_I), w = split, 0.0
+        else:
+            w = 1.0 / ((TAU_C_THETA + 1.0) * (dt + delay)) if w_ref is None else float(w_ref)
+            G = complex(np.asarray(sys0(1j * w)).ravel()[0])
+            k_R, k_I = max(G.real, 0.0), -w * G.imag
         if not k_I > 0:
-            raise TuningError(f"plant with {plant.lung.name} at u0={op.u0:g} %: no integrating action at "
-                              f"{w:.3g} rad/s (k_I = {k_I:.3g}); the analytic rules need a filling lung")
-        return cls(sys=plant.linearize(op), dt=float(dt), op=op, delay=float(delay), k_R=float(k_R),
+            raise TuningError(f"plant with {plant.lung.name} at u0={op.u0:g} %: no integrating action "
+                              f"(k_I = {k_I:.3g}); the analytic rules need a filling lung")
+        return cls(sys=plant.linearize(op), dt=float(dt), op=op, delay=float(delay), k_R=float(max(k_R, 0.0)),
                    k_I=float(k_I), w_ref=float(w))
 
     @property
@@ -212,6 +221,25 @@ class LinearPlant:
     def discrete(self) -> control.TransferFunction:
         """Sampled plant from u[t] to p[t] (zoh) as a transfer function in z."""
         return control.ss2tf(control.c2d(self.sys, self.dt, method="zoh"))
+
+
+def _integrator_split(sys: control.StateSpace):
+    """``(k_R, k_I)`` of the low-frequency expansion ``G(s) = k_I/s + k_R + O(s)`` of an integrating
+    plant (one pole at 0), from its transfer function ``N(s) / (s D(s))``: ``k_I = N(0)/D(0)``,
+    ``k_R = (N'(0) - k_I D'(0)) / D(0)``; None when the plant does not integrate (a leak)."""
+    G = control.tf(sys)
+    num, den = (np.atleast_1d(np.asarray(c[0][0], float)) for c in (G.num, G.den))
+    scale = np.max(np.abs(den))
+    if abs(den[-1]) > 1e-10 * scale or len(den) < 2:
+        return None
+    D = den[:-1]
+    if abs(D[-1]) <= 1e-12 * scale:
+        return None  # a double integrator: no single-compartment form
+    n0 = num[-1]
+    n1 = num[-2] if len(num) > 1 else 0.0
+    d1 = D[-2] if len(D) > 1 else 0.0
+    k_I = n0 / D[-1]
+    return (n1 - k_I * d1) / D[-1], k_I
 
 
 def single_compartment_plant(R: float, C: float, u0: float = U0_DEFAULT_PCT, dt: float = DT_S, valve=None,

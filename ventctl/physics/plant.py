@@ -188,6 +188,20 @@ class Plant:
         x = np.asarray(self.lung.state_at_pressure(p), dtype=float)
         return np.append(x, qv) if self.dynamic else x
 
+    def _start(self, p: float, qv: float) -> np.ndarray:
+        """Start of the solver: the whole valve flow minus the leak through the airway resistance,
+        the compartments at the alveolar pressure behind it, the circuit (if any) at ``p``."""
+        lung = self.lung
+        q = qv - float(lung.params.get("G", 0.0)) * p - self.g * (p - self.peep)
+        k1, k2 = (float(v) for v in lung.equations.resistance(lung.param_vector()))
+        x = np.array(lung.state_at_pressure(p - k1 * q - k2 * q * abs(q)), dtype=float)
+        names = lung.state_names
+        if "P_c" in names:
+            x[names.index("P_c")] = p
+        if "Q_aw" in names:
+            x[names.index("Q_aw")] = q
+        return np.append(x, qv) if self.dynamic else x
+
     def _solve_point(self, u0: float, qv: float, p: float, rise: bool) -> np.ndarray:
         """State of the equilibrium (``rise`` False) or of the quasi-static rise through ``p``."""
         from scipy import optimize
@@ -197,26 +211,30 @@ class Plant:
         # volumes by their compliance, the circuit pressure 1, airway and valve flows 0)
         h = 1e-4 * max(1.0, abs(p))
         direction = (self._rest_state(p + h, qv) - self._rest_state(p - h, qv)) / (2 * h)
-        x0 = self._rest_state(p, qv)
         scale = np.maximum(np.abs(direction) * max(1.0, abs(p)), 1e-3)
+        G = float(self.lung.params.get("G", 0.0))
+        rate0 = (qv - G * p - self.g * (p - self.peep)) / self.lung.static_compliance()
 
         if rise:
             def res(z):
                 x, rate = z[:n] * scale, z[n]
                 return np.append((self.dynamics(x, u0) - rate * direction) / scale, self.output(x, u0) - p)
-
-            z0 = np.append(x0 / scale, 0.0)
         else:
             def res(z):
                 return self.dynamics(z * scale, u0) / scale
 
-            z0 = x0 / scale
-        sol = optimize.root(res, z0, method="hybr", tol=1e-13)
-        if not sol.success or np.max(np.abs(res(sol.x))) > 1e-8:
-            what = f"the rise through {p:g} cmH2O" if rise else "the equilibrium"
-            raise ModelError(f"plant with {self.lung.name}: no operating point at u_in = {u0:g} % ({what} "
-                             f"did not converge: {sol.message})")
-        return np.asarray(sol.x[:n] * scale, dtype=float)
+        sol = None
+        # starts: the valve flow through the airway, then rest at p; Powell's hybrid method, then
+        # Levenberg-Marquardt (the |Q| of a Rohrer resistance makes the residual only piecewise smooth)
+        for x0 in (self._start(p, qv), self._rest_state(p, qv)):
+            z0 = np.append(x0 / scale, rate0) if rise else x0 / scale
+            for method in ("hybr", "lm"):
+                sol = optimize.root(res, z0, method=method, tol=1e-13)
+                if np.all(np.isfinite(sol.x)) and np.max(np.abs(res(sol.x))) <= 1e-8:
+                    return np.asarray(sol.x[:n] * scale, dtype=float)
+        what = f"the rise through {p:g} cmH2O" if rise else "the equilibrium"
+        raise ModelError(f"plant with {self.lung.name}: no operating point at u_in = {u0:g} % ({what} "
+                         f"did not converge: {sol.message})")
 
     def operating_point_at_pressure(self, pressure: float, flow: float | None = None) -> OperatingPoint:
         """Operating point on a pressure plateau at ``pressure`` (cmH2O).

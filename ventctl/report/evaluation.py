@@ -1,5 +1,8 @@
 """Figures and the HTML report of an :class:`~ventctl.evaluate.Evaluation`, and its output folder
-(``results.json``, ``report.html``, PNG figures), every file written atomically."""
+(``results.json``, ``report.html``, PNG figures), every file written atomically.
+
+The figures take what they draw: a :class:`~ventctl.design.Design` (Bode), a design and its
+:class:`~ventctl.evaluate.ClosedLoop` (closed-loop breaths), a design and a replay (open loop)."""
 
 from __future__ import annotations
 
@@ -28,15 +31,13 @@ def results_json(ev) -> str:
 
 
 # ------------------------------------------------------------------------------------ figures
-def fig_open_loop(ev):
-    """Measured vs model pressure over the first breaths of a replay, and the residual."""
-    art = ev.artefacts
-    replay = art["fit_replay"] or (art["replays"][0] if art["replays"] else None)
+def fig_open_loop(design, replay):
+    """Measured vs the design's model pressure over the first breaths of ``replay``, and the residual."""
     if replay is None:
         return None
-    lung = art["lung"]
+    lung = design.lung
     if replay.u_in is not None:
-        sim = simulate_command_driven(lung, replay, valve=art["valve"], r_exhale=art["spec"].r_exhale)
+        sim = simulate_command_driven(lung, replay, valve=design.valve, r_exhale=design.spec.r_exhale)
     else:
         sim = simulate_flow_driven(lung, replay)
     starts = replay.breath_starts()
@@ -58,55 +59,61 @@ def fig_open_loop(ev):
     return fig
 
 
-def fig_bode(ev):
+def fig_bode(design):
     """Bode magnitude and phase of the whole plant (valve + every effect of the lung, u_in % -> P cmH2O)
-    linearised at each operating point, and of the sampled loop with the PID (the loop whose margins
-    the report tabulates), with the gain crossover and phase margin marked."""
-    from ventctl.evaluate import linearised_plant, sampled_loop
-
-    art = ev.artefacts
-    spec, valve, lung = art["spec"], art["valve"], art["lung"]
-    ff_u0 = ev.controller.get("operating_point_u_in") if ev.controller.get("feedforward") else None
+    linearised at each operating point of ``design``, and of the sampled loop with the PID (the loop
+    whose margins the report tabulates), with the gain crossover / phase margin and the phase crossover
+    / gain margin marked, one label per operating point."""
+    spec = design.spec
     fig, (am, ap) = plt.subplots(2, 1, figsize=(9, 6), sharex=True)
     w_loop = BODE_OMEGA[BODE_OMEGA < np.pi / spec.dt]
-    for i, op in enumerate(ev.operating_points):
-        if not op["valve_gain"] > 0:
+    for i, op in enumerate(design.operating_points):
+        if op.plant is None:
             continue  # a closed or saturated valve has no linear plant
-        P = linearised_plant(lung, valve, op["u_in"], op["linearised_at_pressure"])
-        mag, ph, w = control.frequency_response(P, BODE_OMEGA)
-        am.semilogx(w, 20 * np.log10(mag), color=f"C{i}", lw=1.2, label=f"plant at u_in {op['u_in']:g} %")
-        ap.semilogx(w, np.degrees(np.unwrap(ph)), color=f"C{i}", lw=1.2)
-        gains = op.get("gains")
-        if gains is None:
+        c = f"C{i}"
+        mag, ph, w = control.frequency_response(op.plant.sys, BODE_OMEGA)
+        am.semilogx(w, 20 * np.log10(mag), color=c, lw=1.2,
+                    label=f"u_in {op.u_in:g} %: R_eff {op.R_eff:.1f} cmH2O/(L/s)")
+        ap.semilogx(w, np.degrees(np.unwrap(ph)), color=c, lw=1.2)
+        L = op.loop()
+        if L is None:
             continue
-        scale = 1.0 if ff_u0 is None else float(valve.gain(ff_u0)) / op["valve_gain"]
-        ml, pl, wl = control.frequency_response(sampled_loop(P, gains, spec.dt, scale), w_loop)
-        am.semilogx(wl, 20 * np.log10(ml), color=f"C{i}", lw=1.0, ls="--")
-        ap.semilogx(wl, np.degrees(np.unwrap(pl)), color=f"C{i}", lw=1.0, ls="--")
-        m = op.get("margins") or {}
-        if m.get("crossover_rad_s") and np.isfinite(m["crossover_rad_s"]):
-            wc, pm = m["crossover_rad_s"], m["phase_margin_deg"]
-            am.plot([wc], [0.0], "o", color=f"C{i}", ms=5)
-            ap.plot([wc], [-180.0 + pm], "o", color=f"C{i}", ms=5)
-            ap.annotate(f"PM {pm:.0f} deg", (wc, -180.0 + pm), textcoords="offset points",
-                        xytext=(6, -12 - 10 * i), fontsize=7, color=f"C{i}")
+        ml, pl, wl = control.frequency_response(L, w_loop)
+        am.semilogx(wl, 20 * np.log10(ml), color=c, lw=1.0, ls="--")
+        ap.semilogx(wl, np.degrees(np.unwrap(pl)), color=c, lw=1.0, ls="--")
+        m = op.margins
+        if m is not None and np.isfinite(m.crossover_rad_s):
+            wc, pm = m.crossover_rad_s, m.phase_margin_deg
+            am.plot([wc], [0.0], "o", color=c, ms=5)
+            ap.plot([wc], [-180.0 + pm], "o", color=c, ms=5)
+            gm = f", GM {m.gain_margin_db:.1f} dB" if np.isfinite(m.gain_margin_db) else ", GM inf"
+            ap.annotate(f"u_in {op.u_in:g} %: PM {pm:.0f} deg{gm}", (wc, -180.0 + pm), textcoords="offset points",
+                        xytext=(6, -12 - 10 * i), fontsize=7, color=c)
+            if np.isfinite(m.gain_margin):
+                # phase crossover: where the loop's phase passes -180 deg; GM marked as the gap to 0 dB
+                ph_l = np.degrees(np.unwrap(pl))
+                k = np.flatnonzero(np.diff(np.sign(ph_l + 180.0)))
+                if len(k):
+                    wp = wl[k[-1]]
+                    am.vlines(wp, 20 * np.log10(ml[k[-1]]), 0.0, color=c, lw=1.5)
+                    am.plot([wp], [20 * np.log10(ml[k[-1]])], "s", color=c, ms=4)
     am.axhline(0, color="0.5", lw=0.6)
     ap.axhline(-180, color="0.5", lw=0.6)
     am.set_ylabel("magnitude (dB)")
     ap.set_ylabel("phase (deg)")
     ap.set_xlabel("frequency (rad/s)")
-    am.set_title("Linearised plant (solid) and sampled loop with the controller (dashed); crossover ●")
+    am.set_title("Linearised plant (solid) and sampled loop (dashed); gain crossover ●, gain margin ■|")
     am.legend(fontsize=8)
     fig.tight_layout()
     return fig
 
 
-def fig_closed_loop(ev):
-    """One simulated breath per PIP level with the target, rise (10-90 %), peak and settling marked;
-    the valve command below."""
-    res = ev.artefacts["closed_loop"]
-    spec = ev.artefacts["spec"]
-    pb = ev.closed_loop["per_breath"]
+def fig_closed_loop(design, closed):
+    """One simulated breath per PIP level (of ``closed``, a :class:`~ventctl.evaluate.ClosedLoop`) with
+    the target, rise (10-90 %), peak and the 5 % settling band and time marked; the valve command below."""
+    res = closed.result
+    spec = design.spec
+    pb = closed.per_breath
     t = np.arange(res.pressure.shape[1]) * res.dt
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 6), sharex=True, gridspec_kw={"height_ratios": [3, 1.3]})
     shown = set()
@@ -121,6 +128,7 @@ def fig_closed_loop(ev):
         span = pip - spec.target.peep
         for frac in (0.1, 0.9):
             a1.axhline(spec.target.peep + frac * span, color=c, lw=0.4, ls=":")
+        a1.axhspan(pip - 0.05 * span, pip + 0.05 * span, color=c, alpha=0.06)
         if b.get("rise_time") is not None and b.get("t90") is not None:
             a1.axvspan(b["t90"] - b["rise_time"], b["t90"], color=c, alpha=0.08)
         k = int(np.nanargmax(np.where(res.u_out[row] < 0.5, res.pressure[row], -np.inf)))
@@ -129,8 +137,8 @@ def fig_closed_loop(ev):
             a1.axvline(b["settling_5"], color=c, lw=0.7, ls="-.")
         a2.plot(t, res.u_in[row], color=c, lw=1.0)
     a1.set_ylabel("pressure (cmH2O)")
-    a1.set_title(f"Closed loop ({ev.controller['type']}, {ev.controller.get('method')}): target dashed, "
-                 f"rise shaded, peak ▼, 5 % settling -.")
+    a1.set_title(f"Closed loop ({design.info.type}, {design.info.method}): target dashed, "
+                 f"rise shaded, peak ▼, 5 % band shaded, settling time -.")
     a1.legend(fontsize=8)
     a2.set_ylabel("u_in (%)")
     a2.set_xlabel("time in breath (s)")
@@ -139,65 +147,85 @@ def fig_closed_loop(ev):
 
 
 # ------------------------------------------------------------------------------------ report
+def verdict_text(ev) -> str:
+    """The one-line verdict: PASS, or FAIL with the failing requirements."""
+    if not ev.requirements:
+        return "PASS - the spec states no requirements"
+    if ev.passed:
+        return f"PASS - all {len(ev.requirements)} requirements met"
+    return "FAIL - " + "; ".join(f"{r.name} ({r.where})" for r in ev.failed)
+
+
 def build_report(ev) -> Report:
-    """The HTML report of an evaluation (figures embedded)."""
-    rep = Report(f"ventctl evaluation - {ev.spec_name}")
-    rep.text(f"Spec: {ev.spec_path}", css="note")
+    """The HTML report of an evaluation (figures embedded), an overall PASS/FAIL banner on top."""
+    design = ev.design
+    info = ev.controller
+    rep = Report(f"ventctl evaluation - {ev.spec.name}")
+    rep.banner(verdict_text(ev), ev.passed)
+    rep.text(f"Spec: {ev.spec.path}", css="note")
     rep.heading("Verdict")
     if ev.requirements:
-        rep.table(["requirement", "limit", "value", "unit", "result", "where"],
-                  [[r.name, r.limit, r.value, r.unit, "PASS" if r.passed else "FAIL", r.detail] for r in ev.requirements],
+        rep.table(["requirement", "limit", "value", "unit", "result", "decided by"],
+                  [[r.name, r.limit, r.value, r.unit, "PASS" if r.passed else "FAIL", r.where] for r in ev.requirements],
                   classes=[[None, None, None, None, "pass" if r.passed else "fail", None] for r in ev.requirements])
     else:
         rep.text("The spec states no requirements.")
     rep.heading("Lung model")
-    rep.text(f"{ev.lung['model']} ({ev.lung['source']})")
-    rep.table(["parameter", "value", "std. error"],
-              [[k, v, (ev.lung.get("stderr") or {}).get(k)] for k, v in ev.lung["params"].items()])
+    rep.text(f"{ev.lung.model} ({ev.lung.source})")
+    units = {p.name: p.unit for p in design.lung.parameters()}
+    rep.table(["parameter", "value", "unit", "std. error"],
+              [[k, v, units.get(k, ""), ((ev.lung.fit or {}).get("stderr") or {}).get(k)] for k, v in ev.lung.params.items()])
     if ev.diagnosis:
         rep.text(f"Diagnosis: recommended effect {ev.diagnosis.get('recommended')!r} "
                  f"(baseline MAE {ev.diagnosis.get('baseline', {}).get('mae', float('nan')):.3f} cmH2O, "
                  f"noise floor {ev.diagnosis.get('noise_floor', float('nan')):.3f} cmH2O)")
         cands = ev.diagnosis.get("candidates", [])
         if cands:
-            rep.table(["effect", "MAE", "improvement", "plausible", "evidence"],
+            rep.table(["effect", "MAE cmH2O", "improvement", "plausible", "evidence"],
                       [[c["effect"], c["mae"], c["improvement"], c["plausible"], c["evidence"]] for c in cands])
-    fig = fig_open_loop(ev)
+    replay = design.fit_replay or (ev.replays[0] if ev.replays else None)
+    fig = fig_open_loop(design, replay)
     if fig is not None:
         rep.figure("open_loop.png", fig, "Measured and model pressure; residual below.")
     if ev.open_loop:
         rep.heading("Open-loop test on the data")
-        rep.table(["replay", "R label", "R fit", "C label", "C fit", "fit MAE", "mode", "open-loop MAE", "MAE insp."],
-                  [[r.name, r.R_label, r.R_fit, r.C_label, r.C_fit, r.fit_mae, r.mode, r.mae, r.mae_inspiration]
-                   for r in ev.open_loop])
+        rep.text("R, C label/fit: the single-compartment fit of each replay (R cmH2O/(L/s), C mL/cmH2O); "
+                 "C model and the MAEs (cmH2O): the design's model chain fitted to it.", css="note")
+        rep.table(["replay", "R label", "R fit", "C label", "C fit", "fit MAE", "model", "C model", "mode",
+                   "open-loop MAE", "MAE insp."],
+                  [[r.name, r.R_label, r.R_fit, r.C_label, r.C_fit, r.fit_mae, r.model, r.C_model, r.mode, r.mae,
+                    r.mae_inspiration] for r in ev.open_loop])
     rep.heading("Operating points and margins")
     rows = []
     for op in ev.operating_points:
-        m = op.get("margins") or {}
-        rows.append([op["u_in"], op["valve_gain"], op["R_eff"], op["C_eff"], m.get("stable"), m.get("gain_margin_db"),
-                     m.get("phase_margin_deg"), m.get("delay_margin_s"), m.get("ms")])
-    rep.table(["u_in %", "valve gain (L/s)/%", "R eff", "C eff", "stable", "GM dB", "PM deg", "delay margin s", "Ms"], rows)
-    rep.figure("bode.png", fig_bode(ev), "Bode of the plant linearised at each operating point, and of the loop.")
+        m = op.margins
+        rows.append([op.u_in, op.valve_gain, op.R_eff, op.C_eff, m.stable if m else None,
+                     m.gain_margin_db if m else None, m.phase_margin_deg if m else None,
+                     m.delay_margin_s if m else None, m.ms if m else None])
+    rep.table(["u_in %", "valve gain (L/s)/%", "R eff cmH2O/(L/s)", "C eff mL/cmH2O", "stable", "GM dB",
+               "PM deg", "delay margin s", "Ms"], rows)
+    rep.figure("bode.png", fig_bode(design), "Bode of the plant linearised at each operating point, and of the loop.")
     rep.heading("Controller")
-    g = ev.controller.get("gains")
-    rep.text(f"{ev.controller['type']} by {ev.controller.get('method')}" +
+    g = info.gains
+    rep.text(f"{info.type} by {info.method}" +
              (f": kp {g['kp']:.4g} %/cmH2O, ki {g['ki']:.4g} %/(cmH2O s), kd {g['kd']:.4g} % s/cmH2O" if g else ""))
     rep.heading("Closed loop (predicted)")
-    rep.table(["PIP", "rise s", "t90 s", "overshoot %", "settling 5 % s", "plateau error cmH2O", "ringing", "L1 cmH2O s"],
+    rep.table(["PIP cmH2O", "rise s", "t90 s", "overshoot %", "settling 5 % s", "plateau error cmH2O", "ringing",
+               "L1 cmH2O s"],
               [[p, s["rise_time"], s["t90"], s["overshoot"], s["settling_5"], s["sse"], s["ring_crossings"], s["l1"]]
-               for p, s in ev.closed_loop["by_pip"].items()])
-    rep.figure("closed_loop.png", fig_closed_loop(ev), "Simulated breaths on the identified plant.")
+               for p, s in ev.closed_loop.by_pip.items()])
+    rep.figure("closed_loop.png", fig_closed_loop(design, ev.closed_loop), "Simulated breaths on the identified plant.")
     if ev.comparison:
         rep.heading("Predicted (this design) vs measured (the recordings' own controller)")
-        keys = list(ev.comparison[0]["measured"])
+        keys = list(ev.comparison[0].measured)
         rep.table(["replay"] + [f"{k} meas/pred" for k in keys],
-                  [[c["replay"]] + [f"{_f(c['measured'][k])} / {_f(c['predicted'][k])}" for k in keys]
+                  [[c.replay] + [f"{_f(c.measured[k])} / {_f(c.predicted[k])}" for k in keys]
                    for c in ev.comparison])
         for c in ev.comparison:
-            rl = c.get("recorded_loop")
+            rl = c.recorded_loop
             if not rl:
                 continue
-            rep.heading(f"Closed-loop prediction of the recording's own controller ({c['replay']}, {rl['breaths']} breaths)")
+            rep.heading(f"Closed-loop prediction of the recording's own controller ({c.replay}, {rl['breaths']} breaths)")
             rep.text("Each recorded breath simulated again with the PI gains, bias and excitation that made it, on each "
                      "model; mean absolute error of the predicted per-breath metrics against the measured ones.")
             cols = ["overshoot_mean_abs_error", "rise_time_mean_abs_error", "l1_mean_abs_error", "pressure_mae"]

@@ -21,6 +21,8 @@ th{background:#eef2f7}td:first-child,th:first-child{text-align:left}
 .pass{color:#1a7f37;font-weight:bold}.fail{color:#c62828;font-weight:bold}
 figure{margin:1em 0}figure img{max-width:100%;border:1px solid #ddd}figcaption{font-size:.85em;color:#555}
 p.note{font-size:.9em;color:#444}
+.banner{font-size:1.3em;font-weight:bold;padding:.6em 1em;margin:1em 0;border-radius:4px;color:#fff}
+.banner.pass{background:#1a7f37;color:#fff}.banner.fail{background:#c62828;color:#fff}
 """
 
 
@@ -44,6 +46,10 @@ class Report:
     title: str
     parts: list = field(default_factory=list)
     figures: dict = field(default_factory=dict)  # file name -> PNG bytes
+
+    def banner(self, text: str, passed: bool) -> None:
+        """A coloured verdict banner (green PASS / red FAIL)."""
+        self.parts.append(f'<div class="banner {"pass" if passed else "fail"}" id="verdict">{html.escape(text)}</div>')
 
     def heading(self, text: str) -> None:
         self.parts.append(f"<h2>{html.escape(text)}</h2>")
