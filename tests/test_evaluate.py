@@ -113,3 +113,51 @@ def test_respiraworks_design_reports_identified_model(respiraworks, tmp_path):
     assert ev.lung.params["C"] == pytest.approx(20, rel=0.15)
     assert ev.controller.gains["ki"] > 0
     assert ev.comparison and ev.comparison[0].measured["rise_time"] is not None
+
+
+def test_a_breath_without_the_metric_fails_its_requirement(tmp_path, quick_spec_text):
+    """Issue 15: with pip [15, 25, 1e9] the 1e9 breath never reaches 90 % of its step (no rise time);
+    the requirement FAILs naming that breath, instead of passing on the others."""
+    spec = tmp_path / "huge_pip.yaml"
+    spec.write_text(quick_spec_text.replace("pip: [25]", "pip: [15, 25, 1e9]").replace("data: [bundled/quicklung_R20_C20.csv]\n", ""))
+    ev = evaluate(spec)
+    (r,) = [r for r in ev.requirements if r.name == "max_rise_time_s"]
+    assert not r.passed and r.value is None
+    assert r.breath == 2 and r.pip == 1e9 and "rise_time" in r.detail
+    assert not ev.passed
+    # the breaths that have the metric still decide nothing on their own
+    assert all(b["rise_time"] is not None for b in ev.closed_loop.per_breath[:2])
+
+
+def test_every_requirement_names_what_decided_it(tmp_path, quick_spec_text):
+    spec = tmp_path / "all.yaml"
+    spec.write_text(quick_spec_text.replace(
+        "requirements: {max_rise_time_s: 0.5}",
+        "requirements: {max_rise_time_s: 0.5, max_overshoot_pct: 50, min_phase_margin_deg: 1, "
+        "min_gain_margin_db: 1, max_open_loop_mae: 10}"))
+    ev = evaluate(spec)
+    rows = {r.name: r for r in ev.requirements}
+    for name in ("max_rise_time_s", "max_overshoot_pct"):
+        b = rows[name].breath
+        assert b is not None and rows[name].pip == ev.closed_loop.per_breath[b]["target_pip"]
+        key = "rise_time" if name == "max_rise_time_s" else "overshoot"
+        assert rows[name].value == max(x[key] for x in ev.closed_loop.per_breath)
+    for name, attr in (("min_phase_margin_deg", "phase_margin_deg"), ("min_gain_margin_db", "gain_margin_db")):
+        u = rows[name].operating_point
+        assert u in [op.u_in for op in ev.operating_points]
+        assert rows[name].value == min(getattr(op.margins, attr) for op in ev.operating_points)
+    assert rows["max_open_loop_mae"].replay == "quicklung_R20_C20.csv"
+    d = ev.to_dict()["requirements"][0]
+    assert {"name", "limit", "value", "unit", "passed", "breath", "pip", "operating_point"} <= set(d)
+
+
+def test_report_opens_with_the_verdict_banner(tmp_path, quick_spec_text):
+    from ventctl.report.evaluation import write_outputs
+
+    spec = tmp_path / "strict.yaml"
+    spec.write_text(quick_spec_text.replace("max_rise_time_s: 0.5", "max_rise_time_s: 0.001"))
+    ev = evaluate(spec)
+    html = (write_outputs(ev, tmp_path / "r") / "report.html").read_text()
+    body = html[html.index("<body>"):]
+    assert body.index('class="banner fail"') < body.index("<h2>")
+    assert "FAIL - max_rise_time_s (breath 0 (PIP 25 cmH2O)" in html

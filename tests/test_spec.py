@@ -44,6 +44,11 @@ BAD = {
     "valve_unknown": (VALID + "valve: {type: butterfly}\n", "valve.type"),
     "requirement_negative": (VALID + "requirements: {max_overshoot_pct: -5}\n", "requirements.max_overshoot_pct"),
     "requirement_unknown": (VALID + "requirements: {max_overshot: 5}\n", "requirements.max_overshot"),
+    "mpc_weight_misspelled": (VALID.replace("type: pid\n  gains: {kp: 1.0, ki: 10.0}",
+                                            "type: mpc\n  weights: {pressure: 1, input: 0.1}"),
+                              "controller.weights.input"),
+    "mpc_weight_negative": (VALID.replace("type: pid\n  gains: {kp: 1.0, ki: 10.0}",
+                                          "type: mpc\n  weights: {flow_rate: -3}"), "controller.weights.flow_rate"),
     "not_a_mapping": ("- just\n- a list\n", ""),
     "broken_yaml": ("name: x\nlung: {params: {R: 5\n", ""),
 }
@@ -100,3 +105,16 @@ def test_docs_spec_reference_is_generated_from_schema():
 
     assert (PROJECT_ROOT / "docs" / "spec.md").read_text() == reference_markdown(), \
         "docs/spec.md is stale: run 'ventctl spec --markdown > docs/spec.md'"
+
+
+def test_every_mpc_weight_of_the_spec_is_a_field_of_the_mpc(tmp_path):
+    """The spec's MPC weights are exactly MPCWeights' fields (the documented names reach the MPC)."""
+    from dataclasses import fields
+
+    from ventctl.control.mpc import MPCWeights
+    from ventctl.spec import MPCWeightsSpec
+
+    assert set(MPCWeightsSpec.model_fields) == {f.name for f in fields(MPCWeights)}
+    p = tmp_path / "mpc.yaml"
+    p.write_text(VALID.replace("type: pid\n  gains: {kp: 1.0, ki: 10.0}", "type: mpc\n  weights: {flow_rate: 20}"))
+    assert load_spec(p).controller.weights.model_dump(exclude_none=True) == {"flow_rate": 20.0}

@@ -28,5 +28,8 @@ def test_tune_spec_with_fitted_lung_reports_full_plant_margins(capsys):
     d = json.loads(out)
     assert code == 0
     assert d["lung"] == "single_compartment+rohrer_resistance+circuit_compliance"
-    assert all(m["stable"] for m in d["margins"].values())
+    assert all(m["stable"] for m in d["operating_points"].values())
+    assert d["margins"]["stable"] and d["margins"]["operating_point_pct"] == 40.0
+    # the whole plant at each operating point: the Rohrer resistance at the flow it carries there
+    assert d["plant"]["R_eff"] > d["params"]["K1"]
     assert d["gains"]["kp"] > 0 and d["metrics"]["stable"]
