@@ -6,7 +6,7 @@ from __future__ import annotations
 import tempfile
 
 from bench.common import Result, peak_memory_mb, timed
-from ventctl.evaluate import evaluate
+from ventctl.evaluation import evaluate
 from ventctl.report.evaluation import write_outputs
 
 

@@ -7,7 +7,7 @@ import pytest
 
 from ventctl.cli import main
 from ventctl.datapaths import PROJECT_ROOT
-from ventctl.evaluate import evaluate
+from ventctl.evaluation import evaluate
 from ventctl.io import read_replay, read_replays
 from ventctl.synth import BUNDLED_EFFECTS
 from ventctl.spec import load_spec

@@ -7,7 +7,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from ventctl.evaluate import evaluate
+from ventctl.evaluation import evaluate
 from ventctl.report.evaluation import write_outputs
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")

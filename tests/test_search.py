@@ -5,7 +5,8 @@ import pytest
 
 from ventctl.control.pid import PID
 from ventctl.control.search import Scenario, evaluate, grid_search, loop_ms, optimise
-from ventctl.control.tuning import analyse, linearize
+from ventctl.control.tuning import analyse
+from ventctl.control.tuning import single_compartment_plant as linearize
 from ventctl.identify.fit import fit_single_compartment
 from ventctl.metrics import closed_loop_metrics, replay_metrics
 from ventctl.physics.lung import SingleCompartment

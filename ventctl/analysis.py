@@ -29,8 +29,8 @@ def bode_figure(design: Design):
 
 def simulate(design: Design):
     """The design's closed loop on its own lung over the spec's target breaths, as ``ventctl evaluate``
-    runs it (seeded sensor noise). Returns a :class:`~ventctl.evaluate.ClosedLoop`."""
-    from ventctl.evaluate import closed_loop_section
+    runs it (seeded sensor noise). Returns a :class:`~ventctl.evaluation.ClosedLoop`."""
+    from ventctl.evaluation import closed_loop_section
 
     return closed_loop_section(design)
 

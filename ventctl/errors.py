@@ -61,3 +61,16 @@ class DataNotFoundError(VentctlError):
 
 class TuningError(VentctlError):
     """A design that cannot be computed for this plant (e.g. a non-positive gain results)."""
+
+
+class InvalidGainsError(VentctlError, ValueError):
+    """PID gains or timing that are not valid (negative, non-finite, dt <= 0)."""
+
+
+class ControllerError(VentctlError, ValueError):
+    """A controller asked for something it cannot do (an MPC horizon < 1, targets that do not match
+    the loops it runs, a lung model it cannot predict with, ...)."""
+
+
+class FetchError(VentctlError):
+    """A download that failed: offline, unreachable, HTTP error, or a file that does not parse."""

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Callable
 
 from ventctl.datapaths import DATA_ENV, PROJECT_ROOT
-from ventctl.errors import VentctlError
+from ventctl.errors import FetchError  # noqa: F401  (re-exported: ventctl.fetch.FetchError)
 
 #: the RespiraWorks/Ventilator commit the data are pinned to (parent of the one removing them)
 RESPIRAWORKS_COMMIT = "718bce04b057355dfa2d07d054d4cf412ec41643"
@@ -38,8 +38,6 @@ RESPIRAWORKS_FILES = {
 DEFAULT_TIMEOUT = 30.0
 
 
-class FetchError(VentctlError):
-    """A download that failed: offline, unreachable, HTTP error, or a file that does not parse."""
 
 
 @dataclass(frozen=True)

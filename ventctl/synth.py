@@ -196,7 +196,7 @@ def synthesize(cfg: SynthConfig, lung=None) -> Replay:
         u_out=u_out.ravel(),
         breath_id=np.repeat(np.arange(nb), n),
         # the controller that made each breath: with these a closed-loop prediction replays the
-        # recording's own loop (:func:`ventctl.evaluate.recorded_loop_comparison`)
+        # recording's own loop (:func:`ventctl.evaluation.recorded_loop_comparison`)
         extra_columns={CONTROLLER_COLUMNS[0]: np.repeat(np.round(pid.kp, 6), n),
                        CONTROLLER_COLUMNS[1]: np.repeat(np.round(pid.ki, 6), n),
                        CONTROLLER_COLUMNS[2]: np.repeat(np.round(pid.bias, 6), n),

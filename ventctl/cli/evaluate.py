@@ -10,7 +10,7 @@ from rich.progress import Progress
 from rich.table import Table
 
 from ventctl.cli.app import cli
-from ventctl.evaluate import evaluate as run_evaluate
+from ventctl.evaluation import evaluate as run_evaluate
 from ventctl.analysis import format_margins_row, margins_table
 from ventctl.report.evaluation import results_json, verdict_text, write_outputs
 

@@ -75,7 +75,7 @@ def tune_doc(design) -> dict:
     point (and per operating point), the noise-free closed-loop metrics (means over the breaths) and
     the linear prediction."""
     from ventctl.control.tuning import analyse
-    from ventctl.evaluate import closed_loop_section
+    from ventctl.evaluation import closed_loop_section
     from ventctl.jsonsafe import jsonable
 
     info, lp = design.info, design.linear

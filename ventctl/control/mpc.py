@@ -70,7 +70,7 @@ import scipy.sparse as sp
 
 from ventctl.control.observer import DisturbanceObserver, ObserverState, ObserverTuning
 from ventctl.control.pid import PID, PIDState
-from ventctl.errors import SpecError
+from ventctl.errors import ControllerError, SpecError
 from ventctl.physics.valve import U_MAX_PCT, U_MIN_PCT, TanhValve
 from ventctl.sim.openloop import R_EXHALE_DEFAULT
 
@@ -175,7 +175,7 @@ class TrackingQP:
                  flow_bounds: tuple[float, float] = (0.0, np.inf), rate_limit: float | None = FLOW_RATE_LIMIT_LPS_PER_S,
                  terminal: str = "dare", osqp_settings: dict | None = None):
         if horizon < 1:
-            raise ValueError(f"horizon must be >= 1 sample, not {horizon}")
+            raise ControllerError(f"horizon must be >= 1 sample, not {horizon}")
         self.N = N = int(horizon)
         self.dt = float(dt)
         self.weights = weights
@@ -185,7 +185,7 @@ class TrackingQP:
         ld = control.c2d(lung.to_ss(), dt, method="zoh")
         Al, Bl, Cl, Dl = (np.asarray(m, dtype=float) for m in (ld.A, ld.B, ld.C, ld.D))
         if Bl.shape[1] != 1 or Cl.shape[0] != 1:
-            raise ValueError("the lung model must have one input (flow) and one output (pressure)")
+            raise ControllerError("the lung model must have one input (flow) and one output (pressure)")
         nl = Al.shape[0]
         self.nl = nl
         # scale the lung states to pressure units (x~ = T x, T_i = |C_i|; e.g. V/C in cmH2O instead of
@@ -223,7 +223,7 @@ class TrackingQP:
         elif terminal == "none":
             PN = np.zeros((nx, nx))
         else:
-            raise ValueError(f"terminal must be 'dare' or 'none', not {terminal!r}")
+            raise ControllerError(f"terminal must be 'dare' or 'none', not {terminal!r}")
         self.PN = PN
         # steady state (x_s, u_s) for output reference rho and disturbance w:
         # [[A - I, B], [Cbar, D]] [x_s; u_s] = [-Bl w; 0; rho]
@@ -477,7 +477,7 @@ class PressureMPC:
         active = (np.ones_like(target, bool) if u_out is None
                   else np.atleast_2d(np.asarray(u_out, dtype=float)) < 0.5)
         if active.shape != target.shape:
-            raise ValueError(f"u_out shape {active.shape} does not match target shape {target.shape}")
+            raise ControllerError(f"u_out shape {active.shape} does not match target shape {target.shape}")
         nb, nt = target.shape
         # per step: end (exclusive) of the inspiration it belongs to, and that inspiration's PIP
         seg_end = np.full((nb, nt), nt, dtype=np.int64)
@@ -495,7 +495,7 @@ class PressureMPC:
     def init(self, n: int) -> MPCState:
         """Fresh state for ``n`` loops (sets up one OSQP solver per loop)."""
         if self._target is not None and self._target.shape[0] != n:
-            raise ValueError(f"the MPC holds targets of {self._target.shape[0]} loops, the simulation runs {n}")
+            raise ControllerError(f"the MPC holds targets of {self._target.shape[0]} loops, the simulation runs {n}")
         z = np.zeros(n, dtype=np.int64)
         st = MPCState(t=0, obs=self.observer.init(n), pid=self.fallback.init(n),
                       solvers=[self.qp.new_solver() for _ in range(n)], q_prev=np.zeros(n),
@@ -526,7 +526,7 @@ class PressureMPC:
         t = state.t
         if self._target is not None:
             if t >= self._target.shape[1] or not np.allclose(self._target[:, t], r):
-                raise ValueError(f"step {t}: the loop's target does not match the target the MPC was given "
+                raise ControllerError(f"step {t}: the loop's target does not match the target the MPC was given "
                                  "(give the MPC the same target array, and a fresh init() per run)")
         y = np.asarray(y, dtype=float)
         z = self.observer.update(state.obs, y, state.q_prev, state.phase_prev)
@@ -573,7 +573,7 @@ class PressureMPC:
         """Counts and timings of a run (default: of the last ``init``)."""
         st = state or self.last_state
         if st is None:
-            raise ValueError("the MPC has not been run (no init yet)")
+            raise ControllerError("the MPC has not been run (no init yet)")
         return MPCStats(solves=st.solves.copy(), fallbacks=st.fallbacks.copy(), inaccurate=st.inaccurate.copy(),
                         reasons=dict(st.reasons), solve_times=np.asarray(st.solve_times),
                         step_times=np.asarray(st.step_times), iterations=np.asarray(st.iterations, dtype=int),

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 import control
 import numpy as np
 
+from ventctl.errors import ControllerError
 from ventctl.sim.openloop import R_EXHALE_DEFAULT, command_phase_systems
 
 #: default standard deviation of the pressure-sensor noise assumed by the observer, cmH2O
@@ -163,7 +164,7 @@ class DisturbanceObserver:
     def init(self, n: int) -> ObserverState:
         """State for ``n`` loops (initialised at rest from the first measurement)."""
         if len(self.peep) not in (1, n):
-            raise ValueError(f"observer built for {len(self.peep)} PEEP values, asked for {n} loops")
+            raise ControllerError(f"observer built for {len(self.peep)} PEEP values, asked for {n} loops")
         c = np.broadcast_to(self._c, (n,) + self._c.shape[1:]).copy()
         d = np.broadcast_to(self._d, (n, 2)).copy()
         return ObserverState(z=np.zeros((n, self.nx + 1)), fresh=np.ones(n, bool), c=c, d=d)

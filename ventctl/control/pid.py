@@ -31,11 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ventctl.errors import VentctlError
-
-
-class InvalidGainsError(VentctlError, ValueError):
-    """PID gains or timing that are not valid (negative, non-finite, dt <= 0)."""
+from ventctl.errors import InvalidGainsError  # noqa: F401  (re-exported: ventctl.control.pid.InvalidGainsError)
 
 
 #: valid command range of the inspiratory valve, %

@@ -71,6 +71,7 @@ import numpy as np
 from ventctl.control.pid import PID
 from ventctl.defaults import DT_S, PEEP_CMH2O
 from ventctl.errors import TuningError
+from ventctl.jsonsafe import jsonable
 from ventctl.physics.lung import SingleCompartment
 from ventctl.physics.plant import OperatingPoint, Plant
 from ventctl.physics.valve import TanhValve
@@ -470,16 +471,8 @@ class Margins:
     max_pole_radius: float
 
     def to_dict(self) -> dict:
-        """JSON-friendly: infinities as the string "inf"."""
-        out = {}
-        for k, v in asdict(self).items():
-            if isinstance(v, bool):
-                out[k] = v
-            elif v is None or not np.isfinite(v):
-                out[k] = "inf" if (v is not None and np.isposinf(v)) else None
-            else:
-                out[k] = float(v)
-        return out
+        """JSON-friendly (:func:`ventctl.jsonsafe.jsonable`): +inf as the string "inf", NaN as None."""
+        return jsonable(asdict(self))
 
 
 def controller_tf(kp: float, ki: float, kd: float, dt: float, tf: float | None = None) -> control.TransferFunction:

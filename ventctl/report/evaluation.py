@@ -1,8 +1,8 @@
-"""Figures and the HTML report of an :class:`~ventctl.evaluate.Evaluation`, and its output folder
+"""Figures and the HTML report of an :class:`~ventctl.evaluation.Evaluation`, and its output folder
 (``results.json``, ``report.html``, PNG figures), every file written atomically.
 
 The figures take what they draw: a :class:`~ventctl.design.Design` (Bode), a design and its
-:class:`~ventctl.evaluate.ClosedLoop` (closed-loop breaths), a design and a replay (open loop)."""
+:class:`~ventctl.evaluation.ClosedLoop` (closed-loop breaths), a design and a replay (open loop)."""
 
 from __future__ import annotations
 
@@ -109,7 +109,7 @@ def fig_bode(design):
 
 
 def fig_closed_loop(design, closed):
-    """One simulated breath per PIP level (of ``closed``, a :class:`~ventctl.evaluate.ClosedLoop`) with
+    """One simulated breath per PIP level (of ``closed``, a :class:`~ventctl.evaluation.ClosedLoop`) with
     the target, rise (10-90 %), peak and the 5 % settling band and time marked; the valve command below."""
     res = closed.result
     spec = design.spec

@@ -1,0 +1,453 @@
+"""``ventctl evaluate``: a whole design, from its spec to its verdict, as a pure function returning data.
+
+Pipeline (one way)::
+
+    spec ─▶ Design (ventctl.design.build_design: lung given or identified + diagnosed, valve, plant,
+            controller, margins at the operating points)
+         ─▶ open-loop test on the data ─▶ closed-loop simulation on the target breaths ─▶ metrics
+         ─▶ predicted vs measured ─▶ requirements (PASS/FAIL, each naming the breath or operating
+            point that decided it)
+
+The result is an :class:`Evaluation` of typed sections (``to_dict()`` is results.json). Nothing here
+prints or writes: :mod:`ventctl.report.evaluation` renders the result, the CLI prints it.
+Deterministic: the same spec and data give the same numbers (seeded noise, no wall-clock budgets).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ventctl.datapaths import PROJECT_ROOT
+from ventctl.design import Design, build_design, simulate
+from ventctl.identify.fit import fit, fit_single_compartment
+from ventctl.io import read_replays
+from ventctl.jsonsafe import jsonable
+from ventctl.metrics import closed_loop_metrics, replay_metrics
+from ventctl.replay import Replay
+from ventctl.sim.closed_loop import simulate_closed_loop
+from ventctl.sim.openloop import batch_breaths, simulate_command_driven, simulate_flow_driven
+from ventctl.spec import DesignSpec, load_spec
+
+#: the design ``ventctl evaluate`` runs when no spec is given
+DEFAULT_SPEC = PROJECT_ROOT / "designs" / "default.yaml"
+#: sensor noise of the simulated closed loop, cmH2O (seeded: results stay deterministic)
+SIM_NOISE_CMH2O = 0.1
+#: seed of the simulated sensor noise
+SIM_SEED = 0
+#: summary metrics compared between prediction and measurement
+COMPARED_METRICS = ("rise_time", "overshoot", "settling_5", "ring_crossings", "l1", "sse")
+#: per-breath metric, unit and description of each closed-loop requirement (upper limits)
+BREATH_REQUIREMENTS = {
+    "max_overshoot_pct": ("overshoot", "%"),
+    "max_rise_time_s": ("rise_time", "s"),
+    "max_settling_time_s": ("settling_5", "s"),
+    "max_ringing": ("ring_crossings", "crossings"),
+}
+
+
+# ---------------------------------------------------------------------------------- results
+@dataclass(frozen=True)
+class OpenLoopRow:
+    """Open-loop test of one replay with the design's lung model.
+
+    Attributes
+    ----------
+    name : str
+        File name of the replay.
+    R_label, C_label : float or None
+        Labelled resistance cmH2O/(L/s) and compliance mL/cmH2O.
+    R_fit, C_fit, P0_fit : float
+        Single-compartment parameters identified on this replay (flow-driven linear fit),
+        cmH2O/(L/s), mL/cmH2O, cmH2O.
+    fit_mae : float
+        MAE of that flow-driven fit, cmH2O.
+    model : str
+        The design's model chain, fitted to this replay for the open-loop test.
+    C_model : float
+        Its lung compliance C (the static compliance for bases without a C), mL/cmH2O.
+    mode : str
+        How the open-loop replay was driven: ``"command"`` (recorded u_in through the valve) or
+        ``"flow"`` (recorded flow).
+    mae, mae_inspiration : float
+        Open-loop MAE of the fitted model over the whole record and over inspiration, cmH2O.
+    breaths : int
+        Number of breaths.
+    """
+
+    name: str
+    R_label: float | None
+    C_label: float | None
+    R_fit: float
+    C_fit: float
+    P0_fit: float
+    fit_mae: float
+    model: str
+    C_model: float
+    mode: str
+    mae: float
+    mae_inspiration: float
+    breaths: int
+
+
+@dataclass(frozen=True)
+class Requirement:
+    """One requirement of the spec, checked on the evaluated design.
+
+    Attributes
+    ----------
+    name : str
+        The spec's requirement key (``max_overshoot_pct``, ...).
+    limit : float
+        Its limit, in ``unit``.
+    value : float or None
+        The deciding value (the worst breath / operating point / replay), in ``unit``; None when it
+        could not be measured (then the requirement fails and ``detail`` says why).
+    unit : str
+    passed : bool
+    detail : str
+        How the value was taken, or why it is missing.
+    breath : int or None
+        Index of the target breath that decided it (row of the closed-loop batch), if a breath did.
+    pip : float or None
+        That breath's target PIP, cmH2O.
+    operating_point : float or None
+        Valve command u_in (%) of the operating point that decided it, if one did.
+    replay : str or None
+        The replay that decided it (open-loop requirements).
+    """
+
+    name: str
+    limit: float
+    value: float | None
+    unit: str
+    passed: bool
+    detail: str = ""
+    breath: int | None = None
+    pip: float | None = None
+    operating_point: float | None = None
+    replay: str | None = None
+
+    @property
+    def where(self) -> str:
+        """Human-readable: what decided it."""
+        parts = []
+        if self.breath is not None:
+            parts.append(f"breath {self.breath} (PIP {self.pip:g} cmH2O)" if self.pip is not None
+                         else f"breath {self.breath}")
+        if self.operating_point is not None:
+            parts.append(f"u_in {self.operating_point:g} %")
+        if self.replay is not None:
+            parts.append(self.replay)
+        return ", ".join(parts + ([self.detail] if self.detail else []))
+
+
+@dataclass(frozen=True)
+class ClosedLoop:
+    """The simulated closed loop on the design's lung over its target breaths.
+
+    Attributes
+    ----------
+    stable : bool
+    max_pressure : float
+        cmH2O.
+    summary : dict
+        Per metric: mean, min, max, ... over breaths (:meth:`ventctl.metrics.MetricsBatch.summary`).
+    per_breath : list of dict
+        Each breath's metrics (:mod:`ventctl.metrics` keys) with ``target_pip`` (cmH2O).
+    by_pip : dict
+        Mean of each metric per PIP level (key: the PIP as text).
+    result : ClosedLoopResult
+        The simulated signals (not in the JSON).
+    metrics : MetricsBatch
+        (not in the JSON)
+    """
+
+    stable: bool
+    max_pressure: float
+    summary: dict
+    per_breath: list
+    by_pip: dict
+    result: object = field(repr=False, default=None)
+    metrics: object = field(repr=False, default=None)
+
+    def to_dict(self) -> dict:
+        return {"stable": self.stable, "max_pressure": self.max_pressure, "summary": self.summary,
+                "per_breath": self.per_breath, "by_pip": self.by_pip}
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """Predicted (this design) vs measured (the recording's own controller) summary metrics of one replay;
+    ``recorded_loop``: the recording's own controller re-simulated on the models (synthetic PI grids)."""
+
+    replay: str
+    measured: dict
+    predicted: dict
+    recorded_loop: dict | None = None
+
+    def to_dict(self) -> dict:
+        d = {"replay": self.replay, "measured": self.measured, "predicted": self.predicted}
+        if self.recorded_loop is not None:
+            d["recorded_loop"] = self.recorded_loop
+        return d
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Everything ``ventctl evaluate`` found, in typed sections. ``to_dict()`` gives the JSON (stable
+    keys).
+
+    Attributes
+    ----------
+    design : Design
+        The design (spec, lung, valve, plant, controller, operating points).
+    open_loop : list of OpenLoopRow
+    closed_loop : ClosedLoop
+    comparison : list of Comparison
+    requirements : list of Requirement
+    replays : list of Replay
+        The data the design was compared with.
+    """
+
+    design: Design
+    open_loop: list
+    closed_loop: ClosedLoop
+    comparison: list
+    requirements: list
+    replays: list = field(default_factory=list, repr=False)
+
+    @property
+    def spec(self) -> DesignSpec:
+        return self.design.spec
+
+    @property
+    def lung(self):
+        return self.design.lung_info
+
+    @property
+    def diagnosis(self) -> dict | None:
+        return self.design.diagnosis
+
+    @property
+    def controller(self):
+        return self.design.info
+
+    @property
+    def operating_points(self) -> list:
+        return self.design.operating_points
+
+    @property
+    def passed(self) -> bool:
+        """Every requirement passes (a spec without requirements passes)."""
+        return all(r.passed for r in self.requirements)
+
+    @property
+    def failed(self) -> list:
+        """The requirements that fail."""
+        return [r for r in self.requirements if not r.passed]
+
+    def to_dict(self) -> dict:
+        return jsonable({
+            "spec": {"name": self.spec.name, "path": self.spec.path},
+            "lung": self.lung.to_dict(),
+            "diagnosis": self.diagnosis,
+            "open_loop": [asdict(r) for r in self.open_loop],
+            "operating_points": [op.to_dict() for op in self.operating_points],
+            "controller": self.controller.to_dict(),
+            "closed_loop": self.closed_loop.to_dict(),
+            "comparison": [c.to_dict() for c in self.comparison],
+            "requirements": [asdict(r) for r in self.requirements],
+            "passed": self.passed,
+        })
+
+
+# ---------------------------------------------------------------------------------- stages
+def open_loop_row(replay: Replay, chain: str = "single_compartment", valve=None,
+                  r_exhale: float | None = None) -> OpenLoopRow:
+    """The open-loop test of one replay: fit the single compartment (the labelled vs identified R, C
+    columns) and the design's model ``chain`` to it, and replay the recorded valve command through
+    the fitted model (command-driven; flow-driven when the replay has no command)."""
+    sc = fit_single_compartment(replay)
+    kw = {} if r_exhale is None else {"r_exhale": r_exhale}
+    lung = sc.model if chain == "single_compartment" else fit(chain, replay, valve=valve, **kw).model
+    if replay.u_in is not None:
+        sim = simulate_command_driven(lung, replay, valve=valve, **kw)
+    else:
+        sim = simulate_flow_driven(lung, replay)
+    return OpenLoopRow(name=Path(replay.path).name if replay.path else replay.meta.source,
+                       R_label=replay.meta.R, C_label=replay.meta.C, R_fit=sc.params["R"],
+                       C_fit=sc.params["C"], P0_fit=sc.params["P0"], fit_mae=sc.mae, model=lung.name,
+                       C_model=float(lung.params.get("C", lung.static_compliance() * 1000.0)), mode=sim.mode,
+                       mae=sim.mae, mae_inspiration=sim.mae_inspiration, breaths=len(replay.breaths()))
+
+
+def recorded_loop_comparison(replay: Replay, models: dict, valve, r_exhale: float, peep: float) -> dict | None:
+    """Closed-loop prediction of a recording made by a known controller.
+
+    When the replay carries each breath's PI controller (:data:`ventctl.synth.CONTROLLER_COLUMNS`:
+    gains, bias, command excitation), every breath is simulated again on each of ``models`` (name ->
+    LungModel) with that same controller and target, and its predicted metrics are compared with the
+    measured ones breath by breath. Returns None for recordings without a known controller.
+    """
+    from ventctl.control.pid import PID
+    from ventctl.synth import CONTROLLER_COLUMNS
+
+    cols = replay.extra_columns
+    if not all(c in cols for c in CONTROLLER_COLUMNS) or replay.target is None or replay.breath_id is None:
+        return None
+    idx, valid = batch_breaths(replay)
+    if not valid.all():  # breaths of unequal length: not a synthetic PID-grid recording
+        return None
+    kp, ki, bias, exc = (np.asarray(cols[c], float) for c in CONTROLLER_COLUMNS)
+    first = idx[:, 0]
+    u_out = replay.u_out[idx] if replay.u_out is not None else (~replay.inspiration()[idx]).astype(float)
+    pid = PID(kp=kp[first], ki=ki[first], kd=np.zeros(len(first)), dt=replay.dt, bias=bias[first])
+    measured = replay_metrics(replay)
+    out = {"breaths": int(len(first)), "models": {}}
+    for name, lung in models.items():
+        res = simulate_closed_loop(lung, pid, replay.target[idx], u_out, replay.dt, valve=valve, peep=peep,
+                                   r_exhale=r_exhale, u_excitation=exc[idx])
+        pred = closed_loop_metrics(res)
+        row = {}
+        for k in ("overshoot", "rise_time", "settling_5", "l1"):
+            d = np.asarray(pred.values[k], float) - np.asarray(measured.values[k], float)
+            d = d[np.isfinite(d)]
+            row[f"{k}_mean_abs_error"] = float(np.mean(np.abs(d))) if d.size else None
+        row["pressure_mae"] = float(np.nanmean(np.abs(res.pressure - replay.pressure[idx])))
+        out["models"][name] = row
+    return out
+
+
+def check_requirements(spec: DesignSpec, closed: ClosedLoop, ops: list, open_loop: list) -> list[Requirement]:
+    """Each requirement of the spec against the worst case of the evaluated design.
+
+    A closed-loop requirement is decided by its worst breath; a breath on which the metric could not
+    be measured (e.g. no rise time: the pressure never reached 90 % of the step; or an unstable
+    loop) **fails** it, and the row names that breath. Margin requirements are decided by the worst
+    operating point; one without margins (unstable loop, closed valve) fails it.
+    """
+    req = spec.requirements
+    pb = closed.per_breath
+    out = []
+
+    for name, (key, unit) in BREATH_REQUIREMENTS.items():
+        limit = getattr(req, name)
+        if limit is None:
+            continue
+        missing = [i for i, b in enumerate(pb) if b.get(key) is None]
+        if missing or not pb:
+            i = missing[0] if missing else None
+            out.append(Requirement(name, float(limit), None, unit, False,
+                                   f"{key} not measurable on {len(missing)} of {len(pb)} breaths"
+                                   + (" (the pressure never reached 90 % of the step)" if key == "rise_time" else ""),
+                                   breath=i, pip=pb[i]["target_pip"] if i is not None else None))
+            continue
+        i = int(np.argmax([b[key] for b in pb]))
+        v = float(pb[i][key])
+        out.append(Requirement(name, float(limit), v, unit, v <= limit, "worst breath", breath=i,
+                               pip=pb[i]["target_pip"]))
+    if req.max_l1_loss is not None:
+        l1 = [b.get("l1") for b in pb]
+        if not l1 or any(v is None for v in l1):
+            i = next((k for k, v in enumerate(l1) if v is None), None)
+            out.append(Requirement("max_l1_loss", float(req.max_l1_loss), None, "cmH2O*s", False,
+                                   "L1 not measurable on every breath", breath=i,
+                                   pip=pb[i]["target_pip"] if i is not None else None))
+        else:
+            i = int(np.argmax(l1))
+            v = float(np.mean(l1))
+            out.append(Requirement("max_l1_loss", float(req.max_l1_loss), v, "cmH2O*s", v <= req.max_l1_loss,
+                                   f"mean over breaths (worst: {l1[i]:.3g})", breath=i, pip=pb[i]["target_pip"]))
+    for name, attr, unit in (("min_phase_margin_deg", "phase_margin_deg", "deg"),
+                             ("min_gain_margin_db", "gain_margin_db", "dB")):
+        limit = getattr(req, name)
+        if limit is None:
+            continue
+        bad = [o for o in ops if o.margins is None or not o.margins.stable]
+        if bad or not ops:
+            o = bad[0] if bad else None
+            why = (o.note or ("unstable loop" if o.margins is not None else "no PID loop")) if o else "no operating points"
+            out.append(Requirement(name, float(limit), None, unit, False, why,
+                                   operating_point=o.u_in if o else None))
+            continue
+        vals = [getattr(o.margins, attr) for o in ops]
+        i = int(np.argmin(vals))
+        out.append(Requirement(name, float(limit), float(vals[i]), unit, vals[i] >= limit,
+                               "lowest operating point", operating_point=ops[i].u_in))
+    if req.max_open_loop_mae is not None:
+        if not open_loop:
+            out.append(Requirement("max_open_loop_mae", float(req.max_open_loop_mae), None, "cmH2O", False,
+                                   "no replay to test on (spec data: is empty)"))
+        else:
+            i = int(np.argmax([r.mae for r in open_loop]))
+            r = open_loop[i]
+            out.append(Requirement("max_open_loop_mae", float(req.max_open_loop_mae), float(r.mae), "cmH2O",
+                                   r.mae <= req.max_open_loop_mae, "worst replay", replay=r.name))
+    return out
+
+
+def closed_loop_section(design: Design, noise_std: float = SIM_NOISE_CMH2O, seed: int = SIM_SEED) -> ClosedLoop:
+    """Simulate the design's closed loop (seeded sensor noise) and score every breath."""
+    res = simulate(design, noise_std, seed)
+    mb = closed_loop_metrics(res)
+    per_breath = [dict(b.to_dict(), target_pip=float(p)) for b, p in zip(mb.breaths(), design.targets.pip)]
+    by_pip = {f"{p:g}": _summary_rows([b for b in per_breath if b["target_pip"] == p]) for p in design.spec.target.pip}
+    return ClosedLoop(bool(res.stable.all()), float(np.nanmax(res.pressure)), mb.summary(), per_breath, by_pip,
+                      res, mb)
+
+
+# ---------------------------------------------------------------------------------- entry
+def evaluate(spec: DesignSpec | str | Path | None = None, progress=None) -> Evaluation:
+    """Evaluate a design spec (default: ``designs/default.yaml``).
+
+    Parameters
+    ----------
+    spec : DesignSpec or path, optional
+    progress : callable, optional
+        ``progress(stage: str)`` is called as each stage starts (for progress bars).
+    """
+    tick = progress or (lambda stage: None)
+    if not isinstance(spec, DesignSpec):
+        spec = load_spec(spec or DEFAULT_SPEC)
+    tick("data")
+    replays = [r for p in spec.data for r in read_replays(spec.resolve(p))]
+    tick("lung")
+    design = build_design(spec)
+    tick("open-loop test")
+    open_loop = [open_loop_row(r, design.chain, design.valve, spec.r_exhale) for r in replays]
+    tick("closed loop")
+    closed = closed_loop_section(design)
+    if design.info.type == "mpc":
+        st = design.controller.stats()
+        design.info.details["solver"] = {"solves": int(np.sum(st.solves)), "fallbacks": int(np.sum(st.fallbacks))}
+    tick("metrics")
+    comparison = []
+    models = {design.lung.name: design.lung}
+    if design.lung.name != "single_compartment" and design.fit_replay is not None:
+        models["single_compartment"] = fit_single_compartment(design.fit_replay).model
+    for r in replays:
+        measured = replay_metrics(r).summary()
+        recorded = None
+        if design.fit_replay is not None and r.path == design.fit_replay.path:
+            recorded = recorded_loop_comparison(r, models, design.valve, spec.r_exhale, spec.target.peep)
+        comparison.append(Comparison(Path(r.path).name, {k: measured[k]["mean"] for k in COMPARED_METRICS},
+                                     {k: closed.summary[k]["mean"] for k in COMPARED_METRICS}, recorded))
+    reqs = check_requirements(spec, closed, design.operating_points, open_loop)
+    return Evaluation(design, open_loop, closed, comparison, reqs, replays)
+
+
+__all__ = ["BREATH_REQUIREMENTS", "COMPARED_METRICS", "ClosedLoop", "Comparison", "DEFAULT_SPEC", "Evaluation",
+           "OpenLoopRow", "Requirement", "SIM_NOISE_CMH2O", "SIM_SEED", "check_requirements", "closed_loop_section",
+           "evaluate", "open_loop_row", "recorded_loop_comparison"]
+
+
+def _summary_rows(rows: list) -> dict:
+    """Mean of each numeric metric over rows (None when no finite value)."""
+    out = {}
+    for k in COMPARED_METRICS + ("t90", "settling_2", "peep_error", "ring_ptp"):
+        vals = [r[k] for r in rows if isinstance(r.get(k), (int, float)) and r.get(k) is not None]
+        out[k] = float(np.mean(vals)) if vals else None
+    return out
