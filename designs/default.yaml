@@ -1,13 +1,31 @@
 # The bundled default design: what `ventctl evaluate` runs with no argument.
 # The lung is identified from a bundled QuickLung R20/C20 recording as a single compartment plus the
 # two effects the diagnosis finds in it (an orifice resistor: rohrer_resistance; tubing compliance:
-# circuit_compliance), the PI is tuned by search (the thesis's P, I grid, then an optimiser) on that
-# identified nonlinear lung and runs behind the valve's inverse, and every bundled replay gets the open-loop test with the same model structure.
-name: default - QuickLung R20 C20, PI tuned by search on the identified lung
+# circuit_compliance); the PI runs behind the valve's inverse, and every bundled replay gets the
+# open-loop test with the same model structure.
+#
+# Re-tuned for the corrected linearisation (issue 11): the plant is linearised at its own quasi-static
+# rise, so the Rohrer resistance is K1 + 2 K2 |Q_aw| at each operating point (R_eff 22 / 37 / 55
+# cmH2O/(L/s) at u_in 35 / 40 / 45 %) and the margins differ by point. The search-tuned PI of the
+# previous default (kp 0.301, ki 4.18 at u_in 40 %) had PM 67 / 55 / 35 deg there. These gains (flow
+# domain 0.025 (L/s)/cmH2O and 0.27 (L/s)/(cmH2O s), i.e. times the valve gain at u_in 35 %) come from
+# a scan on the identified lung for the fastest PI with PM >= 45 deg at every operating point:
+# PM 74 / 67 / 47 deg. Run `ventctl bode designs/default.yaml` to see them.
+#
+# Clinical targets of issue 15 this design does NOT meet (nominal lung, PIP 15 / 25 / 35 cmH2O):
+#   overshoot <= 10 %          -> 21 / 14 / 10 %
+#   plateau error within +-1    -> pressure 1.9 / 2.6 / 2.9 cmH2O above target
+#   10-90 % rise <= 0.15 s     -> 0.19 / 0.17 / 0.11 s
+# Limiting cause: during inspiration the exhalation valve is shut and the inspiratory valve cannot take
+# gas out, so any volume delivered beyond C (PIP - PEEP) stays as plateau error; a faster PI overfills
+# more, and the resistive feed-through (R_eff 55 cmH2O/(L/s) at u_in 45 %) with the one-sample delay caps
+# the loop gain at PM 45 deg. Meeting them needs a controller that knows the step ahead (the MPC,
+# designs/mpc.yaml) or an expiratory valve that acts during inspiration.
+name: default - QuickLung R20 C20, PI with PM >= 45 deg at every operating point of the identified lung
 description: >
-  Identify the lung (with its missing effects added) from a bundled recording, tune a PI by search on
-  the identified nonlinear lung, check the closed loop on three PIP levels, and run the
-  open-loop test on every bundled replay.
+  Identify the lung (with its missing effects added) from a bundled recording, check a PI behind the
+  valve inverse on the identified nonlinear lung (margins at every operating point, the closed loop on
+  three PIP levels), and run the open-loop test on every bundled replay.
 dt: 0.03
 lung:
   model: single_compartment
@@ -18,12 +36,12 @@ operating_points: [35, 40, 45]
 target: {peep: 5, pip: [15, 25, 35], ti: 1.0, rr: 20, breaths: 2}
 controller:
   type: pid
-  tuning: {method: search, operating_point: 40}
+  gains: {kp: 0.466, ki: 5.03}
   feedforward: true
 data: [bundled/]
 requirements:
-  max_overshoot_pct: 35
+  max_overshoot_pct: 25
   max_l1_loss: 4.0
-  max_rise_time_s: 0.5
-  min_phase_margin_deg: 30
+  max_rise_time_s: 0.25
+  min_phase_margin_deg: 45
   max_open_loop_mae: 0.5
