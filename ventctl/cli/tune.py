@@ -16,7 +16,7 @@ import numpy as np
 
 from ventctl.cli.app import cli
 from ventctl.control.tuning import U0_DEFAULT_PCT
-from ventctl.defaults import PEEP_CMH2O
+from ventctl.defaults import DT_S, PEEP_CMH2O
 
 METHODS = ("imc", "simc", "pole", "grid", "search")
 #: PIP levels scored when neither the spec nor --pip gives them, cmH2O
@@ -138,9 +138,9 @@ def _print(doc: dict) -> None:
 @click.option("--C", "C", type=float, default=None, help="Compliance, mL/cmH2O.")
 @click.option("--method", type=click.Choice((*METHODS, "mpc")), default=None,
               help="Tuning method (default simc); mpc: the OSQP MPC instead of a PID.")
-@click.option("--peep", type=float, default=None, help="PEEP, cmH2O (default 5).")
+@click.option("--peep", type=float, default=None, help=f"PEEP, cmH2O (default {PEEP_CMH2O:g}).")
 @click.option("--pip", "pip", type=float, multiple=True, help="PIP of the scored breaths, cmH2O (repeatable; default 15..35).")
-@click.option("--dt", type=float, default=None, help="Control period, s (default 0.03).")
+@click.option("--dt", type=float, default=None, help=f"Control period, s (default {DT_S:g}).")
 @click.option("--u0", type=float, default=None, help=f"Operating point to linearise at, % (default {U0_DEFAULT_PCT:.1f}).")
 @click.option("--tau", type=float, default=None, help="Design time constant (IMC lambda, SIMC tau_c, 1/w for pole), s.")
 @click.option("--kp", type=float, default=None, help="Analyse these gains instead of tuning (%/cmH2O) ...")

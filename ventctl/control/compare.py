@@ -26,6 +26,7 @@ import numpy as np
 from ventctl import metrics
 from ventctl.control.mpc import PRESSURE_MARGIN_CMH2O, MPCStats, PressureMPC
 from ventctl.control.pid import PID
+from ventctl.defaults import DT_S, PEEP_CMH2O, RR_PER_MIN, TI_S
 from ventctl.metrics import MetricsBatch
 from ventctl.physics.effects import leak
 from ventctl.physics.lung import SingleCompartment
@@ -42,7 +43,7 @@ QUICKLUNG_SETTINGS = tuple((r, c) for r in (5.0, 20.0, 50.0) for c in (10.0, 20.
 #: PIPs of the breath train each setting runs, cmH2O
 PIPS_DEFAULT = (15.0, 25.0, 35.0, 15.0, 25.0, 35.0)
 #: default control period, s
-DT_DEFAULT = 0.03
+DT_DEFAULT = DT_S
 #: default PID grid: kp %/cmH2O, ki %/(cmH2O s), bias %
 PID_GRID_KP = (0.5, 1.0, 2.0, 4.0, 8.0)
 PID_GRID_KI = (5.0, 10.0, 20.0, 40.0, 80.0, 160.0)
@@ -54,7 +55,7 @@ MISMATCH_DEFAULT = {"R_factor": 1.3, "C_factor": 0.8, "G": 1.0 / 300.0}
 RATE_TOL_LPS = 1e-6
 
 
-def breath_train(pips, dt: float = DT_DEFAULT, peep: float = 5.0, ti: float = 1.0, rr: float = 20.0,
+def breath_train(pips, dt: float = DT_DEFAULT, peep: float = PEEP_CMH2O, ti: float = TI_S, rr: float = RR_PER_MIN,
                  ramp: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """Consecutive breaths with the given PIPs (cmH2O) as one row: ``(target, u_out)``, each (1, n_steps)."""
     nb = BreathTarget(peep, 0.0, ti, rr, ramp).n_steps(dt)
@@ -247,7 +248,7 @@ def mismatched_plant(R: float, C: float, mismatch: dict | None):
 
 def compare_setting(R: float, C: float, target: np.ndarray, u_out: np.ndarray, dt: float = DT_DEFAULT, *,
                     mismatch: dict | None = None, mpc_kwargs: dict | None = None, pid: PID | None = None,
-                    valve=None, rr: float = 20.0) -> SettingComparison:
+                    valve=None, rr: float = RR_PER_MIN) -> SettingComparison:
     """Run the tuned PID (or ``pid``) and the MPC (model: SingleCompartment(R, C)) on the plant of one setting."""
     valve = valve or TanhValve()
     plant = mismatched_plant(R, C, mismatch)
@@ -268,8 +269,8 @@ def compare_setting(R: float, C: float, target: np.ndarray, u_out: np.ndarray, d
 
 
 def compare_mpc_pid(settings=QUICKLUNG_SETTINGS, pips=PIPS_DEFAULT, dt: float = DT_DEFAULT, *,
-                    mismatch: dict | None = None, mpc_kwargs: dict | None = None, peep: float = 5.0,
-                    ti: float = 1.0, rr: float = 20.0, ramp: float = 0.0) -> Comparison:
+                    mismatch: dict | None = None, mpc_kwargs: dict | None = None, peep: float = PEEP_CMH2O,
+                    ti: float = TI_S, rr: float = RR_PER_MIN, ramp: float = 0.0) -> Comparison:
     """MPC vs tuned PID at every (R, C) of ``settings`` on the breath train ``pips`` (cmH2O)."""
     target, u_out = breath_train(pips, dt, peep, ti, rr, ramp)
     out = [compare_setting(R, C, target, u_out, dt, mismatch=mismatch, mpc_kwargs=mpc_kwargs, rr=rr) for R, C in settings]
