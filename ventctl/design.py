@@ -263,7 +263,7 @@ def identify_lung(spec: DesignSpec, valve, diagnose: bool = True):
     if diagnose and ls.diagnose:
         # diagnose the stated model before the adopted effects: which effect is missing from it, and
         # does the spec's `add` list include it?
-        dg = run_diagnosis(replay, LungModel.from_chain(ls.model, ls.params or None), valve=valve,
+        dg = run_diagnosis(LungModel.from_chain(ls.model, ls.params or None), replay, valve=valve,
                            r_exhale=spec.r_exhale)
         diagnosis = dict(dg.to_dict(), diagnosed_model=ls.model, adopted=list(ls.add),
                          recommendation_adopted=dg.recommended in ls.add or (dg.recommended == "none" and not ls.add))
