@@ -13,6 +13,14 @@ except PackageNotFoundError:  # running from a source tree that is not installed
     __version__ = "0.0.0+unknown"
 
 from ventctl.errors import VentctlError  # noqa: E402
-from ventctl.replay import Replay  # noqa: E402
+
+
+def __getattr__(name: str):
+    # numpy (via Replay) only when Replay is used: ``ventctl --help`` starts without it
+    if name == "Replay":
+        from ventctl.replay import Replay
+
+        return Replay
+    raise AttributeError(f"module 'ventctl' has no attribute {name!r}")
 
 __all__ = ["Replay", "VentctlError", "__version__"]

@@ -13,9 +13,6 @@ import click
 from ventctl.cli.app import cli
 from ventctl.errors import VentctlError
 
-# Each module registers its commands on ``cli``.
-from ventctl.cli import commands  # noqa: F401,E402
-
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the ``ventctl`` console script."""

@@ -1,0 +1,76 @@
+"""Start-up: ``ventctl --help`` lists every command without importing any, and light commands
+(``info``) do not pay for python-control, CasADi, scipy or matplotlib. (The timings are in
+bench/bench_startup.py; this checks the behaviour that gives them.)"""
+
+import importlib
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import click
+import pytest
+
+from ventctl.cli.app import cli
+from ventctl.cli.commands import COMMANDS
+
+ROOT = Path(__file__).resolve().parent.parent
+HEAVY = ("control", "casadi", "matplotlib", "scipy", "osqp", "pydantic", "yaml")
+
+_PROBE = """
+import sys
+from ventctl.cli import main
+try:
+    main(sys.argv[1:])
+except SystemExit as e:
+    code = e.code
+heavy = sorted(m for m in {heavy!r} if m in sys.modules)
+cmds = sorted(m for m in sys.modules if m.startswith("ventctl.cli.") and m not in ("ventctl.cli.app", "ventctl.cli.commands"))
+print("RESULT", code, ",".join(heavy) or "-", ",".join(cmds) or "-")
+"""
+
+
+def _imports(*argv: str) -> tuple[int, set[str], set[str]]:
+    p = subprocess.run([sys.executable, "-c", _PROBE.format(heavy=HEAVY), *argv], capture_output=True, text=True,
+                       timeout=120, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    line = [ln for ln in p.stdout.splitlines() if ln.startswith("RESULT ")][-1]
+    _, code, heavy, cmds = line.split(" ")
+    return int(code), set(heavy.split(",")) - {"-"}, set(cmds.split(",")) - {"-"}
+
+
+def test_help_lists_every_command_and_imports_none():
+    code, heavy, cmds = _imports("--help")
+    assert code == 0
+    assert heavy == set() and cmds == set()
+
+
+def test_info_imports_no_heavy_library():
+    code, heavy, cmds = _imports("info", str(ROOT / "data" / "quicklung_R20_C20.csv"))
+    assert code == 0
+    assert not heavy & {"control", "casadi", "matplotlib", "scipy", "osqp"}, heavy
+    assert cmds == {"ventctl.cli.info"}
+
+
+def test_help_output_names_every_command_with_its_short_help():
+    r = subprocess.run([sys.executable, "-c", "from ventctl.cli import main; main()", "--help"], capture_output=True,
+                       text=True, timeout=60, cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    lines = r.stdout.split("Commands:")[1].splitlines()
+    listed = {ln.split()[0] for ln in lines if ln.strip()}
+    assert listed == set(COMMANDS)
+
+
+@pytest.mark.parametrize("name", sorted(COMMANDS))
+def test_registry_matches_the_real_command(name):
+    """The static table (module, short help) agrees with the command its module registers."""
+    module, short = COMMANDS[name]
+    importlib.import_module(module)
+    cmd = cli.commands[name]
+    assert cmd.name == name
+    assert cmd.get_short_help_str(limit=10_000) == short
+
+
+def test_every_registered_command_is_in_the_registry():
+    for module in {m for m, _ in COMMANDS.values()}:
+        importlib.import_module(module)
+    assert set(cli.commands) == set(COMMANDS)
+    assert cli.list_commands(click.Context(cli)) == sorted(COMMANDS)
