@@ -16,12 +16,25 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator, model_validator
+from pydantic import (AfterValidator, BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator,
+                      model_validator)
 
+from ventctl import limits
 from ventctl.errors import ModelError, SpecError
 
 PositiveFloat = Annotated[float, Field(gt=0)]
 NonNegFloat = Annotated[float, Field(ge=0)]
+
+
+def _bounded(bound: limits.Bound, kind=float):
+    """A field type checked against a :class:`ventctl.limits.Bound` (its range shown in the schema)."""
+    def check(v):
+        msg = bound.problem(v)
+        if msg is not None:
+            raise ValueError(msg)
+        return v
+
+    return Annotated[kind, Field(json_schema_extra={"minimum": bound.lo, "maximum": bound.hi}), AfterValidator(check)]
 
 
 class _Strict(BaseModel):
@@ -96,11 +109,12 @@ class TargetSpec(_Strict):
 
     peep: NonNegFloat = Field(5.0, description="PEEP, cmH2O.")
     pip: list[PositiveFloat] = Field(default_factory=lambda: [25.0], description="PIP of the target breaths, cmH2O "
-                                     "(several values: one set of breaths each).")
-    ti: PositiveFloat = Field(1.0, description="Inspiratory time, s.")
-    rr: PositiveFloat = Field(20.0, description="Respiratory rate, breaths/min.")
+                                     "(several values: one set of breaths each).", min_length=limits.PIP_LEVELS.lo,
+                                     max_length=limits.PIP_LEVELS.hi)
+    ti: _bounded(limits.TI) = Field(1.0, description="Inspiratory time, s.")
+    rr: _bounded(limits.RR) = Field(20.0, description="Respiratory rate, breaths/min.")
     ramp: NonNegFloat = Field(0.0, description="Rise time of the target from PEEP to PIP, s.")
-    breaths: Annotated[int, Field(ge=1, le=10000)] = Field(3, description="Breaths per PIP value.")
+    breaths: _bounded(limits.BREATHS_PER_PIP, int) = Field(3, description="Breaths per PIP value.")
 
     @field_validator("pip", mode="before")
     @classmethod
@@ -145,7 +159,7 @@ class ControllerSpec(_Strict):
     feedforward: bool = Field(False, description="Feed-forward through the valve's inverse characteristic.")
     setpoint_weight: Annotated[float, Field(ge=0, le=1)] = Field(
         1.0, description="Set-point weight b of the proportional term (1: plain PID; lower: less overshoot).")
-    horizon: Annotated[int, Field(ge=1, le=500)] = Field(30, description="MPC horizon, steps.")
+    horizon: _bounded(limits.MPC_HORIZON, int) = Field(30, description="MPC horizon, steps.")
     weights: dict[str, NonNegFloat] = Field(default_factory=dict, description="MPC weights: 'pressure' "
                                             "(per cmH2O^2), 'input' (per (L/s)^2), 'rate' (per (L/s)^2 per step).")
     pressure_limit_margin: NonNegFloat = Field(5.0, description="MPC hard pressure limit above PIP, cmH2O.")
@@ -177,7 +191,7 @@ class DesignSpec(_Strict):
 
     name: str = Field(description="Name of the design.")
     description: str = Field("", description="Free text.")
-    dt: PositiveFloat = Field(0.03, description="Control period, s.")
+    dt: _bounded(limits.DT) = Field(0.03, description="Control period, s.")
     r_exhale: PositiveFloat = Field(5.0, description="Open exhalation-limb resistance, cmH2O/(L/s).")
     lung: LungSpec
     valve: ValveSpec = Field(default_factory=ValveSpec)
@@ -192,6 +206,19 @@ class DesignSpec(_Strict):
 
     #: file the spec was read from (set by :func:`load_spec`; not part of the YAML)
     _path: str = PrivateAttr("")
+
+    @model_validator(mode="after")
+    def _bounded_work(self):
+        t = self.target
+        try:
+            limits.check_batch(len(t.pip) * t.breaths, t.rr, self.dt, "target", "fewer target.breaths or pip levels")
+            if self.controller.tuning is not None and self.controller.tuning.method in ("grid", "search"):
+                limits.check_batch(limits.GRID_CANDIDATES * len(t.pip), t.rr, self.dt,
+                                   f"controller.tuning.method {self.controller.tuning.method}",
+                                   "fewer target.pip levels")
+        except limits.LimitError as e:
+            raise ValueError(str(e)) from None
+        return self
 
     @property
     def path(self) -> str:
