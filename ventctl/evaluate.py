@@ -16,7 +16,6 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import control
 import numpy as np
 
 from ventctl.datapaths import PROJECT_ROOT
@@ -25,6 +24,7 @@ from ventctl.jsonsafe import jsonable
 from ventctl.identify.diagnose import diagnose
 from ventctl.identify.fit import fit, fit_single_compartment
 from ventctl.io import read_replay, read_replays
+from ventctl.lazy import lazy_module
 from ventctl.metrics import closed_loop_metrics, replay_metrics
 from ventctl.physics.lung import LungModel
 from ventctl.physics.plant import Plant
@@ -34,6 +34,8 @@ from ventctl.sim.closed_loop import simulate_closed_loop
 from ventctl.sim.openloop import batch_breaths, simulate_command_driven, simulate_flow_driven
 from ventctl.sim.waveform import BreathTarget, target_batch
 from ventctl.spec import DesignSpec, load_spec
+
+control = lazy_module("control")
 
 #: the design ``ventctl evaluate`` runs when no spec is given
 DEFAULT_SPEC = PROJECT_ROOT / "designs" / "default.yaml"

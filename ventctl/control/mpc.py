@@ -63,16 +63,18 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
-import control
 import numpy as np
-import osqp
-import scipy.sparse as sp
 
 from ventctl.control.observer import DisturbanceObserver, ObserverState, ObserverTuning
 from ventctl.control.pid import PID, PIDState
 from ventctl.errors import SpecError
+from ventctl.lazy import lazy_module
 from ventctl.physics.valve import U_MAX_PCT, U_MIN_PCT, TanhValve
 from ventctl.sim.openloop import R_EXHALE_DEFAULT
+
+control = lazy_module("control")
+osqp = lazy_module("osqp")
+sp = lazy_module("scipy.sparse")
 
 #: default prediction horizon, samples
 HORIZON_DEFAULT = 30

@@ -28,10 +28,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import control
 import numpy as np
 
+from ventctl.lazy import lazy_module
 from ventctl.sim.openloop import R_EXHALE_DEFAULT, command_phase_systems
+
+control = lazy_module("control")
 
 #: default standard deviation of the pressure-sensor noise assumed by the observer, cmH2O
 MEAS_NOISE_CMH2O = 0.05

@@ -26,15 +26,17 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import optimize
 
 from ventctl.control.pid import PID
 from ventctl.control.tuning import LinearPlant, analyse, linearize
+from ventctl.lazy import lazy_module
 from ventctl.metrics import closed_loop_metrics
 from ventctl.physics.lung import SingleCompartment
 from ventctl.physics.valve import TanhValve
 from ventctl.sim.closed_loop import simulate_closed_loop
 from ventctl.sim.waveform import target_batch
+
+optimize = lazy_module("scipy.optimize")
 
 #: thesis grid range of P and I
 GRID_MAX = 10.0

@@ -61,13 +61,15 @@ import warnings
 
 from dataclasses import asdict, dataclass
 
-import control
 import numpy as np
 
 from ventctl.control.pid import PID
 from ventctl.errors import VentctlError
+from ventctl.lazy import lazy_module
 from ventctl.physics.lung import SingleCompartment
 from ventctl.physics.valve import TanhValve
+
+control = lazy_module("control")
 
 #: default design point: the tanh valve's steepest command, % (the largest gain: conservative)
 U0_DEFAULT_PCT = TanhValve().u_mid

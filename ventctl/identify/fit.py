@@ -34,11 +34,11 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-import scipy.optimize
 
 from ventctl.errors import FitError, ModelError
 from ventctl.identify.linear import linear_fit
 from ventctl.identify.nonlinear import simulate, simulate_with_jacobian
+from ventctl.lazy import lazy_module
 from ventctl.metrics import prediction_errors
 from ventctl.physics import effects as fx
 from ventctl.physics.lung import LungModel
@@ -46,6 +46,8 @@ from ventctl.physics.valve import TanhValve, flow_sequence
 from ventctl.replay import Replay
 from ventctl.sim.openloop import R_EXHALE_DEFAULT, batch_breaths, exhalation_convention
 from ventctl.units import ML_PER_L
+
+scipy_optimize = lazy_module("scipy.optimize")
 
 #: fewest breaths a fit accepts
 MIN_BREATHS = 2
@@ -527,7 +529,7 @@ def _nonlinear(model, replay, mode, free, lin, delay0, valve, r_exhale, max_nfev
     x0 = np.clip(x0, lb + 1e-6 * np.where(np.isfinite(span), span, 1.0), ub - 1e-6 * np.where(np.isfinite(span), span, 1.0))
     try:
         with np.errstate(over="ignore", invalid="ignore"):
-            res = scipy.optimize.least_squares(prob.fun, x0, jac=prob.jac, bounds=(lb, ub), x_scale="jac",
+            res = scipy_optimize.least_squares(prob.fun, x0, jac=prob.jac, bounds=(lb, ub), x_scale="jac",
                                                ftol=FTOL, xtol=XTOL, max_nfev=max_nfev, method="trf")
     except (RuntimeError, ValueError, np.linalg.LinAlgError) as e:
         raise FitError(f"{_name(replay)}: the fit of {model.name} failed: {e}") from None

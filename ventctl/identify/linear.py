@@ -9,9 +9,11 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import lsq_linear
 
 from ventctl.errors import FitError
+from ventctl.lazy import lazy_module
+
+optimize = lazy_module("scipy.optimize")
 
 #: a regressor whose relative contribution to the data's singular spectrum is below this is unexcited
 EXCITATION_RTOL = 1e-8
@@ -74,7 +76,7 @@ def linear_fit(X: np.ndarray, y: np.ndarray, names: list[str], lower=None, upper
     if np.all(np.isinf(lo)) and np.all(np.isinf(hi)):
         cs = np.linalg.lstsq(Xs, y, rcond=None)[0]
     else:
-        cs = lsq_linear(Xs, y, bounds=(lo, hi), method="bvls").x
+        cs = optimize.lsq_linear(Xs, y, bounds=(lo, hi), method="bvls").x
     coef = cs / scale
     res = y - X @ coef
     sigma2 = float(res @ res) / (n - m)

@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import functools
 
-import casadi as ca
 import numpy as np
 
+from ventctl.lazy import lazy_module
 from ventctl.physics.lung import rk4_step
 from ventctl.sim.openloop import MAP_THREADS
+
+ca = lazy_module("casadi")
 
 
 @functools.lru_cache(maxsize=64)

@@ -25,11 +25,13 @@ from dataclasses import dataclass
 from types import MappingProxyType
 from typing import ClassVar
 
-import casadi as ca
 import numpy as np
 
 from ventctl.errors import ModelError
+from ventctl.lazy import lazy_module
 from ventctl.units import ML_PER_L
+
+ca = lazy_module("casadi")
 
 #: internal (L/cmH2O) per user (mL/cmH2O) compliance unit
 _ML = 1.0 / ML_PER_L

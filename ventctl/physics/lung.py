@@ -28,13 +28,15 @@ import functools
 from dataclasses import dataclass
 from types import MappingProxyType
 
-import casadi as ca
-import control
 import numpy as np
 
 from ventctl.errors import ModelError
+from ventctl.lazy import lazy_module
 from ventctl.physics import effects as fx
 from ventctl.units import compliance_to_internal
+
+ca = lazy_module("casadi")
+control = lazy_module("control")
 
 #: default order of the Padé approximation of the sensor delay in continuous time
 PADE_ORDER_DEFAULT = 3

@@ -31,13 +31,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import casadi as ca
-import control
 import numpy as np
 
 from ventctl.errors import ModelError
+from ventctl.lazy import lazy_module
 from ventctl.physics.lung import PADE_ORDER_DEFAULT, LungModel
 from ventctl.physics.valve import TanhValve, ValveDynamics
+
+ca = lazy_module("casadi")
+control = lazy_module("control")
 
 #: default rise time used to define a mid-rise operating flow, s
 RISE_TIME_DEFAULT_S = 0.3

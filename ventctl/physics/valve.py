@@ -16,13 +16,15 @@ import csv
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import casadi as ca
-import control
 import numpy as np
-import scipy.signal
 
 from ventctl.datapaths import find_data_dir
 from ventctl.errors import DataNotFoundError, InputFileError, ModelError
+from ventctl.lazy import lazy_module
+
+ca = lazy_module("casadi")
+control = lazy_module("control")
+scipy_signal = lazy_module("scipy.signal")
 
 #: slope of the tanh argument per % of command (People's Ventilator Project valve), 1/%
 TANH_ARG_PER_PCT = 0.09
@@ -280,7 +282,7 @@ class ValveDynamics:
         u = shift_delay(np.asarray(u, dtype=float), self.dead_time, dt)
         s = flow_sequence(self.valve, u, dt)
         a = np.exp(-dt / self.tau)
-        y, _ = scipy.signal.lfilter([0.0, 1.0 - a], [1.0, -a], s, axis=-1, zi=s[..., :1])
+        y, _ = scipy_signal.lfilter([0.0, 1.0 - a], [1.0, -a], s, axis=-1, zi=s[..., :1])
         return y
 
 

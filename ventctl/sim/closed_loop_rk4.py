@@ -14,13 +14,15 @@ interpolated).
 
 from __future__ import annotations
 
-import casadi as ca
 import numpy as np
 
+from ventctl.lazy import lazy_module
 from ventctl.physics.lung import rk4_step
 from ventctl.physics.valve import TanhValve
 from ventctl.sim.closed_loop import DIVERGENCE_LIMIT_CMH2O, ClosedLoopResult
 from ventctl.sim.openloop import MAP_THREADS, R_EXHALE_DEFAULT, exhalation_convention
+
+ca = lazy_module("casadi")
 
 
 def _step_function(lung, dt: float, r_exhale: float, peep: float, nb: int) -> tuple[ca.Function, str]:

@@ -34,14 +34,16 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass
 
-import control
 import numpy as np
 
 from ventctl.errors import ModelError
+from ventctl.lazy import lazy_module
 from ventctl.physics.lung import LungModel, rk4_step, shift_delay
 from ventctl.physics.valve import TanhValve, flow_sequence
 from ventctl.metrics import prediction_errors
 from ventctl.replay import Replay
+
+control = lazy_module("control")
 
 #: default resistance of the open exhalation limb plus PEEP valve, cmH2O/(L/s)
 R_EXHALE_DEFAULT = 5.0
