@@ -6,12 +6,14 @@ import click
 
 from ventctl.analysis import bode_figure, load_design, margins_table, step_figure
 from ventctl.cli.app import cli
+from ventctl.cli.options import writable_file
 from ventctl.report.html import png_bytes, write_atomic
 
 
 @cli.command("bode")
 @click.argument("spec", type=click.Path(dir_okay=False))
-@click.option("--out", default="bode.png", show_default=True, type=click.Path(dir_okay=False), help="PNG file.")
+@click.option("--out", default="bode.png", show_default=True, type=click.Path(dir_okay=False), callback=writable_file("--out"),
+              help="PNG file.")
 def bode(spec, out) -> None:
     """Bode plot of the design SPEC's linearised plant at each operating point and of its loop."""
     design = load_design(spec)
@@ -23,7 +25,8 @@ def bode(spec, out) -> None:
 
 @cli.command("step")
 @click.argument("spec", type=click.Path(dir_okay=False))
-@click.option("--out", default="step.png", show_default=True, type=click.Path(dir_okay=False), help="PNG file.")
+@click.option("--out", default="step.png", show_default=True, type=click.Path(dir_okay=False), callback=writable_file("--out"),
+              help="PNG file.")
 def step(spec, out) -> None:
     """Closed-loop breaths of the design SPEC, with rise, overshoot and settling marked."""
     fig, breaths = step_figure(load_design(spec))

@@ -15,6 +15,7 @@ from rich.table import Table
 
 from ventctl import fetch as fetch_mod
 from ventctl.cli.app import cli
+from ventctl.cli.options import writable_dir
 from ventctl.datapaths import DATA_ENV, find_data_dir, respiraworks_dir
 
 #: ``--data-dir DIR`` for any command that reads real data (default: $VENTCTL_DATA, else ../shared/data)
@@ -56,7 +57,7 @@ def list_cmd(data_dir: str | None, as_json: bool) -> None:
 
 @data.command("fetch")
 @click.argument("dataset", type=click.Choice(["respiraworks"]))
-@click.option("--dest", "--data-dir", "dest", type=click.Path(file_okay=False), default=None,
+@click.option("--dest", "--data-dir", "dest", type=click.Path(file_okay=False), default=None, callback=writable_dir("--dest"),
               help=f"Data directory to download into (default: ${DATA_ENV}, else ../shared/data); "
                    "files go to DEST/respiraworks/<folder>/.")
 @click.option("--base-url", default=fetch_mod.RESPIRAWORKS_BASE_URL, show_default=True,

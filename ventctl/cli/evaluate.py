@@ -10,8 +10,8 @@ from rich.progress import Progress
 from rich.table import Table
 
 from ventctl.cli.app import cli
+from ventctl.cli.options import writable_dir
 from ventctl.evaluate import evaluate as run_evaluate
-from ventctl.report.evaluation import results_json, write_outputs
 
 #: stages of an evaluation, for the progress bar
 STAGES = ("data", "lung", "open-loop test", "controller", "closed loop", "metrics")
@@ -62,12 +62,14 @@ def print_evaluation(ev, console: Console, out_dir) -> None:
 @cli.command("evaluate")
 @click.argument("spec", required=False, type=click.Path(dir_okay=False))
 @click.option("--out", "out_dir", default="ventctl-report", show_default=True, type=click.Path(file_okay=False),
-              help="Directory for results.json, report.html and the PNG figures.")
+              callback=writable_dir("--out"), help="Directory for results.json, report.html and the PNG figures.")
 @click.option("--json", "as_json", is_flag=True, help="Print results.json on stdout and nothing else.")
 def evaluate(spec, out_dir, as_json) -> int:
     """Evaluate the design SPEC (default: designs/default.yaml on the bundled data): identify the
     lung, tune the controller, simulate the closed loop, compare with the data, check the
     requirements. Exit 0 when every requirement passes, 1 when one fails, 2 on bad input."""
+    from ventctl.report.evaluation import results_json, write_outputs  # matplotlib: only once the options are valid
+
     tty = sys.stdout.isatty()
     console = Console(width=None if tty else 160)
     if tty and not as_json:

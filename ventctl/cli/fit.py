@@ -22,6 +22,7 @@ from rich.progress import Progress
 from rich.table import Table
 
 from ventctl.cli.app import cli
+from ventctl.cli.options import writable_dir
 from ventctl.io import read_replay
 from ventctl.physics.lung import LungModel
 
@@ -104,7 +105,7 @@ def print_diagnosis(d, console: Console) -> None:
 @click.option("--add", "add", multiple=True, metavar="NAME",
               help="Adopt this effect first (model + NAME, refit, before/after), then diagnose the new "
                    "model for the next missing effect. Repeatable.")
-@click.option("--report", "report_dir", type=click.Path(file_okay=False),
+@click.option("--report", "report_dir", type=click.Path(file_okay=False), callback=writable_dir("--report"),
               help="Write PNG figures and report.html into this directory.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout and nothing else.")
 def diagnose_cmd(file: str, model: str, add: tuple, report_dir: str | None, as_json: bool) -> None:

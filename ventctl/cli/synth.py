@@ -6,7 +6,9 @@ from pathlib import Path
 
 import click
 
+from ventctl import limits
 from ventctl.cli.app import cli
+from ventctl.cli.options import Bounded, writable_dir, writable_file
 from ventctl.errors import VentctlError
 from ventctl.io import write_replay
 from ventctl.physics.effects import effect_class
@@ -17,16 +19,16 @@ from ventctl.synth import SynthConfig, bundled_configs, synthesize
 @click.option("--R", "R", type=float, help="Reference resistance, cmH2O/(L/s).")
 @click.option("--C", "C", type=float, help="Reference compliance, mL/cmH2O.")
 @click.option("--peep", type=float, default=5.0, show_default=True, help="PEEP, cmH2O.")
-@click.option("--dt", type=float, default=0.03, show_default=True, help="Sample period, s.")
-@click.option("--breaths", type=int, default=30, show_default=True, help="Number of breaths.")
+@click.option("--dt", type=Bounded(limits.DT), default=0.03, show_default=True, help="Sample period, s.")
+@click.option("--breaths", type=Bounded(limits.SYNTH_BREATHS), default=30, show_default=True, help="Number of breaths.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Random seed.")
 @click.option("--no-flow", is_flag=True, help="Leave the flow column out (command-driven recording).")
 @click.option("--effect", "effects", multiple=True, metavar="NAME",
               help="Hidden physical effect of the reference lung (repeatable), e.g. rohrer_resistance.")
 @click.option("--param", "params", multiple=True, metavar="K=V",
               help="Effect parameter in user units (repeatable), e.g. K2=30, Ct=2 (mL/cmH2O), delay=0.05.")
-@click.option("--out", type=click.Path(dir_okay=False), help="Output canonical CSV file.")
-@click.option("--bundled", type=click.Path(file_okay=False),
+@click.option("--out", type=click.Path(dir_okay=False), callback=writable_file("--out"), help="Output canonical CSV file.")
+@click.option("--bundled", type=click.Path(file_okay=False), callback=writable_dir("--bundled"),
               help="Instead: regenerate the bundled set (9 QuickLung settings) into this directory.")
 def synth(R, C, peep, dt, breaths, seed, no_flow, effects, params, out, bundled) -> None:
     """Synthesise a replay: a lung (R, C) plus optional hidden effects, under per-breath random PI

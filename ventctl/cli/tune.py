@@ -7,7 +7,9 @@ import json
 import click
 import numpy as np
 
+from ventctl import limits
 from ventctl.cli.app import cli
+from ventctl.cli.options import Bounded
 from ventctl.control.pid import PID
 from ventctl.control.search import Scenario, evaluate, grid_search, optimise
 from ventctl.control.tuning import U0_DEFAULT_PCT, analyse, design, linearize
@@ -80,6 +82,7 @@ def design_doc(spec, R, C, method, peep, pips, dt) -> dict:
     closed loop: ``{"method", "gains", "margins", "metrics", ...}``."""
     from ventctl.analysis import load_design, simulate
     from ventctl.spec import DesignSpec, load_spec
+    from pydantic import ValidationError
 
     if spec is not None:
         sp = load_spec(spec)
@@ -100,7 +103,11 @@ def design_doc(spec, R, C, method, peep, pips, dt) -> dict:
         d.setdefault("target", {})["pip"] = list(pips)
     if dt is not None:
         d["dt"] = dt
-    sp2 = DesignSpec.model_validate(d)
+    try:
+        sp2 = DesignSpec.model_validate(d)
+    except ValidationError as e:  # options that make the spec invalid (e.g. --pip below its PEEP)
+        msgs = [f"tune: {'.'.join(map(str, er['loc']))}: {er['msg'].removeprefix('Value error, ')}" for er in e.errors()]
+        raise SpecError("; ".join(msgs), msgs) from None
     if spec is not None:
         sp2._path = sp.path
     design = load_design(sp2)
@@ -160,6 +167,17 @@ def _from_spec(path: str) -> dict:
     return out
 
 
+def _check_options(R, C, pips) -> None:
+    """Bounds of --R, --C (the lung parameters') and of the number of --pip levels, before any work."""
+    from ventctl.physics.effects import PARAMS
+
+    for name, v in (("R", R), ("C", C)):
+        if v is not None:
+            PARAMS[name].check(v, f"tune --{name}")
+    if pips:
+        limits.PIP_LEVELS.check(len(pips), "tune --pip (number of levels)")
+
+
 @cli.command("tune")
 @click.argument("spec", required=False, type=click.Path(dir_okay=False))
 @click.option("--R", "R", type=float, default=None, help="Resistance, cmH2O/(L/s).")
@@ -168,8 +186,8 @@ def _from_spec(path: str) -> dict:
               help="Tuning method (default simc); mpc: the OSQP MPC instead of a PID.")
 @click.option("--peep", type=float, default=None, help="PEEP, cmH2O (default 5).")
 @click.option("--pip", "pip", type=float, multiple=True, help="PIP of the scored breaths, cmH2O (repeatable; default 15..35).")
-@click.option("--dt", type=float, default=None, help="Control period, s (default 0.03).")
-@click.option("--u0", type=float, default=None, help=f"Operating point to linearise at, % (default {U0_DEFAULT_PCT:.1f}).")
+@click.option("--dt", type=Bounded(limits.DT), default=None, help="Control period, s (default 0.03).")
+@click.option("--u0", type=click.FloatRange(0.0, 100.0), default=None, help=f"Operating point to linearise at, % (default {U0_DEFAULT_PCT:.1f}).")
 @click.option("--tau", type=float, default=None, help="Design time constant (IMC lambda, SIMC tau_c, 1/w for pole), s.")
 @click.option("--kp", type=float, default=None, help="Analyse these gains instead of tuning (%/cmH2O) ...")
 @click.option("--ki", type=float, default=None, help="... %/(cmH2O s) ...")
@@ -180,6 +198,7 @@ def tune(spec, R, C, method, peep, pip, dt, u0, tau, kp, ki, kd, as_json):
     --R/--C) and print gains, margins of the loop linearised at u0 (gain, phase, delay, disk, Ms) and
     metrics: the linear prediction and the nonlinear closed loop over the scored breaths. With
     --kp/--ki/--kd the given gains are analysed; an unstable gain set is reported as unstable."""
+    _check_options(R, C, pip)
     if method == "mpc" or (spec is not None and _needs_design(spec)):
         doc = design_doc(spec, R, C, method, peep, pip, dt)
         _print_design_doc(doc, as_json)
@@ -201,6 +220,8 @@ def tune(spec, R, C, method, peep, pip, dt, u0, tau, kp, ki, kd, as_json):
         raise VentctlError(f"every --pip must exceed PEEP ({cfg['peep']:g} cmH2O)")
     if tau is not None and not tau > 0:
         raise VentctlError(f"--tau must be > 0 s, got {tau:g}")
+    rows = len(cfg["pips"]) * (limits.GRID_CANDIDATES if cfg["method"] in ("grid", "search") else 1)
+    limits.check_batch(rows, cfg["rr"], cfg["dt"], f"tune --method {cfg['method']}", "fewer --pip levels")
     doc = tune_doc(cfg["R"], cfg["C"], cfg["method"], cfg["dt"], cfg["peep"], cfg["pips"], cfg["u0"],
                    cfg["ti"], cfg["rr"], cfg["tau"], cfg.get("gains"))
     if as_json:
