@@ -78,12 +78,16 @@ PIP_LEVELS = Bound(1, 20, "", "PIP levels per design", integer=True)
 #: breaths per PIP level in a design's closed-loop check
 BREATHS_PER_PIP = Bound(1, 100, "", "breaths simulated per PIP level", integer=True)
 #: breaths of a synthetic recording (``ventctl synth --breaths``)
-SYNTH_BREATHS = Bound(1, 2000, "", "breaths of one synthetic recording (100 min at 20/min)", integer=True)
+SYNTH_BREATHS = Bound(1, 1000, "", "breaths of one synthetic recording (50 min at 20/min)", integer=True)
 #: MPC prediction horizon, steps (beyond one breath the prediction is a different breath)
 MPC_HORIZON = Bound(1, 100, "steps", "3 s at dt 0.03 s, a whole breath", integer=True)
-#: largest batch of simulated samples (rows x steps) one command holds at once; about 100 bytes a
-#: sample across the simulation's state, output and metric arrays: 10 M samples ~ 1 GB
-MAX_BATCH_SAMPLES = 10_000_000
+#: largest batch of simulated samples (rows x steps) one command holds at once; measured peak
+#: resident memory is about 450 bytes a sample (state, outputs, targets, metric temporaries) -- the
+#: 21 x 21 grid on 7 PIP levels at dt 1 ms (9.3 M samples) peaked at 4.5 GB -- so 2 M samples ~ 1 GB
+MAX_BATCH_SAMPLES = 2_000_000
+#: controller steps (one QP solve each) of an MPC closed-loop run, rows x steps: at up to 1 ms a
+#: solve (horizon 100) about a minute
+MAX_MPC_SOLVES = 50_000
 #: candidates per batch of the search tuners (the 21 x 21 grid of ventctl.control.search)
 GRID_CANDIDATES = 441
 
@@ -93,13 +97,14 @@ def steps_per_breath(rr: float, dt: float) -> int:
     return int(round(60.0 / rr / dt))
 
 
-def check_batch(rows: int, rr: float, dt: float, what: str, remedy: str) -> None:
-    """Raise :class:`LimitError` when ``rows`` breaths at ``rr`` 1/min and ``dt`` s exceed
-    :data:`MAX_BATCH_SAMPLES`; the message says what to change (``remedy``) and the smallest dt
-    that would fit."""
-    n = rows * steps_per_breath(rr, dt)
-    if n > MAX_BATCH_SAMPLES:
-        dt_min = rows * 60.0 / rr / MAX_BATCH_SAMPLES
-        raise LimitError(f"{what}: {rows} breaths x {steps_per_breath(rr, dt)} steps (dt {dt:g} s, rr {rr:g}/min) "
-                         f"= {n / 1e6:.1f} M samples exceeds the {MAX_BATCH_SAMPLES / 1e6:g} M-sample memory bound; "
-                         f"use dt >= {dt_min:.2g} s or {remedy}")
+def check_batch(rows: int, rr: float, dt: float, what: str, remedy: str, limit: int = MAX_BATCH_SAMPLES,
+                bound: str = f"memory bound of {MAX_BATCH_SAMPLES:,} samples") -> None:
+    """Raise :class:`LimitError` when ``rows`` breaths at ``rr`` 1/min and ``dt`` s exceed ``limit``
+    samples (default :data:`MAX_BATCH_SAMPLES`); the message says the smallest dt that would fit and
+    what else to change (``remedy``)."""
+    steps = steps_per_breath(rr, dt)
+    if rows * steps > limit:
+        dt_min = rows * 60.0 / rr / limit
+        fix = f"use dt >= {dt_min:.2g} s or {remedy}" if dt_min <= DT.hi else remedy
+        raise LimitError(f"{what}: {rows} breaths x {steps} steps (dt {dt:g} s, rr {rr:g}/min) = {rows * steps:,} "
+                         f"exceeds the {bound}; {fix}")

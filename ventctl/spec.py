@@ -212,6 +212,10 @@ class DesignSpec(_Strict):
         t = self.target
         try:
             limits.check_batch(len(t.pip) * t.breaths, t.rr, self.dt, "target", "fewer target.breaths or pip levels")
+            if self.controller.type == "mpc":
+                limits.check_batch(len(t.pip) * t.breaths, t.rr, self.dt, "controller.type mpc",
+                                   "fewer target.breaths or pip levels", limits.MAX_MPC_SOLVES,
+                                   f"time bound of {limits.MAX_MPC_SOLVES:,} MPC solves")
             if self.controller.tuning is not None and self.controller.tuning.method in ("grid", "search"):
                 limits.check_batch(limits.GRID_CANDIDATES * len(t.pip), t.rr, self.dt,
                                    f"controller.tuning.method {self.controller.tuning.method}",

@@ -6,6 +6,7 @@ import click
 
 from ventctl.analysis import bode_figure, load_design, margins_table, step_figure
 from ventctl.cli.app import cli
+from ventctl.cli.fmt import num
 from ventctl.cli.options import writable_file
 from ventctl.report.html import png_bytes, write_atomic
 
@@ -19,7 +20,11 @@ def bode(spec, out) -> None:
     design = load_design(spec)
     write_atomic(out, png_bytes(bode_figure(design)))
     for row in margins_table(design):
-        click.echo(f"u_in {row['u_in']:g} %: PM {row['phase_margin_deg']} deg, GM {row['gain_margin_db']} dB, Ms {row['ms']}")
+        if row["stable"] is None:
+            click.echo(f"u_in {row['u_in']:g} %: no loop margins (not a PID loop)")
+            continue
+        click.echo(f"u_in {row['u_in']:g} %: {'stable' if row['stable'] else 'UNSTABLE'}, PM {num(row['phase_margin_deg'], 'deg')}, "
+                   f"GM {num(row['gain_margin_db'], 'dB')}, Ms {num(row['ms'])}")
     click.echo(f"wrote {out}")
 
 
@@ -31,7 +36,10 @@ def step(spec, out) -> None:
     """Closed-loop breaths of the design SPEC, with rise, overshoot and settling marked."""
     fig, breaths = step_figure(load_design(spec))
     write_atomic(out, png_bytes(fig))
+    first = {}  # the breaths of one PIP level are the same simulation: one line per level
     for b in breaths:
-        click.echo(f"PIP {b['target_pip']:g} cmH2O: rise {b['rise_time']} s, overshoot {b['overshoot']} %, "
-                   f"settling {b['settling_5']} s")
+        first.setdefault(b["target_pip"], b)
+    for pip, b in first.items():
+        click.echo(f"PIP {pip:g} cmH2O: rise {num(b['rise_time'], 's')}, overshoot {num(b['overshoot'], '%')}, "
+                   f"settling (5 %) {num(b['settling_5'], 's', none='not within the plateau')}")
     click.echo(f"wrote {out}")

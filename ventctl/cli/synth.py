@@ -55,6 +55,7 @@ def synth(R, C, peep, dt, breaths, seed, no_flow, effects, params, out, bundled)
         effect_class(e)
     cfg = SynthConfig(R=R, C=C, peep=peep, dt=dt, breaths=breaths, seed=seed, with_flow=not no_flow,
                       effects=tuple(effects), effect_params=values)
+    limits.check_batch(breaths, cfg.rr, dt, "synth", "fewer --breaths")
     try:
         replay = synthesize(cfg)
     except ValueError as e:

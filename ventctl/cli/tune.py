@@ -9,6 +9,7 @@ import numpy as np
 
 from ventctl import limits
 from ventctl.cli.app import cli
+from ventctl.cli.fmt import num
 from ventctl.cli.options import Bounded
 from ventctl.control.pid import PID
 from ventctl.control.search import Scenario, evaluate, grid_search, optimise
@@ -129,16 +130,23 @@ def _print_design_doc(doc: dict, as_json: bool) -> None:
     if as_json:
         click.echo(json.dumps(doc, allow_nan=False))
         return
-    g = doc["gains"]
-    click.echo(f"method {doc['method']} on {doc['lung']}" +
-               (f": kp {g['kp']:.4g} %/cmH2O, ki {g['ki']:.4g} %/(cmH2O s), kd {g['kd']:.4g} % s/cmH2O" if g else ""))
+    click.echo(f"method {doc['method']} on {doc['lung']}" + (f": {_gains_text(doc['gains'])}" if doc["gains"] else ""))
     for u, m in doc["margins"].items():
         if m:
-            click.echo(f"margins at u_in {u} %: {'stable' if m['stable'] else 'UNSTABLE'}, PM {m['phase_margin_deg']} deg, "
-                       f"GM {m['gain_margin_db']} dB, Ms {m['ms']}")
+            click.echo(f"margins at u_in {u} %: {'stable' if m['stable'] else 'UNSTABLE'}, PM {num(m['phase_margin_deg'], 'deg')}, "
+                       f"GM {num(m['gain_margin_db'], 'dB')}, Ms {num(m['ms'])}")
     mt = doc["metrics"]
-    click.echo(f"closed loop: {'stable' if mt['stable'] else 'UNSTABLE'}, L1 {mt['l1']} cmH2O s, overshoot {mt['overshoot']} %, "
-               f"rise {mt['rise_time']} s, ringing {mt['ring_crossings']} crossings")
+    click.echo(f"closed loop: {_closed_loop_text(mt)}")
+
+
+def _gains_text(g: dict) -> str:
+    return f"kp {num(g['kp'], '%/cmH2O', 4)}, ki {num(g['ki'], '%/(cmH2O s)', 4)}, kd {num(g['kd'], '% s/cmH2O', 4)}"
+
+
+def _closed_loop_text(mt: dict) -> str:
+    """Means over the scored breaths ('-': no breath has the metric)."""
+    return (f"{'stable' if mt['stable'] else 'UNSTABLE'}, L1 {num(mt['l1'], 'cmH2O s')}, overshoot {num(mt['overshoot'], '%')}, "
+            f"rise {num(mt['rise_time'], 's', none='- (no breath reaches 90 %)')}, ringing {num(mt['ring_crossings'], 'crossings', 2)}")
 
 
 def _from_spec(path: str) -> dict:
@@ -227,10 +235,12 @@ def tune(spec, R, C, method, peep, pip, dt, u0, tau, kp, ki, kd, as_json):
     if as_json:
         click.echo(json.dumps(doc, allow_nan=False))
         return
-    g, m, mt = doc["gains"], doc["margins"], doc["metrics"]
-    click.echo(f"method {doc['method']}: kp {g['kp']:.4g} %/cmH2O, ki {g['ki']:.4g} %/(cmH2O s), kd {g['kd']:.4g} % s/cmH2O")
-    click.echo(f"margins at u0 = {m['operating_point_pct']:g} %: {'stable' if m['stable'] else 'UNSTABLE'}, "
-               f"GM {m['gain_margin']}, PM {m['phase_margin_deg']} deg, delay margin {m['delay_margin_s']} s, "
-               f"disk margin {m['disk_margin']}, Ms {m['ms']}")
-    click.echo(f"nonlinear closed loop: {'stable' if mt['stable'] else 'UNSTABLE'}, L1 {mt['l1']} cmH2O s, "
-               f"overshoot {mt['overshoot']} %, ringing {mt['ring_crossings']} crossings, rise {mt['rise_time']} s")
+    m = doc["margins"]
+    click.echo(f"method {doc['method']}: {_gains_text(doc['gains'])}")
+    if m["stable"]:
+        click.echo(f"margins at u0 = {num(m['operating_point_pct'], '%')}: stable, GM {num(m['gain_margin'])} "
+                   f"({num(m['gain_margin_db'], 'dB')}), PM {num(m['phase_margin_deg'], 'deg')}, delay margin "
+                   f"{num(m['delay_margin_s'], 's')}, disk margin {num(m['disk_margin'])}, Ms {num(m['ms'])}")
+    else:
+        click.echo(f"margins at u0 = {num(m['operating_point_pct'], '%')}: UNSTABLE linearised loop (no stability margins)")
+    click.echo(f"nonlinear closed loop: {_closed_loop_text(doc['metrics'])}")
