@@ -24,7 +24,8 @@ try:
     main(sys.argv[1:])
 except SystemExit as e:
     code = e.code
-heavy = sorted(m for m in {heavy!r} if m in sys.modules)
+from ventctl.lazy import is_loaded
+heavy = sorted(m for m in {heavy!r} if is_loaded(m))
 cmds = sorted(m for m in sys.modules if m.startswith("ventctl.cli.") and m not in ("ventctl.cli.app", "ventctl.cli.commands"))
 print("RESULT", code, ",".join(heavy) or "-", ",".join(cmds) or "-")
 """
@@ -74,3 +75,17 @@ def test_every_registered_command_is_in_the_registry():
         importlib.import_module(module)
     assert set(cli.commands) == set(COMMANDS)
     assert cli.list_commands(click.Context(cli)) == sorted(COMMANDS)
+
+
+@pytest.mark.parametrize("argv", [
+    ["tune", "--R", "20", "--C", "20", "--dt", "5"],
+    ["evaluate", "--out", "/proc/x"],
+    ["bode", "designs/default.yaml", "--out", "nonexist/sub/b.png"],
+    ["step", "designs/default.yaml", "--out", "/proc/x/s.png"],
+    ["synth", "--R", "20", "--C", "20", "--out", "/proc/x.csv"],
+    ["diagnose", "data/quicklung_R20_C20.csv", "--report", "/proc/x"],
+], ids=lambda a: " ".join(a[:1] + a[-2:]))
+def test_bad_options_are_refused_before_any_heavy_library_loads(argv):
+    code, heavy, _ = _imports(*argv)
+    assert code == 2
+    assert not heavy & {"control", "casadi", "matplotlib", "osqp"}, heavy
