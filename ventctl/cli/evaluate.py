@@ -10,6 +10,7 @@ from rich.progress import Progress
 from rich.table import Table
 
 from ventctl.cli.app import cli
+from ventctl.cli.fmt import gains_text, num, params_text
 from ventctl.cli.options import writable_dir
 from ventctl.evaluate import evaluate as run_evaluate
 
@@ -18,13 +19,13 @@ STAGES = ("data", "lung", "open-loop test", "controller", "closed loop", "metric
 
 
 def _num(x, fmt=".3g") -> str:
-    return "-" if x is None else format(x, fmt)
+    return "-" if x is None or x != x else format(x, fmt)
 
 
 def print_evaluation(ev, console: Console, out_dir) -> None:
     """Terminal summary: identified model, open-loop test, controller, closed loop, requirements."""
     lung = ev.lung
-    params = ", ".join(f"{k} {v:.4g}" for k, v in lung["params"].items())
+    params = params_text(lung["params"])
     console.print(f"[bold]{ev.spec_name}[/bold]\nlung {lung['model']} ({lung['source']}): {params}")
     if ev.diagnosis:
         console.print(f"diagnosis: recommended effect [bold]{ev.diagnosis.get('recommended')}[/bold]")
@@ -38,7 +39,7 @@ def print_evaluation(ev, console: Console, out_dir) -> None:
                       _num(r.fit_mae, ".3f"), r.mode, _num(r.mae, ".3f"), _num(r.mae_inspiration, ".3f"))
         console.print(t)
     g = ev.controller.get("gains")
-    gains = f": kp {g['kp']:.4g}, ki {g['ki']:.4g}, kd {g['kd']:.4g}" if g else ""
+    gains = f": {gains_text(g)}" if g else ""
     console.print(f"controller {ev.controller['type']} ({ev.controller.get('method')}){gains}")
     t = Table(title="closed loop, predicted (per PIP level)", title_justify="left")
     for name in ("PIP cmH2O", "rise s", "overshoot %", "settling 5 % s", "plateau err cmH2O", "ringing", "L1 cmH2O s"):
@@ -55,7 +56,7 @@ def print_evaluation(ev, console: Console, out_dir) -> None:
                           f"pressure MAE {_num(v['pressure_mae'])} cmH2O")
     for r in ev.requirements:
         verdict = "[green]PASS[/green]" if r.passed else "[red]FAIL[/red]"
-        console.print(f"{verdict} {r.name}: {_num(r.value)} {r.unit} (limit {r.limit:g}; {r.detail})")
+        console.print(f"{verdict} {r.name}: {num(r.value, r.unit, none='missing')} (limit {num(r.limit, r.unit)}; {r.detail})")
     console.print(f"report: {out_dir}/report.html")
 
 

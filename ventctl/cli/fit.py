@@ -22,6 +22,7 @@ from rich.progress import Progress
 from rich.table import Table
 
 from ventctl.cli.app import cli
+from ventctl.cli.fmt import params_text
 from ventctl.cli.options import writable_dir
 from ventctl.io import read_replay
 from ventctl.physics.lung import LungModel
@@ -43,10 +44,6 @@ def resolve_model(model: str) -> LungModel:
 def _console() -> tuple[Console, bool]:
     tty = sys.stdout.isatty()
     return Console(width=None if tty else 160), tty
-
-
-def _params_text(params: dict) -> str:
-    return ", ".join(f"{k}={v:.4g}" for k, v in params.items())
 
 
 @cli.command("fit")
@@ -82,7 +79,7 @@ def fit_cmd(file: str, model: str, as_json: bool) -> None:
 def print_diagnosis(d, console: Console) -> None:
     """Terminal view of a diagnosis: baseline, noise floor, ranked candidates, the recommendation."""
     console.print(f"baseline {d.baseline.model.name}: MAE {d.baseline.mae:.3f} cmH2O "
-                  f"({_params_text(d.baseline.params)}); noise floor {d.noise_floor:.3f} cmH2O")
+                  f"({params_text(d.baseline.params)}); noise floor {d.noise_floor:.3f} cmH2O")
     t = Table(title="candidates (ranked)", title_justify="left")
     for c in ("effect", "MAE", "improvement", "ΔBIC", "signature", "plausible", "earns", "fitted parameters"):
         t.add_column(c, justify="left" if c in ("effect", "fitted parameters") else "right")
@@ -93,7 +90,7 @@ def print_diagnosis(d, console: Console) -> None:
         own = {n: c.fit.params[n] for n in c.fit.params if n not in d.baseline.params or n in ("R", "C")}
         t.add_row(c.effect, f"{c.mae:.3f}", f"{100 * c.improvement:+.1f} %", f"{c.delta_bic:+.0f}",
                   f"{c.signature:+.2f}", "yes" if c.plausible else "no", "yes" if c.earns else "no",
-                  _params_text(own))
+                  params_text(own))
     console.print(t)
     console.print(f"recommended: [bold]{d.recommended}[/bold]")
     console.print(d.summary())
@@ -144,7 +141,7 @@ def diagnose_cmd(file: str, model: str, add: tuple, report_dir: str | None, as_j
         return
     for a in adoptions:
         console.print(f"added {a.effect}: {a.before.model.name} MAE {a.before.mae:.3f} -> {a.after.model.name} "
-                      f"MAE {a.after.mae:.3f} cmH2O ({100 * a.improvement:+.1f} %); {_params_text(a.after.params)}")
+                      f"MAE {a.after.mae:.3f} cmH2O ({100 * a.improvement:+.1f} %); {params_text(a.after.params)}")
     print_diagnosis(d, console)
     if report_dir:
         console.print(f"report: {out['report']}")

@@ -9,7 +9,7 @@ import numpy as np
 
 from ventctl import limits
 from ventctl.cli.app import cli
-from ventctl.cli.fmt import num
+from ventctl.cli.fmt import gains_text, num
 from ventctl.cli.options import Bounded
 from ventctl.control.pid import PID
 from ventctl.control.search import Scenario, evaluate, grid_search, optimise
@@ -130,17 +130,13 @@ def _print_design_doc(doc: dict, as_json: bool) -> None:
     if as_json:
         click.echo(json.dumps(doc, allow_nan=False))
         return
-    click.echo(f"method {doc['method']} on {doc['lung']}" + (f": {_gains_text(doc['gains'])}" if doc["gains"] else ""))
+    click.echo(f"method {doc['method']} on {doc['lung']}" + (f": {gains_text(doc['gains'])}" if doc["gains"] else ""))
     for u, m in doc["margins"].items():
         if m:
             click.echo(f"margins at u_in {u} %: {'stable' if m['stable'] else 'UNSTABLE'}, PM {num(m['phase_margin_deg'], 'deg')}, "
                        f"GM {num(m['gain_margin_db'], 'dB')}, Ms {num(m['ms'])}")
     mt = doc["metrics"]
     click.echo(f"closed loop: {_closed_loop_text(mt)}")
-
-
-def _gains_text(g: dict) -> str:
-    return f"kp {num(g['kp'], '%/cmH2O', 4)}, ki {num(g['ki'], '%/(cmH2O s)', 4)}, kd {num(g['kd'], '% s/cmH2O', 4)}"
 
 
 def _closed_loop_text(mt: dict) -> str:
@@ -236,7 +232,7 @@ def tune(spec, R, C, method, peep, pip, dt, u0, tau, kp, ki, kd, as_json):
         click.echo(json.dumps(doc, allow_nan=False))
         return
     m = doc["margins"]
-    click.echo(f"method {doc['method']}: {_gains_text(doc['gains'])}")
+    click.echo(f"method {doc['method']}: {gains_text(doc['gains'])}")
     if m["stable"]:
         click.echo(f"margins at u0 = {num(m['operating_point_pct'], '%')}: stable, GM {num(m['gain_margin'])} "
                    f"({num(m['gain_margin_db'], 'dB')}), PM {num(m['phase_margin_deg'], 'deg')}, delay margin "
