@@ -4,7 +4,8 @@ the bare interpreter; ``info`` reads the file with numpy, so ``import click, ric
 
 Every contender is a fresh process, run interleaved (one of each per round) over several rounds;
 min and median wall time are reported with the load average, peak resident memory from
-``os.wait4``. Targets: ``--help`` <= 0.3 s, ``info`` <= 0.5 s.
+``os.wait4``. Targets: ``--help`` <= 0.3 s, ``info`` <= 0.5 s; and bad input refused (exit 2) in < 2 s: ``tune --dt 5``,
+``evaluate --out /proc/x``.
 
 ``python -m bench.bench_startup [TREE ...]`` prints the figures of this tree and of other source trees
 (e.g. the previous commit's checkout), all interleaved in the same run.
@@ -24,12 +25,13 @@ from bench.common import Result
 ROOT = Path(__file__).resolve().parent.parent
 #: rounds of the interleaved contenders (a fresh process each)
 ROUNDS = 7
-TARGETS_S = {"ventctl --help": 0.3, "ventctl info FILE": 0.5}
+TARGETS_S = {"ventctl --help": 0.3, "ventctl info FILE": 0.5, "ventctl tune --dt 5 (refused, exit 2)": 2.0,
+             "ventctl evaluate --out /proc/x (refused, exit 2)": 2.0}
 _CLI = "from ventctl.cli import main; main()"
 
 
 def contenders() -> dict[str, list[str]]:
-    """Name -> argv of each timed process."""
+    """Name -> argv of each timed process (a name with 'exit 2' is a refused bad input)."""
     replay = str(ROOT / "data" / "quicklung_R20_C20.csv")
     return {
         "ventctl --help": [sys.executable, "-c", _CLI, "--help"],
@@ -37,11 +39,13 @@ def contenders() -> dict[str, list[str]]:
         "python -c 'import click, rich' (floor)": [sys.executable, "-c", "import click, rich"],
         "python -c 'import click, rich, numpy' (info's floor)": [sys.executable, "-c", "import click, rich, numpy"],
         "python -c pass (interpreter)": [sys.executable, "-c", "pass"],
+        "ventctl tune --dt 5 (refused, exit 2)": [sys.executable, "-c", _CLI, "tune", "--R", "20", "--C", "20", "--dt", "5"],
+        "ventctl evaluate --out /proc/x (refused, exit 2)": [sys.executable, "-c", _CLI, "evaluate", "--out", "/proc/x"],
     }
 
 
-def _once(argv: list[str], env: dict, cwd: Path) -> tuple[float, float]:
-    """Wall time s and peak resident memory MB of one process."""
+def _once(argv: list[str], env: dict, cwd: Path, expect: int = 0) -> tuple[float, float]:
+    """Wall time s and peak resident memory MB of one process (which must exit with ``expect``)."""
     t0 = time.perf_counter()
     p = subprocess.Popen(argv, env=env, cwd=cwd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     _, status, usage = os.wait4(p.pid, 0)
@@ -49,7 +53,7 @@ def _once(argv: list[str], env: dict, cwd: Path) -> tuple[float, float]:
     p.returncode = os.waitstatus_to_exitcode(status)
     err = p.stderr.read().decode()
     p.stderr.close()
-    if p.returncode != 0:
+    if p.returncode != expect:
         raise RuntimeError(f"{' '.join(argv[3:]) or argv}: exit {p.returncode}: {err[-500:]}")
     return wall, usage.ru_maxrss / 1024.0
 
@@ -63,13 +67,16 @@ def measure(trees: tuple[Path, ...] = (ROOT,), rounds: int = ROUNDS) -> dict[str
         for name, argv in contenders().items():
             if name.startswith("ventctl") or tree == trees[0]:
                 cs[f"{name} [{tree}]" if len(trees) > 1 and name.startswith("ventctl") else name] = (argv, env, tree)
-    for argv, env, cwd in cs.values():  # warm the file-system cache once
-        _once(argv, env, cwd)
+    def once(name, argv, env, cwd):
+        return _once(argv, env, cwd, expect=2 if "exit 2" in name else 0)
+
+    for name, (argv, env, cwd) in cs.items():  # warm the file-system cache once
+        once(name, argv, env, cwd)
     times: dict[str, list[float]] = {n: [] for n in cs}
     peaks: dict[str, float] = {n: 0.0 for n in cs}
     for _ in range(rounds):
         for name, (argv, env, cwd) in cs.items():
-            wall, peak = _once(argv, env, cwd)
+            wall, peak = once(name, argv, env, cwd)
             times[name].append(wall)
             peaks[name] = max(peaks[name], peak)
     return {n: {"times": t, "min": min(t), "median": statistics.median(t), "peak_mb": peaks[n]}

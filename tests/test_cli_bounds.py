@@ -6,7 +6,6 @@ import os
 import resource
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -21,20 +20,19 @@ REPLAY = str(ROOT / "data" / "quicklung_R20_C20.csv")
 
 def _refused(argv, cwd, monkeypatch, capsys, needle):
     """Run the CLI in-process in ``cwd``: exit 2, one line on stderr naming ``needle``, nothing on
-    stdout, nothing written, within 2 s (tests/test_cli_startup.py: before any heavy library loads)."""
+    stdout, nothing written. (That it happens before any work -- no python-control, CasADi or
+    matplotlib loaded -- is checked in a fresh process by tests/test_cli_startup.py; the time it takes
+    is in bench/bench_startup.py.)"""
     monkeypatch.chdir(cwd)
     before = sorted(Path(cwd).rglob("*"))
-    t0 = time.perf_counter()
     with pytest.raises(SystemExit) as e:
         main(argv)
-    elapsed = time.perf_counter() - t0
     out, err = capsys.readouterr()
     assert e.value.code == 2, err
     assert out == ""
     assert err.count("\n") == 1 and "Traceback" not in err, err
     assert needle in err, err
     assert sorted(Path(cwd).rglob("*")) == before
-    assert elapsed < 2.0
     return err
 
 
@@ -52,6 +50,7 @@ def test_tune_refuses_a_dt_out_of_bounds(dt, tmp_path, monkeypatch, capsys):
     (["tune", "--R", "20", "--C", "20", *sum((["--pip", str(10 + i)] for i in range(21)), [])], "--pip"),
     (["tune", "--R", "20", "--C", "20", "--method", "grid", "--dt", "0.001", "--pip", "20", "--pip", "30"],
      "memory bound"),
+    (["data", "fetch", "respiraworks", "--timeout", "1e9"], "--timeout"),
     (["synth", "--R", "20", "--C", "20", "--breaths", "100000", "--out", "x.csv"], "--breaths"),
     (["synth", "--R", "20", "--C", "20", "--dt", "1e-5", "--out", "x.csv"], "--dt"),
     (["synth", "--R", "20", "--C", "20", "--dt", "0.001", "--breaths", "1000", "--out", "x.csv"], "memory bound"),

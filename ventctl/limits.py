@@ -81,6 +81,8 @@ BREATHS_PER_PIP = Bound(1, 100, "", "breaths simulated per PIP level", integer=T
 SYNTH_BREATHS = Bound(1, 1000, "", "breaths of one synthetic recording (50 min at 20/min)", integer=True)
 #: MPC prediction horizon, steps (beyond one breath the prediction is a different breath)
 MPC_HORIZON = Bound(1, 100, "steps", "3 s at dt 0.03 s, a whole breath", integer=True)
+#: seconds to wait for one download request (``ventctl data fetch --timeout``)
+REQUEST_TIMEOUT = Bound(0.1, 600.0, "s", "a stalled server is given up within 10 min")
 #: largest batch of simulated samples (rows x steps) one command holds at once; measured peak
 #: resident memory is about 450 bytes a sample (state, outputs, targets, metric temporaries) -- the
 #: 21 x 21 grid on 7 PIP levels at dt 1 ms (9.3 M samples) peaked at 4.5 GB -- so 2 M samples ~ 1 GB

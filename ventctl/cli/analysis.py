@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import click
 
-from ventctl.analysis import bode_figure, load_design, margins_table, step_figure
 from ventctl.cli.app import cli
 from ventctl.cli.fmt import num
 from ventctl.cli.options import writable_file
@@ -17,6 +16,8 @@ from ventctl.report.html import png_bytes, write_atomic
               help="PNG file.")
 def bode(spec, out) -> None:
     """Bode plot of the design SPEC's linearised plant at each operating point and of its loop."""
+    from ventctl.analysis import bode_figure, load_design, margins_table  # once the options are valid
+
     design = load_design(spec)
     write_atomic(out, png_bytes(bode_figure(design)))
     for row in margins_table(design):
@@ -34,6 +35,8 @@ def bode(spec, out) -> None:
               help="PNG file.")
 def step(spec, out) -> None:
     """Closed-loop breaths of the design SPEC, with rise, overshoot and settling marked."""
+    from ventctl.analysis import load_design, step_figure  # once the options are valid
+
     fig, breaths = step_figure(load_design(spec))
     write_atomic(out, png_bytes(fig))
     first = {}  # the breaths of one PIP level are the same simulation: one line per level

@@ -14,8 +14,9 @@ from rich.console import Console
 from rich.table import Table
 
 from ventctl import fetch as fetch_mod
+from ventctl import limits
 from ventctl.cli.app import cli
-from ventctl.cli.options import writable_dir
+from ventctl.cli.options import Bounded, writable_dir
 from ventctl.datapaths import DATA_ENV, find_data_dir, respiraworks_dir
 
 #: ``--data-dir DIR`` for any command that reads real data (default: $VENTCTL_DATA, else ../shared/data)
@@ -62,7 +63,7 @@ def list_cmd(data_dir: str | None, as_json: bool) -> None:
                    "files go to DEST/respiraworks/<folder>/.")
 @click.option("--base-url", default=fetch_mod.RESPIRAWORKS_BASE_URL, show_default=True,
               help="Base URL of the upstream software/sample-data tree (a mirror, or a local server).")
-@click.option("--timeout", type=click.FloatRange(min=0.1), default=fetch_mod.DEFAULT_TIMEOUT, show_default=True,
+@click.option("--timeout", type=Bounded(limits.REQUEST_TIMEOUT), default=fetch_mod.DEFAULT_TIMEOUT, show_default=True,
               help="Seconds to wait for each request.")
 def fetch_cmd(dataset: str, dest: str | None, base_url: str, timeout: float) -> None:
     """Download a real data set (DATASET: respiraworks) from its pinned public commit, check every file

@@ -12,7 +12,6 @@ from rich.table import Table
 from ventctl.cli.app import cli
 from ventctl.cli.fmt import gains_text, num, params_text
 from ventctl.cli.options import writable_dir
-from ventctl.evaluate import evaluate as run_evaluate
 
 #: stages of an evaluation, for the progress bar
 STAGES = ("data", "lung", "open-loop test", "controller", "closed loop", "metrics")
@@ -69,7 +68,9 @@ def evaluate(spec, out_dir, as_json) -> int:
     """Evaluate the design SPEC (default: designs/default.yaml on the bundled data): identify the
     lung, tune the controller, simulate the closed loop, compare with the data, check the
     requirements. Exit 0 when every requirement passes, 1 when one fails, 2 on bad input."""
-    from ventctl.report.evaluation import results_json, write_outputs  # matplotlib: only once the options are valid
+    # the pipeline and matplotlib only once the options are valid
+    from ventctl.evaluate import evaluate as run_evaluate
+    from ventctl.report.evaluation import results_json, write_outputs
 
     tty = sys.stdout.isatty()
     console = Console(width=None if tty else 160)
