@@ -127,7 +127,7 @@ def _largest_steps_within(rows, rr=20.0, limit=limits.MAX_BATCH_SAMPLES):
     return dt
 
 
-@pytest.mark.parametrize("case", ["tune grid", "synth", "mpc"])
+@pytest.mark.parametrize("case", ["tune grid", "synth", "mpc", "spec target"])
 def test_worst_accepted_values_complete_under_a_memory_limit(case, tmp_path):
     if case == "tune grid":
         dt = _largest_steps_within(limits.GRID_CANDIDATES)
@@ -136,6 +136,15 @@ def test_worst_accepted_values_complete_under_a_memory_limit(case, tmp_path):
         breaths = limits.MAX_BATCH_SAMPLES // limits.steps_per_breath(20.0, limits.DT.lo)
         argv = ["synth", "--R", "50", "--C", "50", "--dt", f"{limits.DT.lo:g}", "--breaths", str(breaths),
                 "--out", "s.csv"]
+    elif case == "spec target":  # the most breaths x steps a design's closed-loop check accepts
+        pips = [15 + 5 * i for i in range(6)]
+        breaths = min(int(limits.BREATHS_PER_PIP.hi),
+                      limits.MAX_BATCH_SAMPLES // (len(pips) * limits.steps_per_breath(20.0, limits.DT.lo)))
+        spec = tmp_path / "worst.yaml"
+        spec.write_text(f"name: worst\ndt: {limits.DT.lo:g}\nlung: {{params: {{R: 50, C: 50}}}}\n"
+                        f"target: {{pip: {pips}, breaths: {breaths}}}\n"
+                        f"controller: {{type: pid, gains: {{kp: 0.1, ki: 5}}}}\n")
+        argv = ["step", str(spec), "--out", "s.png"]
     else:
         rows = 2
         dt = _largest_steps_within(rows, limit=limits.MAX_MPC_SOLVES)
