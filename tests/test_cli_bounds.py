@@ -155,3 +155,21 @@ def test_worst_accepted_values_complete_under_a_memory_limit(case, tmp_path):
         argv = ["tune", str(spec), "--json"]
     p = _run_limited(argv, tmp_path)
     assert p.returncode == 0, p.stderr[-2000:]
+
+
+def test_grid_candidates_bound_is_the_search_grid():
+    from ventctl.control import search
+
+    assert limits.GRID_CANDIDATES == search.GRID_POINTS ** 2
+
+
+@pytest.mark.parametrize("bound", [limits.DT, limits.RR, limits.TI, limits.PIP_LEVELS, limits.BREATHS_PER_PIP,
+                                   limits.SYNTH_BREATHS, limits.MPC_HORIZON, limits.REQUEST_TIMEOUT])
+def test_bound_accepts_its_ends_and_refuses_beyond(bound):
+    assert bound.problem(bound.lo) is None and bound.problem(bound.hi) is None
+    step = 1 if bound.integer else bound.lo * 1e-3
+    for bad in (bound.lo - step, bound.hi + step, float("nan"), float("inf"), "x"):
+        msg = bound.problem(bad)
+        assert msg is not None and f"{bound.hi:g}" in msg
+    with pytest.raises(limits.LimitError, match="^--x: "):
+        bound.check(bound.hi * 10, "--x")
