@@ -3,31 +3,28 @@
 
 from __future__ import annotations
 
-import importlib.util
+import importlib
 import sys
 from types import ModuleType
 
 
-def lazy_module(name: str) -> ModuleType:
-    """The module ``name``, executed on its first attribute access (:class:`importlib.util.LazyLoader`).
+class _LazyModule(ModuleType):
+    """Stands for a module until an attribute is first read; then imports it (the import system's
+    own locks make that thread-safe) and takes over its namespace, so later reads are plain
+    attribute reads."""
 
-    ``control = lazy_module("control")`` at the top of a module stands for ``import control``; an
-    already imported module is returned as it is.
-    """
-    if name in sys.modules:
-        return sys.modules[name]
-    spec = importlib.util.find_spec(name)
-    if spec is None:
-        raise ModuleNotFoundError(f"No module named {name!r}", name=name)
-    loader = importlib.util.LazyLoader(spec.loader)
-    spec.loader = loader
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    loader.exec_module(module)
-    return module
+    def __getattr__(self, attr: str):
+        real = importlib.import_module(self.__name__)
+        self.__dict__.update(real.__dict__)
+        return getattr(real, attr)
+
+
+def lazy_module(name: str) -> ModuleType:
+    """``control = lazy_module("control")`` at the top of a module stands for ``import control``:
+    the module is imported when one of its attributes is first used (at once if it already is)."""
+    return sys.modules.get(name) or _LazyModule(name)
 
 
 def is_loaded(name: str) -> bool:
-    """Whether ``name`` has been imported and executed (not only registered lazily)."""
-    m = sys.modules.get(name)
-    return m is not None and not isinstance(m, importlib.util._LazyModule)
+    """Whether the module ``name`` has been imported."""
+    return name in sys.modules
