@@ -5,9 +5,6 @@ from __future__ import annotations
 import json
 
 import click
-from rich.console import Console
-from rich.table import Table
-
 from ventctl.cli.app import cli
 from ventctl.io import FORMATS, describe, read_replay
 
@@ -21,6 +18,9 @@ def _fmt(x) -> str:
 
 
 def _print_table(d: dict) -> None:
+    from rich.console import Console  # not needed for --json
+    from rich.table import Table
+
     con = Console()
     head = Table(show_header=False, title=d["path"], title_justify="left")
     head.add_column("field", style="bold")
