@@ -16,13 +16,26 @@ from pathlib import Path
 from typing import Annotated, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator, model_validator
+from pydantic import (AfterValidator, BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator,
+                      model_validator)
 
+from ventctl import limits
 from ventctl.defaults import DT_S, OPERATING_POINTS_PCT, PEEP_CMH2O, R_EXHALE_CMH2O_S_PER_L, RR_PER_MIN, TI_S
 from ventctl.errors import ModelError, SpecError
 
 PositiveFloat = Annotated[float, Field(gt=0)]
 NonNegFloat = Annotated[float, Field(ge=0)]
+
+
+def _bounded(bound: limits.Bound, kind=float):
+    """A field type checked against a :class:`ventctl.limits.Bound` (its range shown in the schema)."""
+    def check(v):
+        msg = bound.problem(v)
+        if msg is not None:
+            raise ValueError(msg)
+        return v
+
+    return Annotated[kind, Field(json_schema_extra={"minimum": bound.lo, "maximum": bound.hi}), AfterValidator(check)]
 
 
 class _Strict(BaseModel):
@@ -97,11 +110,12 @@ class TargetSpec(_Strict):
 
     peep: NonNegFloat = Field(PEEP_CMH2O, description="PEEP, cmH2O.")
     pip: list[PositiveFloat] = Field(default_factory=lambda: [25.0], description="PIP of the target breaths, cmH2O "
-                                     "(several values: one set of breaths each).")
-    ti: PositiveFloat = Field(TI_S, description="Inspiratory time, s.")
-    rr: PositiveFloat = Field(RR_PER_MIN, description="Respiratory rate, breaths/min.")
+                                     "(several values: one set of breaths each).", min_length=limits.PIP_LEVELS.lo,
+                                     max_length=limits.PIP_LEVELS.hi)
+    ti: _bounded(limits.TI) = Field(TI_S, description="Inspiratory time, s.")
+    rr: _bounded(limits.RR) = Field(RR_PER_MIN, description="Respiratory rate, breaths/min.")
     ramp: NonNegFloat = Field(0.0, description="Rise time of the target from PEEP to PIP, s.")
-    breaths: Annotated[int, Field(ge=1, le=10000)] = Field(3, description="Breaths per PIP value.")
+    breaths: _bounded(limits.BREATHS_PER_PIP, int) = Field(3, description="Breaths per PIP value.")
 
     @field_validator("pip", mode="before")
     @classmethod
@@ -162,7 +176,7 @@ class ControllerSpec(_Strict):
     feedforward: bool = Field(False, description="Feed-forward through the valve's inverse characteristic.")
     setpoint_weight: Annotated[float, Field(ge=0, le=1)] = Field(
         1.0, description="Set-point weight b of the proportional term (1: plain PID; lower: less overshoot).")
-    horizon: Annotated[int, Field(ge=1, le=500)] = Field(30, description="MPC horizon, steps.")
+    horizon: _bounded(limits.MPC_HORIZON, int) = Field(30, description="MPC horizon, steps.")
     weights: MPCWeightsSpec = Field(default_factory=MPCWeightsSpec, description="MPC stage-cost weights.")
     pressure_limit_margin: NonNegFloat = Field(5.0, description="MPC hard pressure limit above PIP, cmH2O.")
 
@@ -193,7 +207,7 @@ class DesignSpec(_Strict):
 
     name: str = Field(description="Name of the design.")
     description: str = Field("", description="Free text.")
-    dt: PositiveFloat = Field(DT_S, description="Control period, s.")
+    dt: _bounded(limits.DT) = Field(DT_S, description="Control period, s.")
     r_exhale: PositiveFloat = Field(R_EXHALE_CMH2O_S_PER_L, description="Open exhalation-limb resistance, cmH2O/(L/s).")
     lung: LungSpec
     valve: ValveSpec = Field(default_factory=ValveSpec)
@@ -208,6 +222,23 @@ class DesignSpec(_Strict):
 
     #: file the spec was read from (set by :func:`load_spec`; not part of the YAML)
     _path: str = PrivateAttr("")
+
+    @model_validator(mode="after")
+    def _bounded_work(self):
+        t = self.target
+        try:
+            limits.check_batch(len(t.pip) * t.breaths, t.rr, self.dt, "target", "fewer target.breaths or pip levels")
+            if self.controller.type == "mpc":
+                limits.check_batch(len(t.pip) * t.breaths, t.rr, self.dt, "controller.type mpc",
+                                   "fewer target.breaths or pip levels", limits.MAX_MPC_SOLVES,
+                                   f"time bound of {limits.MAX_MPC_SOLVES:,} MPC solves")
+            if self.controller.tuning is not None and self.controller.tuning.method in ("grid", "search"):
+                limits.check_batch(limits.GRID_CANDIDATES * len(t.pip), t.rr, self.dt,
+                                   f"controller.tuning.method {self.controller.tuning.method}",
+                                   "fewer target.pip levels")
+        except limits.LimitError as e:
+            raise ValueError(str(e)) from None
+        return self
 
     @property
     def path(self) -> str:

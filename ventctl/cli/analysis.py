@@ -4,20 +4,20 @@ from __future__ import annotations
 
 import click
 
-from ventctl.analysis import bode_figure, format_margins_row, load_design, margins_table, step_figure
 from ventctl.cli.app import cli
+from ventctl.cli.fmt import num
+from ventctl.cli.options import writable_file
 from ventctl.report.html import png_bytes, write_atomic
-
-
-def _num(x, fmt: str) -> str:
-    return "-" if x is None else format(x, fmt)
 
 
 @cli.command("bode")
 @click.argument("spec", type=click.Path(dir_okay=False))
-@click.option("--out", default="bode.png", show_default=True, type=click.Path(dir_okay=False), help="PNG file.")
+@click.option("--out", default="bode.png", show_default=True, type=click.Path(dir_okay=False), callback=writable_file("--out"),
+              help="PNG file.")
 def bode(spec, out) -> None:
     """Bode plot of the design SPEC's linearised plant at each operating point and of its loop."""
+    from ventctl.analysis import bode_figure, format_margins_row, load_design, margins_table  # once the options are valid
+
     design = load_design(spec)
     write_atomic(out, png_bytes(bode_figure(design)))
     for row in margins_table(design):
@@ -27,12 +27,16 @@ def bode(spec, out) -> None:
 
 @cli.command("step")
 @click.argument("spec", type=click.Path(dir_okay=False))
-@click.option("--out", default="step.png", show_default=True, type=click.Path(dir_okay=False), help="PNG file.")
+@click.option("--out", default="step.png", show_default=True, type=click.Path(dir_okay=False), callback=writable_file("--out"),
+              help="PNG file.")
 def step(spec, out) -> None:
     """Closed-loop breaths of the design SPEC, with rise, overshoot and settling marked."""
+    from ventctl.analysis import load_design, step_figure  # once the options are valid
+
     fig, closed = step_figure(load_design(spec))
     write_atomic(out, png_bytes(fig))
-    for p, s in closed.by_pip.items():
-        click.echo(f"PIP {p} cmH2O: rise {_num(s['rise_time'], '.3f')} s, overshoot {_num(s['overshoot'], '.1f')} %, "
-                   f"plateau error {_num(s['sse'], '+.2f')} cmH2O, settling (5 %) {_num(s['settling_5'], '.3f')} s")
+    for p, s in closed.by_pip.items():  # one line per PIP level
+        click.echo(f"PIP {num(p, 'cmH2O')}: rise {num(s['rise_time'], 's')}, overshoot {num(s['overshoot'], '%')}, "
+                   f"plateau error {num(s['sse'], 'cmH2O', signed=True)}, "
+                   f"settling (5 %) {num(s['settling_5'], 's', none='not within the plateau')}")
     click.echo(f"wrote {out}")

@@ -10,25 +10,26 @@ from rich.progress import Progress
 from rich.table import Table
 
 from ventctl.cli.app import cli
-from ventctl.evaluation import evaluate as run_evaluate
-from ventctl.analysis import format_margins_row, margins_table
-from ventctl.report.evaluation import results_json, verdict_text, write_outputs
+from ventctl.cli.fmt import gains_text, num, params_text
+from ventctl.cli.options import writable_dir
 
 #: stages of an evaluation, for the progress bar
 STAGES = ("data", "lung", "open-loop test", "closed loop", "metrics")
 
 
 def _num(x, fmt=".3g") -> str:
-    return "-" if x is None else format(x, fmt)
+    return "-" if x is None or x != x else format(x, fmt)
 
 
 def print_evaluation(ev, console: Console, out_dir) -> None:
     """Terminal summary: verdict, identified model, open-loop test, controller, closed loop, requirements."""
+    from ventctl.analysis import format_margins_row, margins_table
+    from ventctl.report.evaluation import verdict_text
+
     verdict = verdict_text(ev)
     console.print(f"[bold {'green' if ev.passed else 'red'}]{verdict}[/]")
     lung = ev.lung
-    units = {p.name: p.unit for p in ev.design.lung.parameters()}
-    params = ", ".join(f"{k} {v:.4g} {units.get(k, '')}".rstrip() for k, v in lung.params.items())
+    params = params_text(lung.params)
     console.print(f"[bold]{ev.spec.name}[/bold]\nlung {lung.model} ({lung.source}): {params}")
     if ev.diagnosis:
         console.print(f"diagnosis: recommended effect [bold]{ev.diagnosis.get('recommended')}[/bold]")
@@ -42,8 +43,7 @@ def print_evaluation(ev, console: Console, out_dir) -> None:
                       _num(r.fit_mae, ".3f"), r.mode, _num(r.mae, ".3f"), _num(r.mae_inspiration, ".3f"))
         console.print(t)
     info = ev.controller
-    g = info.gains
-    gains = (f": kp {g['kp']:.4g} %/cmH2O, ki {g['ki']:.4g} %/(cmH2O s), kd {g['kd']:.4g} % s/cmH2O" if g else "")
+    gains = f": {gains_text(info.gains)}" if info.gains else ""
     console.print(f"controller {info.type} ({info.method}){gains}")
     for row in margins_table(ev.design):
         console.print(format_margins_row(row))
@@ -61,19 +61,23 @@ def print_evaluation(ev, console: Console, out_dir) -> None:
                           f"pressure MAE {_num(v['pressure_mae'])} cmH2O")
     for r in ev.requirements:
         verdict = "[green]PASS[/green]" if r.passed else "[red]FAIL[/red]"
-        console.print(f"{verdict} {r.name}: {_num(r.value)} {r.unit} (limit {r.limit:g}; {r.where})")
+        console.print(f"{verdict} {r.name}: {num(r.value, r.unit, none='missing')} (limit {num(r.limit, r.unit)}; {r.where})")
     console.print(f"report: {out_dir}/report.html")
 
 
 @cli.command("evaluate")
 @click.argument("spec", required=False, type=click.Path(dir_okay=False))
 @click.option("--out", "out_dir", default="ventctl-report", show_default=True, type=click.Path(file_okay=False),
-              help="Directory for results.json, report.html and the PNG figures.")
+              callback=writable_dir("--out"), help="Directory for results.json, report.html and the PNG figures.")
 @click.option("--json", "as_json", is_flag=True, help="Print results.json on stdout and nothing else.")
 def evaluate(spec, out_dir, as_json) -> int:
     """Evaluate the design SPEC (default: designs/default.yaml on the bundled data): identify the
     lung, tune the controller, simulate the closed loop, compare with the data, check the
     requirements. Exit 0 when every requirement passes, 1 when one fails, 2 on bad input."""
+    # the pipeline and matplotlib only once the options are valid
+    from ventctl.evaluation import evaluate as run_evaluate
+    from ventctl.report.evaluation import results_json, write_outputs
+
     tty = sys.stdout.isatty()
     console = Console(width=None if tty else 160)
     if tty and not as_json:

@@ -14,7 +14,10 @@ import json
 import click
 import numpy as np
 
+from ventctl import limits
 from ventctl.cli.app import cli
+from ventctl.cli.fmt import gains_text, num
+from ventctl.cli.options import Bounded
 from ventctl.control.tuning import U0_DEFAULT_PCT
 from ventctl.defaults import DT_S, PEEP_CMH2O
 
@@ -108,28 +111,34 @@ def tune_doc(design) -> dict:
     return jsonable(doc)
 
 
-def _num(x, fmt: str) -> str:
-    return "-" if x is None else ("inf" if x == "inf" else format(x, fmt))
+def _check_options(R, C, pips) -> None:
+    """Bounds of --R, --C (the lung parameters') and of the number of --pip levels, before any work."""
+    from ventctl.physics.effects import PARAMS
+
+    for name, v in (("R", R), ("C", C)):
+        if v is not None:
+            PARAMS[name].check(v, f"tune --{name}")
+    if pips:
+        limits.PIP_LEVELS.check(len(pips), "tune --pip (number of levels)")
 
 
 def _print(doc: dict) -> None:
     g = doc["gains"]
-    click.echo(f"method {doc['method']} on {doc['lung']}" +
-               (f": kp {g['kp']:.4g} %/cmH2O, ki {g['ki']:.4g} %/(cmH2O s), kd {g['kd']:.4g} % s/cmH2O" if g else ""))
+    click.echo(f"method {doc['method']} on {doc['lung']}" + (f": {gains_text(g)}" if g else ""))
     m = doc["margins"]
     if m:
-        click.echo(f"margins at u0 = {m['operating_point_pct']:g} %: {'stable' if m['stable'] else 'UNSTABLE'}, "
-                   f"GM {_num(m['gain_margin_db'], '.1f')} dB, PM {_num(m['phase_margin_deg'], '.1f')} deg, "
-                   f"delay margin {_num(m['delay_margin_s'], '.3f')} s, disk margin {_num(m['disk_margin'], '.2f')}, "
-                   f"Ms {_num(m['ms'], '.2f')}")
+        click.echo(f"margins at u0 = {num(m['operating_point_pct'], '%')}: {'stable' if m['stable'] else 'UNSTABLE'}, "
+                   f"GM {num(m['gain_margin_db'], 'dB')}, PM {num(m['phase_margin_deg'], 'deg')}, "
+                   f"delay margin {num(m['delay_margin_s'], 's')}, disk margin {num(m['disk_margin'])}, "
+                   f"Ms {num(m['ms'])}")
     for u, om in doc["operating_points"].items():
         if om:
-            click.echo(f"  at u_in {u} %: PM {_num(om['phase_margin_deg'], '.1f')} deg, "
-                       f"GM {_num(om['gain_margin_db'], '.1f')} dB, Ms {_num(om['ms'], '.2f')}")
+            click.echo(f"  at u_in {u} %: PM {num(om['phase_margin_deg'], 'deg')}, "
+                       f"GM {num(om['gain_margin_db'], 'dB')}, Ms {num(om['ms'])}")
     mt = doc["metrics"]
-    click.echo(f"nonlinear closed loop: {'stable' if mt['stable'] else 'UNSTABLE'}, L1 {_num(mt['l1'], '.3g')} cmH2O s, "
-               f"overshoot {_num(mt['overshoot'], '.1f')} %, rise {_num(mt['rise_time'], '.3f')} s, "
-               f"plateau error {_num(mt['sse'], '+.2f')} cmH2O, ringing {_num(mt['ring_crossings'], '.1f')} crossings")
+    click.echo(f"nonlinear closed loop: {'stable' if mt['stable'] else 'UNSTABLE'}, L1 {num(mt['l1'], 'cmH2O s')}, "
+               f"overshoot {num(mt['overshoot'], '%')}, rise {num(mt['rise_time'], 's', none='- (no breath reaches 90 %)')}, "
+               f"plateau error {num(mt['sse'], 'cmH2O', signed=True)}, ringing {num(mt['ring_crossings'], 'crossings', 2)}")
 
 
 @cli.command("tune")
@@ -140,8 +149,8 @@ def _print(doc: dict) -> None:
               help="Tuning method (default simc); mpc: the OSQP MPC instead of a PID.")
 @click.option("--peep", type=float, default=None, help=f"PEEP, cmH2O (default {PEEP_CMH2O:g}).")
 @click.option("--pip", "pip", type=float, multiple=True, help="PIP of the scored breaths, cmH2O (repeatable; default 15..35).")
-@click.option("--dt", type=float, default=None, help=f"Control period, s (default {DT_S:g}).")
-@click.option("--u0", type=float, default=None, help=f"Operating point to linearise at, % (default {U0_DEFAULT_PCT:.1f}).")
+@click.option("--dt", type=Bounded(limits.DT), default=None, help=f"Control period, s (default {DT_S:g}).")
+@click.option("--u0", type=click.FloatRange(0.0, 100.0), default=None, help=f"Operating point to linearise at, % (default {U0_DEFAULT_PCT:.1f}).")
 @click.option("--tau", type=float, default=None, help="Design time constant (IMC lambda, SIMC tau_c, 1/w for pole), s.")
 @click.option("--kp", type=float, default=None, help="Analyse these gains instead of tuning (%/cmH2O) ...")
 @click.option("--ki", type=float, default=None, help="... %/(cmH2O s) ...")
@@ -155,6 +164,7 @@ def tune(spec, R, C, method, peep, pip, dt, u0, tau, kp, ki, kd, as_json):
     With --kp/--ki/--kd the given gains are analysed; an unstable gain set is reported as unstable."""
     from ventctl.design import build_design
 
+    _check_options(R, C, pip)
     gains = None
     if any(g is not None for g in (kp, ki, kd)):
         gains = {"kp": kp or 0.0, "ki": ki or 0.0, "kd": kd or 0.0}

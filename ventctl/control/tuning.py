@@ -65,17 +65,19 @@ import warnings
 
 from dataclasses import asdict, dataclass
 
-import control
 import numpy as np
 
 from ventctl.control.pid import PID
 from ventctl.defaults import DT_S, PEEP_CMH2O
 from ventctl.errors import TuningError
 from ventctl.jsonsafe import jsonable
+from ventctl.lazy import lazy_module
 from ventctl.physics.lung import SingleCompartment
 from ventctl.physics.plant import OperatingPoint, Plant
 from ventctl.physics.valve import TanhValve
 from ventctl.units import compliance_to_user
+
+control = lazy_module("control")
 
 #: default design point: the tanh valve's steepest command, % (the largest gain: conservative)
 U0_DEFAULT_PCT = TanhValve().u_mid

@@ -11,11 +11,13 @@ from __future__ import annotations
 
 import functools
 
-import casadi as ca
 import numpy as np
 
 from ventctl.sim.rk4 import MAP_THREADS, rk4_step
 from ventctl.sim.rk4 import rollout as simulate  # noqa: F401 (the fit's plain rollout)
+from ventctl.lazy import lazy_module
+
+ca = lazy_module("casadi")
 
 
 @functools.lru_cache(maxsize=64)

@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ventctl.errors import ModelError
+from ventctl.lazy import lazy_module
 from ventctl.metrics import prediction_errors
 from ventctl.physics.lung import LungModel, flow_derivative
 from ventctl.physics.valve import TanhValve, flow_sequence
@@ -44,6 +45,7 @@ from ventctl.sim.delay import shift_delay
 from ventctl.sim.plant import (HELD_MIN_TAU_SAMPLES, SampledPlant, command_phase_systems,  # noqa: F401
                                exhalation_convention, simulate_switched)
 from ventctl.sim.rk4 import MAP_THREADS  # noqa: F401
+control = lazy_module("control")
 
 
 @dataclass(frozen=True)
