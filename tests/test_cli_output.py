@@ -57,7 +57,7 @@ def test_step_prints_one_line_per_pip_level(quick_spec, tmp_path, capsys):
     lines = [ln for ln in out.splitlines() if ln.startswith("PIP ")]
     assert [ln.split()[1] for ln in lines] == ["15", "25"]  # 3 breaths each, printed once
     assert not RAW.search(out), out
-    assert all(" s, overshoot " in ln and " %, settling (5 %) " in ln for ln in lines), out
+    assert all(" s, overshoot " in ln and " %, plateau error " in ln and " cmH2O, settling (5 %) " in ln for ln in lines), out
 
 
 def test_bode_prints_margins_with_units(quick_spec, tmp_path, capsys):

@@ -18,5 +18,5 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "spec": ("ventctl.cli.spec", "YAML design specs: print the schema or its reference, or check a spec file."),
     "step": ("ventctl.cli.analysis", "Closed-loop breaths of the design SPEC, with rise, overshoot and settling marked."),
     "synth": ("ventctl.cli.synth", "Synthesise a replay: a lung (R, C) plus optional hidden effects, under per-breath random PI control with command excitation and sensor noise, written as a canonical ventctl CSV."),
-    "tune": ("ventctl.cli.tune", "Tune a PID for a single-compartment lung behind the tanh valve (SPEC: a YAML design spec, or --R/--C) and print gains, margins of the loop linearised at u0 (gain, phase, delay, disk, Ms) and metrics: the linear prediction and the nonlinear closed loop over the scored breaths."),
+    "tune": ("ventctl.cli.tune", "Tune a controller for the lung of SPEC (a YAML design spec: any lung, fitted or given, PID tunings, scheduled PID or MPC) or of a single compartment (--R/--C) behind the tanh valve, and print gains, margins of the whole plant linearised at u0 and at each operating point (gain, phase, delay, disk, Ms) and metrics: the linear prediction and the nonlinear closed loop over the scored breaths."),
 }

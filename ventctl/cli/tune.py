@@ -18,7 +18,7 @@ from ventctl import limits
 from ventctl.cli.app import cli
 from ventctl.cli.fmt import gains_text, num
 from ventctl.cli.options import Bounded
-from ventctl.control.tuning import U0_DEFAULT_PCT
+from ventctl.physics.valve import TANH_U_MID_PCT as U0_DEFAULT_PCT  # the tuning default (control.tuning), without its imports
 from ventctl.defaults import DT_S, PEEP_CMH2O
 
 METHODS = ("imc", "simc", "pole", "grid", "search")
@@ -126,13 +126,17 @@ def _print(doc: dict) -> None:
     g = doc["gains"]
     click.echo(f"method {doc['method']} on {doc['lung']}" + (f": {gains_text(g)}" if g else ""))
     m = doc["margins"]
-    if m:
-        click.echo(f"margins at u0 = {num(m['operating_point_pct'], '%')}: {'stable' if m['stable'] else 'UNSTABLE'}, "
+    if m and not m["stable"]:
+        click.echo(f"margins at u0 = {num(m['operating_point_pct'], '%')}: UNSTABLE linearised loop (no stability margins)")
+    elif m:
+        click.echo(f"margins at u0 = {num(m['operating_point_pct'], '%')}: stable, "
                    f"GM {num(m['gain_margin_db'], 'dB')}, PM {num(m['phase_margin_deg'], 'deg')}, "
                    f"delay margin {num(m['delay_margin_s'], 's')}, disk margin {num(m['disk_margin'])}, "
                    f"Ms {num(m['ms'])}")
     for u, om in doc["operating_points"].items():
-        if om:
+        if om and not om["stable"]:
+            click.echo(f"  at u_in {u} %: UNSTABLE linearised loop (no stability margins)")
+        elif om:
             click.echo(f"  at u_in {u} %: PM {num(om['phase_margin_deg'], 'deg')}, "
                        f"GM {num(om['gain_margin_db'], 'dB')}, Ms {num(om['ms'])}")
     mt = doc["metrics"]

@@ -29,12 +29,14 @@ A recording made by the closed loop therefore replays exactly in the open loop.
 
 from __future__ import annotations
 
-import control
 import numpy as np
 
 from ventctl.errors import ModelError
 from ventctl.sim.actuator import PEEP_DEFAULT_CMH2O, R_EXHALE_DEFAULT, ValveAndLimb
 from ventctl.sim.rk4 import MAP_THREADS, rk4_step, rollout
+from ventctl.lazy import lazy_module
+
+control = lazy_module("control")
 
 #: the held-flow exhalation convention is used while the fastest expiratory mode spans at least this
 #: many samples; faster modes (a circuit compliance emptying through the limb) use the continuous form

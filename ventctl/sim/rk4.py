@@ -11,10 +11,12 @@ from __future__ import annotations
 import functools
 import os
 
-import casadi as ca
 import numpy as np
 
 from ventctl.physics.lung import equations
+from ventctl.lazy import lazy_module
+
+ca = lazy_module("casadi")
 
 #: threads CasADi may use to map a rollout or a closed-loop step over the batch
 MAP_THREADS = max(1, min(8, os.cpu_count() or 1))

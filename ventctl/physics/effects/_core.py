@@ -27,11 +27,13 @@ from dataclasses import dataclass, replace
 from types import MappingProxyType
 from typing import ClassVar
 
-import casadi as ca
 import numpy as np
 
 from ventctl.errors import ModelError
 from ventctl.units import ML_PER_L
+from ventctl.lazy import lazy_module
+
+ca = lazy_module("casadi")
 
 #: internal (L/cmH2O) per user (mL/cmH2O) compliance unit
 ML = 1.0 / ML_PER_L

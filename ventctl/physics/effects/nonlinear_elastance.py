@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
-import casadi as ca
 import numpy as np
 
 from ventctl.physics.effects._core import Effect, Param
 from ventctl.units import ML_PER_L
+from ventctl.lazy import lazy_module
+
+ca = lazy_module("casadi")
 
 #: the elastance must stay above this share of E1 = 1/C over the recorded volume range (dimensionless)
 MIN_ELASTANCE_SHARE = 0.05

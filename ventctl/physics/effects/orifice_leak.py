@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
-import casadi as ca
 import numpy as np
 
 from ventctl.physics.effects._core import Effect, Param
+from ventctl.lazy import lazy_module
+
+ca = lazy_module("casadi")
 
 #: below about this gauge pressure the orifice flow is laminar (linear in P), cmH2O; it keeps the law
 #: smooth and invertible at P = 0 (√P has an infinite slope there)

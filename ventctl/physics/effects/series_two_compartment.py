@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
-import casadi as ca
 
 from ventctl.physics.effects.single_compartment import P0, R
 from ventctl.physics.effects.two_compartment import C1, C2, R2, TwoCompliances
+from ventctl.lazy import lazy_module
+
+ca = lazy_module("casadi")
 
 
 class SeriesTwoCompartment(TwoCompliances):

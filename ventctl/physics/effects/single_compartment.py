@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
-import casadi as ca
 import numpy as np
 
 from ventctl.physics.effects._core import ML, Base, Param
 from ventctl.units import ML_PER_L
+from ventctl.lazy import lazy_module
+
+ca = lazy_module("casadi")
 
 #: the base parameters every compartment structure shares
 R = Param("R", "cmH2O/(L/s)", 20.0, 0.1, 500.0, "airway resistance")

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import numpy as np
-from scipy.signal import lfilter
 
 from ventctl.physics.effects._core import Effect, Tissue
 from ventctl.physics.effects.two_compartment import C2, R2
@@ -57,5 +56,7 @@ class Viscoelastic(Effect, Tissue):
         y = np.empty_like(q)
         for b in np.unique(bidx):
             m = bidx == b
+            from scipy.signal import lfilter
+
             y[m] = lfilter([1 - a], [1, -a], q[m])
         return y

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
-import casadi as ca
 import numpy as np
 
 from ventctl.physics.effects._core import ML, Base
 from ventctl.physics.effects.single_compartment import C, P0, R, SingleCompartment
 from ventctl.physics.effects.two_compartment import C2, R2
 from ventctl.units import ML_PER_L
+from ventctl.lazy import lazy_module
+
+ca = lazy_module("casadi")
 
 #: start time constant of the Maxwell branch, s, and its compliance as a share of the fitted C
 START_TAU_S, START_C2_SHARE = 0.3, 0.3
