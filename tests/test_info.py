@@ -39,7 +39,8 @@ def test_info_json_on_every_dat(respiraworks, capsys):
             assert d["flow_source"] == "measured" and "volume" in d["columns"]
             corr[f"{f.parent.name}/{f.name}"] = d["corr_flow_dvolume_dt"]
         elif f.parent.name.startswith("2020-07-01"):
-            assert d["mode"] == "command" and d["corr_flow_dvolume_dt"] is None
+            assert d["mode"] == "flow" and d["flow_source"] == "derived from venturi dp"
+            assert d["corr_flow_dvolume_dt"] is None and "cmd_inh_valve" in d["columns"]
         else:
             assert d["flow_source"] == "derived from volume" and d["corr_flow_dvolume_dt"] is None
     assert len(corr) == 16

@@ -12,7 +12,7 @@ from hypothesis import strategies as st
 from ventctl.errors import InputFileError
 from ventctl.io import detect_format, read_replay, read_replays, write_replay
 from ventctl.io.canonical import SIGNALS
-from ventctl.io.respiraworks import COVENT_TESTS
+from ventctl.io.respiraworks import COVENT_TESTS, FLOW_VENTURI, tidal_volume_ratio, venturi_flow
 from ventctl.replay import Replay, ReplayMeta
 from ventctl.units import CMH2O_PER_KPA
 
@@ -187,11 +187,15 @@ def test_every_dat_file_reads_in_ventctl_units(respiraworks):
 
 def test_dat_folders_map_columns(respiraworks):
     cmd = read_replay(respiraworks / "2020-07-01-Control-Tests-AIR" / "covent_pc_4.dat")
-    assert cmd.mode == "command" and cmd.flow is None and cmd.volume is None
+    assert cmd.mode == "flow" and cmd.flow is not None and cmd.volume is None
+    assert cmd.meta.extra["flow_source"] == FLOW_VENTURI and "flow" in cmd.meta.extra["derived_columns"]
     assert 0 <= cmd.u_in.min() and cmd.u_in.max() <= 100 and cmd.u_in.max() > 1  # %, not a fraction
-    assert set(cmd.extra_columns) == {"dp_inhale", "dp_exhale", "cmd_exh_valve", "cmd_psol"}
+    assert set(cmd.extra_columns) == {"dp_inhale", "dp_exhale", "cmd_inh_valve", "cmd_exh_valve", "cmd_psol",
+                                      "flow_inhale", "flow_exhale"}
     raw = np.loadtxt(cmd.path, comments="#", skiprows=4)
     np.testing.assert_allclose(cmd.pressure, raw[:, 2] * CMH2O_PER_KPA)
+    np.testing.assert_allclose(cmd.extra_columns["cmd_exh_valve"], raw[:, 6])  # commands kept, 0-1
+    np.testing.assert_allclose(cmd.flow, cmd.extra_columns["flow_inhale"] - cmd.extra_columns["flow_exhale"])
 
     derived = read_replay(next((respiraworks / "2020-06-17-covent-tests-QuickLung").glob("*covent_pc_1.dat")))
     assert derived.meta.extra["flow_source"].startswith("derived")
@@ -243,3 +247,57 @@ def test_error_on_a_late_bad_line_names_that_line(tmp_path):
     with pytest.raises(InputFileError) as e:
         read_replay(tmp_path / "late.csv")
     assert e.value.line == 4322 and e.value.column == "flow" and "oops" in str(e.value)
+
+
+# ------------------------------------------------- venturi flow and units of the command files
+def test_venturi_flow_is_bernoulli():
+    # a wide port (A1 >> A2) leaves the orifice law Q = Cd A2 sqrt(2 dp / rho); the flow is odd in dp and
+    # scales with sqrt(dp)
+    dp = np.array([-400.0, -100.0, 0.0, 100.0, 400.0])  # Pa
+    q = venturi_flow(dp, port_m=1.0, choke_m=0.01, cd=1.0, rho=1.2)
+    np.testing.assert_allclose(q, np.sign(dp) * np.pi / 4 * 0.01 ** 2 * np.sqrt(2 * np.abs(dp) / 1.2) * 1000)
+    np.testing.assert_allclose(q[4] / q[3], 2.0)
+    np.testing.assert_allclose(q[:2], -q[[4, 3]])
+
+
+def _rescaled_copy(src: Path, dst: Path, columns: tuple, factor: float) -> Path:
+    lines = src.read_text().splitlines()
+    out = lines[:4]
+    for ln in lines[4:]:
+        f = ln.split()
+        for c in columns:
+            f[c] = f"{float(f[c]) * factor:.6f}"
+        out.append(" ".join(f))
+    dst.write_text("\n".join(out) + "\n")
+    return dst
+
+
+@pytest.mark.parametrize("test", [1, 4, 7])
+def test_command_files_units_are_inferred_from_the_data(respiraworks, tmp_path, test):
+    src = respiraworks / "2020-07-01-Control-Tests-AIR" / f"covent_pc_{test}.dat"
+    ref = read_replay(src)
+    assert ref.meta.extra["pressure_unit_in_file"] == "kPa" and ref.meta.extra["dp_unit_in_file"] == "cmH2O"
+    # the same file with its pressure logged in cmH2O: same replay (the name and folder did not change)
+    cm = read_replay(_rescaled_copy(src, tmp_path / f"covent_pc_{test}.dat", (2,), CMH2O_PER_KPA))
+    assert cm.meta.extra["pressure_unit_in_file"] == "cmH2O"
+    np.testing.assert_allclose(cm.pressure, ref.pressure, atol=1e-5)
+    # dp logged in kPa: below the sensor's kPa full scale, decided by the labelled tidal volume
+    (tmp_path / "kpa").mkdir()
+    kpa = read_replay(_rescaled_copy(src, tmp_path / "kpa" / f"covent_pc_{test}.dat", (3, 4), 1 / CMH2O_PER_KPA))
+    assert kpa.meta.extra["dp_unit_in_file"] == "kPa", kpa.meta.extra["dp_unit_evidence"]
+    np.testing.assert_allclose(kpa.flow, ref.flow, atol=2e-3)  # L/s (file rounding)
+
+
+@pytest.mark.parametrize("test", [1, 3, 4, 5, 7, 8])
+def test_derived_flow_gives_the_labelled_tidal_volume(respiraworks, test):
+    # the inspired volume is C_label x (plateau - PEEP) within 6 % on the tests that reach a plateau
+    r = read_replay(respiraworks / "2020-07-01-Control-Tests-AIR" / f"covent_pc_{test}.dat")
+    ratio = tidal_volume_ratio(dict(target=r.target, pressure=r.pressure, flow=r.flow, dt=r.dt), r.meta.C)
+    assert abs(ratio - 1) < 0.06, ratio
+
+
+def test_pressure_that_follows_no_unit_is_rejected(respiraworks, tmp_path):
+    src = respiraworks / "2020-07-01-Control-Tests-AIR" / "covent_pc_4.dat"
+    bad = _rescaled_copy(src, tmp_path / "covent_pc_4.dat", (2,), 3.0)  # neither cmH2O nor kPa
+    with pytest.raises(InputFileError, match="does not follow pc_setpoint"):
+        read_replay(bad)

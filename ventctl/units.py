@@ -11,6 +11,8 @@ from __future__ import annotations
 ML_PER_L = 1000.0
 #: cmH2O per kPa (1 kPa = 10.1972 cmH2O at standard gravity)
 CMH2O_PER_KPA = 10.197162
+#: pascal per cmH2O (98.0665 Pa at standard gravity)
+PA_PER_CMH2O = 98.0665
 #: seconds per minute
 S_PER_MIN = 60.0
 #: percent per unit fraction (a 0-1 valve command -> %)

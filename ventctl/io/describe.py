@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from ventctl.io.respiraworks import FLOW_SOURCE_KEY
+from ventctl.io.respiraworks import FLOW_SOURCE_KEY, FLOW_VENTURI
 from ventctl.replay import Replay
 
 #: the ``meta.extra`` keys reported as labels besides R, C, PEEP, PIP
@@ -39,7 +39,8 @@ def describe(replay: Replay) -> dict:
 
     Keys: ``format``, ``path``, ``source``, ``samples``, ``duration_s``, ``dt_s``, ``breaths``,
     ``complete_breaths``, ``columns`` (signals then extra columns), ``mode`` (``"flow"`` or
-    ``"command"``), ``flow_source`` (``"measured"``, ``"derived from volume"`` or None), ``labels``
+    ``"command"``), ``flow_source`` (``"measured"``, ``"derived from volume"``,
+    ``"derived from venturi dp"`` or None), ``labels``
     (R cmH2O/(L/s), C mL/cmH2O, PEEP and PIP cmH2O, CoVent test, RR 1/min, Ti s, Kaggle settings;
     None when unlabelled), ``ranges`` (column -> [min, max] in ventctl units; extra columns in file
     units), ``corr_flow_dvolume_dt`` (see :func:`flow_volume_correlation`) and ``meta_extra``.
@@ -53,7 +54,9 @@ def describe(replay: Replay) -> dict:
     if replay.flow is None:
         flow_source = None
     else:
-        flow_source = "derived from volume" if flow_derived(replay) else "measured"
+        src = str(replay.meta.extra.get(FLOW_SOURCE_KEY, ""))
+        flow_source = ("derived from venturi dp" if src == FLOW_VENTURI else
+                       "derived from volume" if flow_derived(replay) else "measured")
     return {
         "format": replay.format,
         "path": replay.path,
