@@ -1,0 +1,251 @@
+"""Actuators of a real ventilator: the blower-fed inhale pinch valve and the exhale pinch valve.
+
+Beside the command -> flow valves of :mod:`ventctl.physics.valve` (which ignore the circuit pressure),
+these model what RespiraWorks' ventilator does (identified from its own recordings by
+:mod:`ventctl.twin.actuators`). Commands are the firmware's 0-1 valve positions, pressure cmH2O,
+flow L/s.
+
+Inhale (blower at full power behind a pinch valve), an orifice fed from a supply pressure::
+
+    q_in = g_in(u_eff) · sqrt(max(P_supply − P, 0))
+
+Exhale (pinch valve to atmosphere), a command-dependent opening with a pressure-flow exponent n
+(0.5 = turbulent orifice, 1 = laminar)::
+
+    q_ex = g_ex(u_eff) · sign(P) · |P|^n
+
+``g(u)`` is a monotone piecewise-linear opening curve through fixed command knots (its value at the
+lowest knot is the valve's leakage when "closed"), in L/s per cmH2O^0.5 (inhale) or per cmH2O^n
+(exhale). The effective command ``u_eff`` is the command after a backlash (play) of width
+``hysteresis`` (the pinch mechanism's dead band on reversal) and a first-order lag ``tau_s`` with a
+transport delay of ``delay_steps`` samples: the opening follows the command, the pressure acts at once.
+
+:class:`VentilatorActuators` bundles both for a closed-loop driver: vectorised over a batch of
+loops, ``init(n)`` then ``step(state, u_in, u_ex, p) -> (q_in, q_ex)`` at the sample period, or the
+memoryless :meth:`VentilatorActuators.static` (commands, pressure) -> (inhale flow, exhale flow,
+exhale conductance).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.signal
+
+from ventctl.errors import ModelError
+
+#: pressure scale below which the exhale conductance q/P is taken as its limit, cmH2O
+CONDUCTANCE_P_MIN_CMH2O = 0.5
+
+
+def _monotone(name: str, knots, values):
+    k, v = np.asarray(knots, float), np.asarray(values, float)
+    if k.ndim != 1 or k.shape != v.shape or len(k) < 2 or np.any(np.diff(k) <= 0):
+        raise ModelError(f"{name}: opening knots must be strictly increasing and match the values")
+    if np.any(v < 0) or np.any(np.diff(v) < -1e-12) or not np.all(np.isfinite(v)):
+        raise ModelError(f"{name}: opening values must be finite, >= 0 and non-decreasing")
+    return k, v
+
+
+def backlash(u: np.ndarray, width: float, u0=None) -> np.ndarray:
+    """Play operator along the last axis: the output follows the input only once it has moved more
+    than ``width / 2`` away (a dead band on reversal). ``u0`` is the initial output (default the
+    first input)."""
+    u = np.asarray(u, float)
+    if width <= 0:
+        return u.copy()
+    h = width / 2
+    if u.ndim == 1:  # the common case (a recording): plain floats are ~100x faster than numpy scalars
+        y = float(u[0] if u0 is None else u0)
+        out1 = []
+        for x in u.tolist():
+            y = x - h if y < x - h else (x + h if y > x + h else y)
+            out1.append(y)
+        return np.array(out1)
+    out = np.empty_like(u)
+    y = u[..., 0].copy() if u0 is None else np.broadcast_to(np.asarray(u0, float), u.shape[:-1]).copy()
+    for k in range(u.shape[-1]):
+        y = np.clip(y, u[..., k] - h, u[..., k] + h)
+        out[..., k] = y
+    return out
+
+
+def lag(u: np.ndarray, tau_s: float, dt: float, delay_steps: int = 0) -> np.ndarray:
+    """First-order lag (exact zero-order-hold discretisation, starting at rest at the first input)
+    and a transport delay of whole samples, along the last axis."""
+    u = np.asarray(u, float)
+    if delay_steps > 0:
+        u = np.concatenate([np.repeat(u[..., :1], delay_steps, axis=-1), u[..., :-delay_steps]], axis=-1)
+    if tau_s <= 0:
+        return u.copy()
+    a = np.exp(-dt / tau_s)
+    zi = (a * u[..., :1])  # steady state at the first sample
+    y, _ = scipy.signal.lfilter([1 - a], [1, -a], u, axis=-1, zi=zi)
+    return y
+
+
+@dataclass(frozen=True)
+class _Valve:
+    knots: tuple
+    opening: tuple
+    tau_s: float = 0.0
+    delay_steps: int = 0
+    hysteresis: float = 0.0
+
+    def __post_init__(self):
+        _monotone(type(self).__name__, self.knots, self.opening)
+        if not (self.tau_s >= 0 and self.hysteresis >= 0 and self.delay_steps >= 0):
+            raise ModelError(f"{type(self).__name__}: tau_s, hysteresis and delay_steps must be >= 0")
+
+    def g(self, u) -> np.ndarray:
+        """Opening at command ``u`` (0-1), flow units per pressure unit (module docstring)."""
+        return np.interp(np.asarray(u, float), self.knots, self.opening)
+
+    def effective(self, u: np.ndarray, dt: float) -> np.ndarray:
+        """The effective command along the last axis (backlash, then delay and lag)."""
+        return lag(backlash(u, self.hysteresis), self.tau_s, dt, self.delay_steps)
+
+    def flow_sequence(self, u: np.ndarray, p: np.ndarray, dt: float) -> np.ndarray:
+        """Flow along command and pressure sequences (last axis time, sample period ``dt`` s), L/s."""
+        return self.flow(self.effective(u, dt), p)
+
+
+@dataclass(frozen=True)
+class InhalePinchValve(_Valve):
+    """Blower-fed inhale pinch valve (module docstring).
+
+    Attributes
+    ----------
+    knots : tuple of float
+        Command knots, 0-1.
+    opening : tuple of float
+        g_in at the knots, L/s/cmH2O^0.5 (non-decreasing).
+    supply_cmh2o : float
+        Blower pressure behind the valve, cmH2O.
+    tau_s, delay_steps, hysteresis : float, int, float
+        Opening lag (s), transport delay (samples), backlash width (0-1 command).
+    """
+
+    supply_cmh2o: float = 60.0
+
+    def flow(self, u_eff, p) -> np.ndarray:
+        """Static flow at an effective command ``u_eff`` (0-1) and circuit pressure ``p`` (cmH2O), L/s."""
+        return self.g(u_eff) * np.sqrt(np.maximum(self.supply_cmh2o - np.asarray(p, float), 0.0))
+
+
+@dataclass(frozen=True)
+class ExhalePinchValve(_Valve):
+    """Exhale pinch valve to atmosphere (module docstring).
+
+    Attributes
+    ----------
+    knots, opening : tuple of float
+        Command knots (0-1) and g_ex there, L/s/cmH2O^n (non-decreasing).
+    exponent : float
+        Pressure-flow exponent n (0.5 orifice .. 1 laminar).
+    tau_s, delay_steps, hysteresis : float, int, float
+        As :class:`InhalePinchValve`.
+    """
+
+    exponent: float = 0.5
+
+    def flow(self, u_eff, p) -> np.ndarray:
+        """Static flow out at an effective command ``u_eff`` (0-1) and pressure ``p`` (cmH2O), L/s."""
+        p = np.asarray(p, float)
+        return self.g(u_eff) * np.sign(p) * np.abs(p) ** self.exponent
+
+    def conductance(self, u_eff, p) -> np.ndarray:
+        """q_ex / P, L/s/cmH2O (the chord conductance; at |P| below ``CONDUCTANCE_P_MIN_CMH2O`` the
+        value there, so it stays finite for n < 1)."""
+        pa = np.maximum(np.abs(np.asarray(p, float)), CONDUCTANCE_P_MIN_CMH2O)
+        return self.g(u_eff) * pa ** (self.exponent - 1.0)
+
+
+@dataclass
+class ActuatorState:
+    """Per-loop state of :class:`VentilatorActuators`: backlash outputs, lagged commands (0-1) and
+    the delay lines (n, delay_steps) of both valves."""
+
+    play_in: np.ndarray
+    play_ex: np.ndarray
+    lag_in: np.ndarray
+    lag_ex: np.ndarray
+    line_in: np.ndarray
+    line_ex: np.ndarray
+
+
+@dataclass(frozen=True)
+class VentilatorActuators:
+    """Both valves of the ventilator, for a closed-loop driver (module docstring).
+
+    Attributes
+    ----------
+    inhale : InhalePinchValve
+    exhale : ExhalePinchValve
+    dt : float
+        Sample period the dynamics are stepped at, s.
+    """
+
+    inhale: InhalePinchValve
+    exhale: ExhalePinchValve
+    dt: float = 0.01
+
+    def static(self, u_in, u_ex, p) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Memoryless map (inhale command, exhale command 0-1, pressure cmH2O) -> (inhale flow L/s,
+        exhale flow L/s, exhale conductance L/s/cmH2O); broadcasts."""
+        return self.inhale.flow(u_in, p), self.exhale.flow(u_ex, p), self.exhale.conductance(u_ex, p)
+
+    def init(self, n: int, u_in0=0.0, u_ex0=1.0) -> ActuatorState:
+        """State of ``n`` loops at rest at commands ``u_in0``, ``u_ex0`` (0-1; scalars or shape (n,))."""
+        def f(x, d=0):
+            x = np.broadcast_to(np.asarray(x, float), (n,))
+            return np.repeat(x[:, None], d, axis=1) if d else x.copy()
+        return ActuatorState(f(u_in0), f(u_ex0), f(u_in0), f(u_ex0),
+                             f(u_in0, self.inhale.delay_steps), f(u_ex0, self.exhale.delay_steps))
+
+    def _advance(self, v: _Valve, u, play, lagged, line):
+        h = v.hysteresis / 2
+        play = np.clip(play, u - h, u + h)
+        if line.shape[1]:
+            delayed, line = line[:, 0].copy(), np.concatenate([line[:, 1:], play[:, None]], axis=1)
+        else:
+            delayed = play
+        a = np.exp(-self.dt / v.tau_s) if v.tau_s > 0 else 0.0
+        lagged = a * lagged + (1 - a) * delayed
+        return lagged, play, line
+
+    def step(self, state: ActuatorState, u_in, u_ex, p) -> tuple[np.ndarray, np.ndarray]:
+        """Advance one sample with commands ``u_in``, ``u_ex`` (0-1, shape (n,)) at pressure ``p``
+        (cmH2O); returns (inhale flow, exhale flow), L/s. Matches :meth:`_Valve.flow_sequence`."""
+        u_in, u_ex = np.asarray(u_in, float), np.asarray(u_ex, float)
+        state.lag_in, state.play_in, state.line_in = self._advance(self.inhale, u_in, state.play_in, state.lag_in,
+                                                                  state.line_in)
+        state.lag_ex, state.play_ex, state.line_ex = self._advance(self.exhale, u_ex, state.play_ex, state.lag_ex,
+                                                                  state.line_ex)
+        return self.inhale.flow(state.lag_in, p), self.exhale.flow(state.lag_ex, p)
+
+    def to_dict(self) -> dict:
+        """Plain data (YAML/JSON): parameters with units in their names."""
+        def valve(v: _Valve, extra: dict) -> dict:
+            return {"knots": [float(x) for x in v.knots], "opening": [float(x) for x in v.opening],
+                    "tau_s": float(v.tau_s), "delay_steps": int(v.delay_steps),
+                    "hysteresis": float(v.hysteresis), **extra}
+        return {"dt_s": float(self.dt),
+                "inhale": valve(self.inhale, {"supply_cmh2o": float(self.inhale.supply_cmh2o),
+                                              "opening_unit": "L/s/cmH2O^0.5"}),
+                "exhale": valve(self.exhale, {"exponent": float(self.exhale.exponent),
+                                              "opening_unit": "L/s/cmH2O^exponent"})}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "VentilatorActuators":
+        """Inverse of :meth:`to_dict`."""
+        def args(v: dict) -> dict:
+            return dict(knots=tuple(v["knots"]), opening=tuple(v["opening"]), tau_s=float(v["tau_s"]),
+                        delay_steps=int(v["delay_steps"]), hysteresis=float(v["hysteresis"]))
+        try:
+            return cls(inhale=InhalePinchValve(**args(d["inhale"]), supply_cmh2o=float(d["inhale"]["supply_cmh2o"])),
+                       exhale=ExhalePinchValve(**args(d["exhale"]), exponent=float(d["exhale"]["exponent"])),
+                       dt=float(d["dt_s"]))
+        except (KeyError, TypeError, ValueError) as e:
+            raise ModelError(f"actuator parameters incomplete or invalid: {e}") from None

@@ -1,0 +1,118 @@
+"""Figures of the twin (PNG, matplotlib Agg): actuators against the data, command reconstruction."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+#: figure resolution, dots per inch
+DPI = 90
+#: length of the time-trace windows, s
+TRACE_S = 3.0
+
+
+def _save(fig, path: Path) -> Path:
+    path = Path(path)
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=DPI, bbox_inches="tight")
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+def plot_actuators(ident, data: list, path, held_out: int = 0) -> Path:
+    """Static curves of both valves over the recorded (command, pressure, flow) samples, and the
+    flows of one recording predicted by the valves fitted without it (leave-one-test-out).
+
+    Parameters
+    ----------
+    ident : ventctl.twin.actuators.Identification
+    data : list of ventctl.twin.actuators.ValveData
+        The recordings it was identified from (same order as ``ident.cv``).
+    held_out : int
+        Index of the recording shown in the time traces.
+    """
+    from ventctl.twin.actuators import fit_valve, predict
+
+    act = ident.actuators
+    fig, ax = plt.subplots(2, 2, figsize=(12, 8))
+    u = np.concatenate([d.u_in for d in data])
+    p = np.concatenate([d.pressure for d in data])
+    q = np.concatenate([d.q_in for d in data])
+    sc = ax[0, 0].scatter(u, q, c=p, s=2, cmap="viridis", alpha=0.4, rasterized=True)
+    ug = np.linspace(0.05, 1.0, 100)
+    for pp in (5, 20, 35):
+        ax[0, 0].plot(ug, act.inhale.flow(ug, pp), lw=2, label=f"model at P = {pp} cmH2O")
+    ax[0, 0].set(xlabel="inhale command (0-1)", ylabel="inhale flow (L/s)",
+                 title=f"inhale pinch valve: supply {act.inhale.supply_cmh2o:.1f} cmH2O, "
+                       f"lag {act.inhale.tau_s * 1e3:.0f} ms + {act.inhale.delay_steps} samples")
+    ax[0, 0].legend(loc="upper left", fontsize=8)
+    fig.colorbar(sc, ax=ax[0, 0], label="pressure (cmH2O)")
+    u = np.concatenate([d.u_ex for d in data])
+    q = np.concatenate([d.q_ex for d in data])
+    sc = ax[0, 1].scatter(u, q, c=p, s=2, cmap="viridis", alpha=0.4, rasterized=True)
+    ug = np.linspace(0.05, 0.6, 100)
+    for pp in (5, 20, 35):
+        ax[0, 1].plot(ug, act.exhale.flow(ug, pp), lw=2, label=f"model at P = {pp} cmH2O")
+    ax[0, 1].set(xlabel="exhale command (0-1)", ylabel="exhale flow (L/s)",
+                 title=f"exhale pinch valve: q ∝ P^{act.exhale.exponent:.2f}, lag {act.exhale.tau_s * 1e3:.0f} ms "
+                       f"+ {act.exhale.delay_steps} samples")
+    ax[0, 1].legend(loc="upper left", fontsize=8)
+    fig.colorbar(sc, ax=ax[0, 1], label="pressure (cmH2O)")
+    d = data[held_out]
+    rest = data[:held_out] + data[held_out + 1:]
+    n = min(len(d.pressure), int(round(TRACE_S / d.dt)))
+    t = np.arange(n) * d.dt
+    name = Path(d.name).name
+    for k, a, kind in ((0, ax[1, 0], "inhale"), (1, ax[1, 1], "exhale")):
+        base = getattr(act, kind)
+        v = fit_valve(kind, rest, delays=(base.delay_steps,), hysteresis=base.hysteresis > 0,
+                      with_stderr=False).valve if rest else base
+        qm = (d.q_in, d.q_ex)[k]
+        qp = predict(v, d, kind)
+        a.plot(t, qm[:n], "k", lw=1.2, label="venturi (derived from dp)")
+        a.plot(t, qp[:n], "C1", lw=1.0,
+               label=f"valve fitted without this test (MAE {np.mean(np.abs(qp - qm)):.3f} L/s)")
+        a.set(xlabel="time (s)", ylabel=f"{kind} flow (L/s)", title=f"{name}: {kind} flow, held out")
+        a.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_reconstruction(replays: list, recs: list, path) -> Path:
+    """Recorded and reconstructed inhale and exhale commands over the first seconds of each recording.
+
+    Parameters
+    ----------
+    replays : list of Replay
+    recs : list of ventctl.control.respiraworks.Reconstruction
+    """
+    n = len(replays)
+    cols = 2 if n > 1 else 1
+    rows = int(np.ceil(n / cols))
+    fig, ax = plt.subplots(rows, cols, figsize=(6 * cols, 2.4 * rows), squeeze=False, sharex=True)
+    for i, (r, rec) in enumerate(zip(replays, recs)):
+        a = ax[i // cols, i % cols]
+        m = min(len(r), int(round(TRACE_S / r.dt)))
+        t = r.time[:m] - r.time[0]
+        a.plot(t, rec.inhale_recorded[:m], "k", lw=2.0, label="recorded inhale")
+        a.plot(t, rec.inhale[:m], "C1", lw=1.0, ls="--", label="re-run inhale")
+        a.plot(t, rec.exhale_recorded[:m], color="0.5", lw=2.0, label="recorded exhale")
+        a.plot(t, rec.exhale[:m], "C0", lw=1.0, ls="--", label="re-run exhale")
+        a.set_title(f"{Path(r.path).name}: ki {rec.ki:g}/(kPa·s), median |error| {rec.median_abs_error:.4f}",
+                    fontsize=9)
+        a.set_ylim(-0.05, 1.05)
+        if i == 0:
+            a.legend(fontsize=7, loc="upper right")
+    for a in ax[-1]:
+        a.set_xlabel("time (s)")
+    for j in range(n, rows * cols):
+        ax[j // cols, j % cols].axis("off")
+    fig.tight_layout()
+    return _save(fig, path)
