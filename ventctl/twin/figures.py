@@ -26,21 +26,21 @@ def _save(fig, path: Path) -> Path:
     return path
 
 
-def plot_actuators(ident, data: list, path, held_out: int = 0) -> Path:
+def plot_actuators(act, data: list, path, held_out: int = 0) -> Path:
     """Static curves of both valves over the recorded (command, pressure, flow) samples, and the
     flows of one recording predicted by the valves fitted without it (leave-one-test-out).
 
     Parameters
     ----------
-    ident : ventctl.twin.actuators.Identification
+    act : ventctl.physics.actuators.VentilatorActuators
+        The valves identified on all of ``data``.
     data : list of ventctl.twin.actuators.ValveData
-        The recordings it was identified from (same order as ``ident.cv``).
+        The recordings they were identified from.
     held_out : int
         Index of the recording shown in the time traces.
     """
     from ventctl.twin.actuators import fit_valve, predict
 
-    act = ident.actuators
     fig, ax = plt.subplots(2, 2, figsize=(12, 8))
     u = np.concatenate([d.u_in for d in data])
     p = np.concatenate([d.pressure for d in data])

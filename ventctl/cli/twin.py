@@ -1,0 +1,71 @@
+"""``ventctl twin fit``: a twin of a real ventilator from its own logs (lungs + actuators + the
+recorded controller), written as YAML.
+
+JSON contract (``--json``): the twin file's content (``ventctl_twin``, ``units``, ``controller`` with
+``reconstruction`` per file, ``actuators`` with ``identification`` incl. ``cross_validation``,
+``lungs``) plus ``out`` (the path written) and ``figures`` (paths, when ``--figures``).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import click
+
+from ventctl.cli.app import cli
+from ventctl.io import read_replay
+
+
+@cli.group("twin")
+def twin_group() -> None:
+    """A twin of a real ventilator: identified lungs, actuators and the recorded controller."""
+
+
+@twin_group.command("fit")
+@click.argument("files", nargs=-1, required=True, type=click.Path(dir_okay=False))
+@click.option("--out", "out", required=True, type=click.Path(dir_okay=False), help="Twin YAML file to write.")
+@click.option("--lung-breaths", default=3, show_default=True, type=click.IntRange(min=1),
+              help="Breaths of each recording its lung is identified from (the rest are left for scoring).")
+@click.option("--figures", "fig_dir", type=click.Path(file_okay=False),
+              help="Directory (existing) for actuators.png and reconstruction.png.")
+@click.option("--no-cv", is_flag=True, help="Skip the actuators' leave-one-test-out cross-validation.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout and nothing else.")
+def twin_fit(files, out, lung_breaths, fig_dir, no_cv, as_json) -> None:
+    """Identify a twin from RespiraWorks Control-Tests recordings (commands + venturi dps).
+
+    Units: pressure cmH2O, flow L/s, commands 0-1, R cmH2O/(L/s), C mL/cmH2O."""
+    from ventctl.twin.model import TwinError, check_output_path, fit_twin, write_twin
+
+    out_path = check_output_path(out)
+    if fig_dir is not None and not Path(fig_dir).is_dir():
+        raise TwinError(f"{fig_dir}: --figures directory does not exist")
+    replays = [read_replay(f) for f in files]  # every input read (and checked) before the long work
+    say = (lambda s: None) if as_json or not sys.stderr.isatty() else (lambda s: click.echo(s, err=True))
+    twin = fit_twin(replays, lung_breaths=lung_breaths, cross_validate=not no_cv, progress=say)
+    figures = []
+    if fig_dir is not None:
+        from ventctl.control.respiraworks import reconstruct_commands
+        from ventctl.twin.actuators import ValveData
+        from ventctl.twin.figures import plot_actuators, plot_reconstruction
+
+        figures.append(str(plot_actuators(twin.actuators, [ValveData.from_replay(r) for r in replays],
+                                          Path(fig_dir) / "actuators.png")))
+        figures.append(str(plot_reconstruction(replays, [reconstruct_commands(r) for r in replays],
+                                               Path(fig_dir) / "reconstruction.png")))
+    write_twin(twin, out_path)
+    if as_json:
+        click.echo(json.dumps({**twin.to_dict(), "out": str(out_path), "figures": figures}, allow_nan=False))
+        return
+    click.echo(f"wrote {out_path}: {len(twin.lungs)} lungs, actuators, the RespiraWorks PI controller")
+    for e, rec in zip(twin.lungs, twin.reconstruction):
+        p = ", ".join(f"{k}={v:.4g}" for k, v in e.model.params.items())
+        c = e.labels.get("C")
+        click.echo(f"  {Path(e.file).name}: {e.model.name} ({p}; C label {c}), MAE {e.mae:.3f} cmH2O; "
+                   f"command reconstruction median |error| {rec['inhale_median_abs_error']:.4f}")
+    for row in twin.identification.get("cross_validation", []):
+        click.echo(f"  actuators, {Path(row['name']).name} held out: inhale MAE {row['inhale_mae']:.3f}, "
+                   f"exhale MAE {row['exhale_mae']:.3f}, net MAE {row['net_mae']:.3f} L/s")
+    for f in figures:
+        click.echo(f"  figure {f}")

@@ -1,0 +1,278 @@
+"""A twin of a real ventilator from its own logs: identified lungs + identified actuators + the
+recorded controller, and its YAML file (``ventctl twin fit``).
+
+- **Lungs** (one per recording: each CoVent test is another QuickLung setting): the
+  single-compartment model plus the effect :func:`ventctl.identify.diagnose.diagnose` recommends
+  (unless its fit carries warnings, e.g. a parameter on its bound: the note says so), fitted
+  flow-driven (the venturi flow) on the recording's first ``lung_breaths`` breaths, so the later
+  breaths stay unseen for the closed-loop scoring of phase 2.
+- **Actuators** (:mod:`ventctl.twin.actuators`): both pinch valves pooled over all recordings, with
+  standard errors and leave-one-test-out cross-validation.
+- **Controller** (:mod:`ventctl.control.respiraworks`): the firmware's PI law, ki scheduled from each
+  recording's PIP/PEEP, and how well it reconstructs the recorded commands.
+
+The YAML (``ventctl_twin: 1``) holds every number in named units; :func:`load_twin` reads it back.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from ventctl.control.respiraworks import (BLOWER_MAPPING, KI_MAX, KI_MIN, KI_OFFSET_CMH2O, KP_PER_KPA,
+                                          LOOP_PERIOD_S, RespiraWorksPI, ValveMapping, reconstruct_commands)
+from ventctl.errors import VentctlError
+from ventctl.jsonsafe import jsonable
+from ventctl.physics.actuators import VentilatorActuators
+from ventctl.physics.lung import LungModel
+from ventctl.replay import Replay
+
+#: version of the twin file layout
+TWIN_FORMAT = 1
+#: breaths of each recording the lung is identified from (the rest are for scoring)
+LUNG_BREATHS_DEFAULT = 3
+#: the firmware the controller was checked against
+FIRMWARE = ("RespiraWorks/Ventilator 8c17f209 (2020-07-01), controller/lib/core/controller.cpp "
+            "Controller::Run, controller/lib/pid/pid.cpp PID::Compute")
+
+
+class TwinError(VentctlError):
+    """A twin that cannot be built or read (inputs without commands, a bad twin file or path)."""
+
+
+@dataclass(frozen=True)
+class LungEntry:
+    """The lung identified for one recording.
+
+    Attributes
+    ----------
+    file : str
+    model : LungModel
+        Fitted model (base + the recommended effect, if any), parameters in user units.
+    labels : dict
+        The recording's labelled R (cmH2O/(L/s)), C (mL/cmH2O), PIP and PEEP (cmH2O) (None if absent).
+    mae : float
+        Fit MAE on the fitted breaths, cmH2O.
+    breaths_fitted : int
+    diagnosis : str
+        diagnose's one-sentence recommendation.
+    pip, peep : float
+        Set-point levels the controller runs at, cmH2O.
+    """
+
+    file: str
+    model: LungModel
+    labels: dict
+    mae: float
+    breaths_fitted: int
+    diagnosis: str
+    pip: float
+    peep: float
+
+    def controller(self, dt: float = LOOP_PERIOD_S) -> RespiraWorksPI:
+        """The recorded controller at this recording's settings."""
+        return RespiraWorksPI.for_settings(self.pip, self.peep, dt=dt)
+
+
+@dataclass(frozen=True)
+class Twin:
+    """Lungs, actuators, controller (module docstring). ``identification`` and ``reconstruction`` are
+    the evidence (plain data) written beside the model."""
+
+    lungs: list
+    actuators: VentilatorActuators
+    mapping: ValveMapping = BLOWER_MAPPING
+    identification: dict = field(default_factory=dict)
+    reconstruction: list = field(default_factory=list)
+
+    def lung(self, file_or_test) -> LungEntry:
+        """The lung of a recording, by file name (or its base name) or CoVent test number."""
+        for e in self.lungs:
+            if str(file_or_test) in (e.file, Path(e.file).name, str(e.labels.get("covent_test"))):
+                return e
+        raise TwinError(f"the twin has no lung for {file_or_test!r}; it has "
+                        f"{', '.join(Path(e.file).name for e in self.lungs)}")
+
+    def to_dict(self) -> dict:
+        return jsonable({
+            "ventctl_twin": TWIN_FORMAT,
+            "units": {"pressure": "cmH2O", "flow": "L/s", "R": "cmH2O/(L/s)", "C": "mL/cmH2O", "commands": "0-1",
+                      "kp": "1/kPa", "ki": "1/(kPa s)"},
+            "controller": {"type": "respiraworks_pi", "firmware": FIRMWARE, "kp_per_kpa": KP_PER_KPA,
+                           "ki_schedule": {"offset_cmh2o": KI_OFFSET_CMH2O, "min": KI_MIN, "max": KI_MAX},
+                           "loop_period_s": LOOP_PERIOD_S,
+                           "mapping": {"inhale_offset": self.mapping.inhale_offset,
+                                       "exhale_open": self.mapping.exhale_open,
+                                       "exhale_slope": self.mapping.exhale_slope},
+                           "reconstruction": self.reconstruction},
+            "actuators": {**self.actuators.to_dict(), "identification": self.identification},
+            "lungs": [{"file": e.file, "labels": e.labels, "model": e.model.name,
+                       "params": {k: float(v) for k, v in e.model.params.items()}, "mae_cmh2o": e.mae,
+                       "breaths_fitted": e.breaths_fitted, "diagnosis": e.diagnosis,
+                       "pip_cmh2o": e.pip, "peep_cmh2o": e.peep} for e in self.lungs],
+        })
+
+
+def head(replay: Replay, n_breaths: int) -> Replay:
+    """The replay up to the end of its ``n_breaths``-th complete breath (the partial breath before the
+    first onset, if any, included)."""
+    complete = replay.complete_breaths()
+    if not complete:
+        return replay
+    stop = complete[min(n_breaths, len(complete)) - 1].stop
+    cut = {c: getattr(replay, c)[:stop] for c in ("time", "pressure", "flow", "volume", "target", "u_in", "u_out",
+                                                  "breath_id") if getattr(replay, c) is not None}
+    return replay.with_(extra_columns={k: v[:stop] for k, v in replay.extra_columns.items()}, **cut)
+
+
+def _settings(replay: Replay) -> tuple[float, float]:
+    m = replay.meta
+    if m.PIP is not None and m.PEEP is not None:
+        return float(m.PIP), float(m.PEEP)
+    return float(np.max(replay.target)), float(np.min(replay.target))
+
+
+def identify_lung(replay: Replay, lung_breaths: int = LUNG_BREATHS_DEFAULT) -> LungEntry:
+    """Diagnose and fit the lung of one recording on its first ``lung_breaths`` breaths."""
+    from ventctl.identify.diagnose import diagnose
+
+    part = head(replay, lung_breaths)
+    d = diagnose(part)
+    best = d.best
+    note = d.summary()
+    res = d.baseline
+    if best is not None and best.fit is not None:
+        if best.fit.warnings:  # e.g. a parameter on its bound: the effect is not adopted
+            note += f" Not adopted: {'; '.join(best.fit.warnings)}"
+        else:
+            res = best.fit
+    pip, peep = _settings(replay)
+    m = replay.meta
+    labels = {"R": m.R, "C": m.C, "PIP": m.PIP, "PEEP": m.PEEP, "covent_test": m.extra.get("covent_test")}
+    return LungEntry(file=replay.path, model=res.model, labels=labels, mae=float(res.mae),
+                     breaths_fitted=min(lung_breaths, len(replay.complete_breaths())), diagnosis=note,
+                     pip=pip, peep=peep)
+
+
+def _check_inputs(replays) -> None:
+    for r in replays:
+        missing = [c for c in ("cmd_inh_valve", "cmd_exh_valve", "flow_inhale", "flow_exhale")
+                   if c not in r.extra_columns]
+        if missing or r.target is None:
+            raise TwinError(f"{r.path or 'replay'}: a twin needs the recorded valve commands, the venturi flows and "
+                            f"the set point (missing: {', '.join(missing) or 'pc_setpoint'}); valid inputs are "
+                            "RespiraWorks Control-Tests .dat files (columns dp_inhale dp_exhale cmd_inh_valve ...)")
+
+
+def fit_twin(replays, *, lung_breaths: int = LUNG_BREATHS_DEFAULT, cross_validate: bool = True,
+             progress=None) -> Twin:
+    """Build a twin from recordings that carry the valve commands (module docstring).
+
+    Parameters
+    ----------
+    replays : list of Replay
+    lung_breaths : int
+        Breaths of each recording its lung is identified from.
+    cross_validate : bool
+        Run the actuators' leave-one-test-out folds.
+    progress : callable, optional
+        Called with a short text after each stage.
+
+    Raises
+    ------
+    TwinError
+        A recording without commands, venturi flows or set point (checked before any fitting).
+    """
+    from ventctl.twin.actuators import identify_actuators
+
+    replays = list(replays)
+    if not replays:
+        raise TwinError("a twin needs at least one recording")
+    if lung_breaths < 1:
+        raise TwinError(f"lung_breaths must be >= 1, got {lung_breaths}")
+    _check_inputs(replays)
+    say = progress or (lambda s: None)
+    recs = []
+    for r in replays:
+        rec = reconstruct_commands(r)
+        recs.append({"file": r.path, **rec.to_dict()})
+    say("controller reconstructed")
+    ident = identify_actuators(replays, cross_validate=cross_validate)
+    say("actuators identified")
+    lungs = []
+    for r in replays:
+        lungs.append(identify_lung(r, lung_breaths))
+        say(f"lung of {Path(r.path).name} identified")
+    ident_d = ident.to_dict()
+    ident_d.pop("model")
+    return Twin(lungs=lungs, actuators=ident.actuators, identification=ident_d, reconstruction=recs)
+
+
+def check_output_path(path) -> Path:
+    """The output path, checked before any work: a ``.yaml``/``.yml`` file in an existing, writable
+    directory (not a directory itself)."""
+    p = Path(path)
+    if p.suffix.lower() not in (".yaml", ".yml"):
+        raise TwinError(f"{p}: the twin file must end in .yaml or .yml")
+    if p.is_dir():
+        raise TwinError(f"{p}: is a directory; give a file name such as {p / 'twin.yaml'}")
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise TwinError(f"{p}: directory {parent} does not exist")
+    if not os.access(parent, os.W_OK):
+        raise TwinError(f"{p}: directory {parent} is not writable")
+    return p
+
+
+def write_twin(twin: Twin, path) -> Path:
+    """Write the twin as YAML atomically (a temporary file in the same directory, then renamed)."""
+    p = check_output_path(path)
+    text = yaml.safe_dump(twin.to_dict(), sort_keys=False, width=120, allow_unicode=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent if str(p.parent) else ".")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, p)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return p
+
+
+def load_twin(path) -> Twin:
+    """Read a twin YAML written by :func:`write_twin`.
+
+    Raises
+    ------
+    TwinError
+        Not a file, not YAML, not a ventctl twin, or an invalid field (naming it).
+    """
+    p = Path(path)
+    try:
+        d = yaml.safe_load(p.read_text())
+    except OSError as e:
+        raise TwinError(f"{p}: cannot read the twin file ({e.strerror})") from None
+    except yaml.YAMLError as e:
+        raise TwinError(f"{p}: not YAML ({str(e).splitlines()[0]})") from None
+    if not isinstance(d, dict) or d.get("ventctl_twin") != TWIN_FORMAT:
+        raise TwinError(f"{p}: not a ventctl twin file (expected 'ventctl_twin: {TWIN_FORMAT}' at the top)")
+    try:
+        act = VentilatorActuators.from_dict(d["actuators"])
+        mp = d["controller"]["mapping"]
+        mapping = ValveMapping(float(mp["inhale_offset"]), float(mp["exhale_open"]), float(mp["exhale_slope"]))
+        lungs = [LungEntry(file=e["file"], model=LungModel.from_chain(e["model"], e["params"]), labels=e["labels"],
+                           mae=float(e["mae_cmh2o"]), breaths_fitted=int(e["breaths_fitted"]),
+                           diagnosis=str(e["diagnosis"]), pip=float(e["pip_cmh2o"]), peep=float(e["peep_cmh2o"]))
+                 for e in d["lungs"]]
+    except VentctlError as e:
+        raise TwinError(f"{p}: {e}") from None
+    except (KeyError, TypeError, ValueError) as e:
+        raise TwinError(f"{p}: missing or invalid field {e}") from None
+    return Twin(lungs=lungs, actuators=act, mapping=mapping, identification=d["actuators"].get("identification", {}),
+                reconstruction=d["controller"].get("reconstruction", []))
