@@ -136,13 +136,12 @@ class RespiraWorksPI:
         return cls(ki=float(ki) if ki.ndim == 0 else ki, **kw)
 
     def init(self, n: int, integral0=None) -> RespiraWorksState:
-        """State for ``n`` loops, after a reset (``integral0`` None) or, to join a running recording,
-        with the integrator sum (0-1) given; then the first step integrates."""
+        """State for ``n`` loops after a reset, or, to join a running loop, with the integrator sum
+        ``integral0`` (0-1) it had *after* the first step's integration (the first step then adds none,
+        like the first call after a reset)."""
         z = np.zeros(n)
-        if integral0 is None:
-            return RespiraWorksState(integral=z.copy(), fresh=np.ones(n, bool), inhale=z.copy(), exhale=np.ones(n))
-        s = np.clip(np.broadcast_to(np.asarray(integral0, float), (n,)).copy(), 0.0, 1.0)
-        return RespiraWorksState(integral=s, fresh=np.zeros(n, bool), inhale=z.copy(), exhale=np.ones(n))
+        s = z.copy() if integral0 is None else np.clip(np.broadcast_to(np.asarray(integral0, float), (n,)), 0.0, 1.0)
+        return RespiraWorksState(integral=s.copy(), fresh=np.ones(n, bool), inhale=z.copy(), exhale=np.ones(n))
 
     def step(self, state: RespiraWorksState, r: np.ndarray, y: np.ndarray, active: np.ndarray) -> np.ndarray:
         """One loop for every controller; updates ``state`` and returns the inhale command, % (0-100).
@@ -236,7 +235,6 @@ def reconstruct_commands(replay, controller: RespiraWorksPI | None = None) -> Re
     r, y = replay.target, replay.pressure
     e0 = (r[0] - y[0]) / CMH2O_PER_KPA
     state = ctl.init(1, integral0=ctl.mapping.output_from_inhale(rec_in[0]) - ctl.kp * e0)
-    state.fresh[:] = True  # sample 0 is the one S0 was taken from: no integration on it
     on = np.ones(1, bool)
     inh, exh = np.empty(len(r)), np.empty(len(r))
     for k in range(len(r)):

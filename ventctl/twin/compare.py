@@ -11,9 +11,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from ventctl.errors import VentctlError
 from ventctl.jsonsafe import jsonable
 from ventctl.metrics import replay_metrics
+from ventctl.twin.model import TwinError
 
 #: the per-breath metrics compared, and the name each has in the comparison (ventctl.metrics name)
 COMPARED = {"overshoot": "overshoot", "rise_time": "rise_time", "ring_crossings": "ring_crossings",
@@ -51,19 +51,19 @@ def compare_breaths(replay, predicted_pressure, *, score_from: int = 0) -> dict:
 
     Raises
     ------
-    VentctlError
+    TwinError
         A prediction of the wrong length or not finite, or no complete breath to score.
     """
     pred = np.asarray(predicted_pressure, float)
     if pred.shape != (len(replay),):
-        raise VentctlError(f"predicted pressure has {pred.shape} samples, the recording {len(replay)}")
+        raise TwinError(f"predicted pressure has {pred.shape} samples, the recording {len(replay)}")
     if not np.all(np.isfinite(pred)):
-        raise VentctlError("predicted pressure is not finite (a diverged simulation?)")
+        raise TwinError("predicted pressure is not finite (a diverged simulation?)")
     rec = replay_metrics(replay)
     prd = replay_metrics(replay.with_(pressure=pred))
     keep = rec.onset >= score_from
     if not keep.any():
-        raise VentctlError(f"no complete breath starts at or after sample {score_from} "
+        raise TwinError(f"no complete breath starts at or after sample {score_from} "
                            f"(onsets {rec.onset.tolist()})")
     breaths = []
     for i in np.flatnonzero(keep):
