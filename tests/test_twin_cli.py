@@ -51,13 +51,17 @@ def test_recording_without_commands_is_rejected(respiraworks, tmp_path, capsys):
 def test_twin_fit_writes_a_twin_that_loads_back(respiraworks, tmp_path, capsys):
     files = [str(respiraworks / CONTROL / f"covent_pc_{n}.dat") for n in (4, 7)]
     out = tmp_path / "twin.yaml"
+    figs = tmp_path / "figs"
+    figs.mkdir()
     code, o, err = run(capsys, "twin", "fit", *files, "--out", str(out), "--no-cv", "--lung-breaths", "2",
-                       "--json")
+                       "--figures", str(figs), "--json")
     assert code == 0, err
     d = json.loads(o)
     assert d["out"] == str(out) and d["ventctl_twin"] == 1
     twin = load_twin(out)
-    assert len(twin.lungs) == 2 and [p.name for p in tmp_path.iterdir()] == ["twin.yaml"]
+    assert len(twin.lungs) == 2 and sorted(p.name for p in tmp_path.iterdir()) == ["figs", "twin.yaml"]
+    assert sorted(p.name for p in figs.iterdir()) == ["actuators.png", "reconstruction.png"]
+    assert all(p.stat().st_size > 10_000 for p in figs.iterdir())
     for e, rec in zip(twin.lungs, twin.reconstruction):
         c_label = e.labels["C"]
         # the compliance the lung model reaches from the airway (C, or C + C2 for a two-compartment one)
