@@ -7,7 +7,7 @@ from hypothesis import strategies as st
 
 from ventctl.errors import FitError, ModelError
 from ventctl.physics.actuators import (ExhalePinchValve, InhalePinchValve, VentilatorActuators, backlash, lag)
-from ventctl.twin.actuators import ValveData, fit_valve, identify_actuators, predict
+from ventctl.twin.actuators import ValveData, fit_valve, identify_actuators
 
 DT = 0.01
 INHALE = InhalePinchValve(knots=(0.05, 0.5, 1.0), opening=(0.01, 0.08, 0.2), supply_cmh2o=50.0, tau_s=0.02,

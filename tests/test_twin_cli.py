@@ -107,7 +107,8 @@ def test_an_offset_prediction_shows_as_pressure_and_peep_error(rec4):
 def test_a_delayed_prediction_keeps_its_rise_time_and_scoring_skips_early_breaths(rec4):
     onset1 = int(compare_breaths(rec4, rec4.pressure)["breaths"][1]["onset_s"] / rec4.dt)
     late = compare_breaths(rec4, rec4.pressure, score_from=onset1)
-    assert late["summary"]["n_breaths_scored"] == compare_breaths(rec4, rec4.pressure)["summary"]["n_breaths_scored"] - 1
+    every = compare_breaths(rec4, rec4.pressure)["summary"]["n_breaths_scored"]
+    assert late["summary"]["n_breaths_scored"] == every - 1
     shifted = np.r_[np.full(3, rec4.pressure[0]), rec4.pressure[:-3]]  # 3 samples late
     s = compare_breaths(rec4, shifted)["summary"]
     assert s["rise_time_error_samples"] < 1.0  # a delay moves the rise, it does not stretch it

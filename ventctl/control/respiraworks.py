@@ -198,7 +198,8 @@ class Reconstruction:
                 "exhale_median_abs_error": self.median_abs_error_exhale}
 
 
-def _settings(replay) -> tuple[float, float]:
+def replay_settings(replay) -> tuple[float, float]:
+    """(PIP, PEEP) a recording ran at, cmH2O: its labels, else its set point's range."""
     m = replay.meta
     if m.PIP is not None and m.PEEP is not None:
         return float(m.PIP), float(m.PEEP)
@@ -230,7 +231,7 @@ def reconstruct_commands(replay, controller: RespiraWorksPI | None = None) -> Re
     if replay.target is None or "cmd_inh_valve" not in cols or "cmd_exh_valve" not in cols:
         raise ControllerSettingsError(f"{replay.path or 'replay'}: command reconstruction needs the set point and the "
                                       "recorded cmd_inh_valve / cmd_exh_valve columns (RespiraWorks Control-Tests)")
-    ctl = controller or RespiraWorksPI.for_settings(*_settings(replay), dt=replay.dt)
+    ctl = controller or RespiraWorksPI.for_settings(*replay_settings(replay), dt=replay.dt)
     rec_in, rec_ex = np.asarray(cols["cmd_inh_valve"], float), np.asarray(cols["cmd_exh_valve"], float)
     r, y = replay.target, replay.pressure
     e0 = (r[0] - y[0]) / CMH2O_PER_KPA

@@ -217,14 +217,15 @@ def read(path: str | os.PathLike, text: str | None = None) -> Replay:
     ``meta.extra["flow_source"]`` says so. In the actuator-command set the units of pressure and dp
     are inferred from the data, the flow is derived from the venturi dps (module docstring),
     ``cmd_inh_valve`` becomes ``u_in`` (%), and the raw columns are kept as extra columns in their
-    file units (commands 0-1) beside the derived ``flow_inhale``/``flow_exhale`` (L/s). The CoVent test number in the file name gives the labelled R, C, PEEP, PIP (RR and Ti
-    go to ``meta.extra``).
+    file units (commands 0-1) beside the derived ``flow_inhale``/``flow_exhale`` (L/s). The CoVent
+    test number in the file name gives the labelled R, C, PEEP, PIP (RR and Ti go to ``meta.extra``).
 
     Raises
     ------
     InputFileError
-        An unknown column set (naming the columns found and the known sets), and every check of
-        the other formats (time, finite numbers, u_in range, ...).
+        An unknown column set (naming the columns found and the known sets), a command outside
+        [0, 1], a pressure that follows the set point in neither cmH2O nor kPa, and every check of
+        the other formats (time, finite numbers, ...).
     """
     p = os.fspath(path)
     text = _table.read_text(p) if text is None else text

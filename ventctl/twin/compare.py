@@ -70,7 +70,8 @@ def compare_breaths(replay, predicted_pressure, *, score_from: int = 0) -> dict:
         breaths.append({"onset_s": float(rec.onset[i] * replay.dt),
                         "recorded": {k: rec.values[m][i] for k, m in COMPARED.items()},
                         "predicted": {k: prd.values[m][i] for k, m in COMPARED.items()}})
-    d = {k: np.asarray(prd.values[m], float)[keep] - np.asarray(rec.values[m], float)[keep] for k, m in COMPARED.items()}
+    d = {k: np.asarray(prd.values[m], float)[keep] - np.asarray(rec.values[m], float)[keep]
+         for k, m in COMPARED.items()}
     rt_err = _nanmean_abs(d["rise_time"])
     summary = {"pressure_mae": float(np.mean(np.abs(pred - replay.pressure)[score_from:])),
                "overshoot_error_pts": _nanmean_abs(d["overshoot"]),

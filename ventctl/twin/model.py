@@ -21,11 +21,11 @@ import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import yaml
 
 from ventctl.control.respiraworks import (BLOWER_MAPPING, KI_MAX, KI_MIN, KI_OFFSET_CMH2O, KP_PER_KPA,
-                                          LOOP_PERIOD_S, RespiraWorksPI, ValveMapping, reconstruct_commands)
+                                          LOOP_PERIOD_S, RespiraWorksPI, ValveMapping, reconstruct_commands,
+                                          replay_settings)
 from ventctl.errors import VentctlError
 from ventctl.jsonsafe import jsonable
 from ventctl.physics.actuators import VentilatorActuators
@@ -130,13 +130,6 @@ def head(replay: Replay, n_breaths: int) -> Replay:
     return replay.with_(extra_columns={k: v[:stop] for k, v in replay.extra_columns.items()}, **cut)
 
 
-def _settings(replay: Replay) -> tuple[float, float]:
-    m = replay.meta
-    if m.PIP is not None and m.PEEP is not None:
-        return float(m.PIP), float(m.PEEP)
-    return float(np.max(replay.target)), float(np.min(replay.target))
-
-
 def identify_lung(replay: Replay, lung_breaths: int = LUNG_BREATHS_DEFAULT) -> LungEntry:
     """Diagnose and fit the lung of one recording on its first ``lung_breaths`` breaths."""
     from ventctl.identify.diagnose import diagnose
@@ -151,7 +144,7 @@ def identify_lung(replay: Replay, lung_breaths: int = LUNG_BREATHS_DEFAULT) -> L
             note += f" Not adopted: {'; '.join(best.fit.warnings)}"
         else:
             res = best.fit
-    pip, peep = _settings(replay)
+    pip, peep = replay_settings(replay)
     m = replay.meta
     labels = {"R": m.R, "C": m.C, "PIP": m.PIP, "PEEP": m.PEEP, "covent_test": m.extra.get("covent_test")}
     return LungEntry(file=replay.path, model=res.model, labels=labels, mae=float(res.mae),
