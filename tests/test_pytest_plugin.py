@@ -213,6 +213,16 @@ def test_inert_without_opt_in_naming_convention_slow_mark_and_bad_specs(pytester
                      r"'imx' is not one of imc, simc", res.stdout.str())
     assert "Traceback" not in res.stdout.str()
 
+    # a design that cannot be evaluated (its data file is missing): every item fails with the one-line reason
+    (pytester.path / "tuned.design.yaml").write_text(design + "data: [recordings/missing.csv]\n")
+    res = run("-q", "--junitxml=missing.xml")
+    assert res.ret == pytest.ExitCode.TESTS_FAILED
+    res.assert_outcomes(passed=1, failed=1 + len(REQUIREMENTS))
+    fails = [v[1] for k, v in _outcomes(pytester.path / "missing.xml").items() if v[0] == "failed"]
+    assert len(fails) == 1 + len(REQUIREMENTS) and all("evaluation of tuned.design.yaml failed" in f
+                                                        and "missing.csv" in f for f in fails)
+    assert "Traceback" not in res.stdout.str()
+
     # a report directory that cannot be one
     (pytester.path / "afile").write_text("")
     res = run("--ventctl-report", "afile")

@@ -25,6 +25,7 @@ in an environment with ventctl installed.
 
 from __future__ import annotations
 
+import glob
 import os
 import time
 from pathlib import Path
@@ -112,7 +113,8 @@ def _designs_by_ini(config: pytest.Config) -> frozenset:
         base = config.inipath.parent if config.inipath else config.rootpath
         found = set()
         for pattern in config.getini(INI_DESIGNS):
-            found.update(p.resolve() for p in base.glob(pattern) if p.is_file())
+            found.update(Path(p).resolve() for p in glob.glob(os.path.join(base, pattern), recursive=True)
+                         if os.path.isfile(p))
         config.stash[_GLOBBED] = frozenset(found)
     return config.stash[_GLOBBED]
 
@@ -184,12 +186,12 @@ class DesignItem(_DesignItemBase):
 
     def runtest(self):
         ev = self._evaluation()
-        from ventctl.testing.asserts import _get
+        from ventctl.testing.asserts import part_of
 
-        closed = _get(ev, "closed_loop")
-        if not _get(closed, "stable", True):
+        closed = part_of(ev, "closed_loop")
+        if not part_of(closed, "stable", True):
             raise DesignFailure(f"design {ev.spec_name!r} ({self.path.name}): the simulated closed loop is unstable "
-                                f"(peak pressure {_get(closed, 'max_pressure', float('nan')):.4g} cmH2O)\n"
+                                f"(peak pressure {part_of(closed, 'max_pressure', float('nan')):.4g} cmH2O)\n"
                                 f"  full report  {self.config.stash[_CACHE].report_hint(self.path)}")
 
 
@@ -246,7 +248,8 @@ class DesignCache:
 
     def get(self, path: Path):
         """``(evaluation, seconds)`` of a spec: seconds is the evaluation's duration when this call ran
-        it, None when it came from the cache. A failed evaluation fails every call with its error."""
+        it, None when it came from the cache. A failed evaluation fails every call with its error (a
+        user's error as :class:`DesignFailure`, one line; anything else as raised)."""
         key = Path(path).resolve()
         if key not in self._results:
             from ventctl.errors import VentctlError
@@ -261,14 +264,17 @@ class DesignCache:
 
                     write_outputs(ev, d)
             except (VentctlError, OSError) as e:
-                self._results[key] = (None, f"{type(e).__name__}: {e}" if isinstance(e, OSError) else str(e))
-                raise DesignFailure(f"evaluation of {Path(path).name} failed: {self._results[key][1]}") from None
-            self._results[key] = (ev, None)
-            return ev, time.perf_counter() - t0
-        ev, error = self._results[key]
-        if ev is None:
-            raise DesignFailure(f"evaluation of {Path(path).name} failed: {error}")
-        return ev, None
+                why = f"{type(e).__name__}: {e}" if isinstance(e, OSError) else str(e)
+                self._results[key] = DesignFailure(f"evaluation of {Path(path).name} failed: {why}")
+            except Exception as e:
+                self._results[key] = e
+            else:
+                self._results[key] = ev
+                return ev, time.perf_counter() - t0
+        found = self._results[key]
+        if isinstance(found, BaseException):
+            raise found
+        return found, None
 
 
 # ------------------------------------------------------------------------------------ reporting

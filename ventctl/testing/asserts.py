@@ -21,7 +21,7 @@ BREATH_METRIC_UNITS = {"overshoot": "%", "rise_time": "s", "settling_5": "s", "r
                        "l1": "cmH2O*s"}
 
 
-def _get(obj, name, default=None):
+def part_of(obj, name, default=None):
     """``obj[name]`` for a mapping, ``obj.name`` otherwise (the evaluation's parts may be either)."""
     if obj is None:
         return default
@@ -46,7 +46,7 @@ def _case_text(case) -> str:
 
 
 def _breath_text(i: int, b, n: int, peep) -> str:
-    pip = _get(b, "target_pip", _get(b, "pip"))
+    pip = part_of(b, "target_pip", part_of(b, "pip"))
     parts = [f"#{i + 1} of {n}"]
     if pip is not None:
         parts.append(f"target PIP {pip:g} cmH2O")
@@ -72,12 +72,12 @@ def deciding_case(evaluation, req) -> dict:
     if evaluation is None or ("breath" in out or "operating_point" in out):
         return out
     value = req.value
-    closed = _get(evaluation, "closed_loop")
-    breaths = list(_get(closed, "per_breath", None) or [])
+    closed = part_of(evaluation, "closed_loop")
+    breaths = list(part_of(closed, "per_breath", None) or [])
     if req.name in BREATH_METRICS and breaths:
         key = BREATH_METRICS[req.name]
-        vals = [_get(b, key) for b in breaths]
-        peep = _get(breaths[0], "peep")
+        vals = [part_of(b, key) for b in breaths]
+        peep = part_of(breaths[0], "peep")
         if value is None:
             i = next((j for j, v in enumerate(vals) if v is None), None)
             if i is not None:
@@ -94,26 +94,26 @@ def deciding_case(evaluation, req) -> dict:
                 out["breath"] = _breath_text(i, breaths[i], len(breaths), peep)
     elif req.name in MARGIN_METRICS:
         key = MARGIN_METRICS[req.name]
-        ops = list(_get(evaluation, "operating_points", None) or [])
-        rows = [(o, _get(o, "margins")) for o in ops]
+        ops = list(part_of(evaluation, "operating_points", None) or [])
+        rows = [(o, part_of(o, "margins")) for o in ops]
         if value is None:
-            bad = next(((o, m) for o, m in rows if not m or not _get(m, "stable") or _get(m, key) is None), None)
+            bad = next(((o, m) for o, m in rows if not m or not part_of(m, "stable") or part_of(m, key) is None), None)
             if bad is not None:
                 o, m = bad
-                why = _get(o, "note") or ("closed loop unstable" if m and not _get(m, "stable") else f"no {key}")
-                out["operating_point"] = f"u_in {_get(o, 'u_in'):g} %: {why}"
+                why = part_of(o, "note") or ("closed loop unstable" if m and not part_of(m, "stable") else f"no {key}")
+                out["operating_point"] = f"u_in {part_of(o, 'u_in'):g} %: {why}"
         else:
-            cand = [(abs(_get(m, key) - value), o) for o, m in rows if m and _get(m, key) is not None]
+            cand = [(abs(part_of(m, key) - value), o) for o, m in rows if m and part_of(m, key) is not None]
             if cand:
                 o = min(cand, key=lambda c: c[0])[1]
-                p = _get(o, "linearised_at_pressure")
-                out["operating_point"] = f"u_in {_get(o, 'u_in'):g} %" + (
+                p = part_of(o, "linearised_at_pressure")
+                out["operating_point"] = f"u_in {part_of(o, 'u_in'):g} %" + (
                     f", linearised at {p:g} cmH2O" if p is not None else "")
     elif req.name == "max_open_loop_mae" and "replay" not in out:
-        rows = [r for r in (_get(evaluation, "open_loop", None) or []) if _get(r, "mae") is not None]
+        rows = [r for r in (part_of(evaluation, "open_loop", None) or []) if part_of(r, "mae") is not None]
         if rows:
-            r = min(rows, key=lambda r: abs(_get(r, "mae") - (value or 0.0)))
-            out["replay"] = f"{_get(r, 'name')} ({_get(r, 'mode')}-driven, {_get(r, 'breaths')} breaths)"
+            r = min(rows, key=lambda r: abs(part_of(r, "mae") - (value or 0.0)))
+            out["replay"] = f"{part_of(r, 'name')} ({part_of(r, 'mode')}-driven, {part_of(r, 'breaths')} breaths)"
     return out
 
 
@@ -124,7 +124,7 @@ def describe_requirement(req, evaluation=None, report: str | Path | None = None)
     verdict = "PASSED" if req.passed else "FAILED"
     head = f"requirement {req.name} {verdict}"
     if evaluation is not None:
-        name, path = _get(evaluation, "spec_name"), _get(evaluation, "spec_path")
+        name, path = part_of(evaluation, "spec_name"), part_of(evaluation, "spec_path")
         head += f" for design {name!r}" + (f" ({path})" if path else "")
     rows = [("measured", _num(req.value, req.unit) + (f"  ({req.detail})" if req.detail else "")),
             ("limit", f"{'<=' if upper else '>='} {req.limit:g} {req.unit}".rstrip())]
@@ -165,13 +165,13 @@ def assert_requirements(evaluation, names=None, report: str | Path | None = None
     AssertionError
         Naming each failed requirement with its measured value, limit, unit and deciding case.
     """
-    reqs = list(_get(evaluation, "requirements", None) or [])
+    reqs = list(part_of(evaluation, "requirements", None) or [])
     if names is not None:
         names = list(names)
         by_name = {r.name: r for r in reqs}
         missing = [n for n in names if n not in by_name]
         if missing:
-            raise AssertionError(f"design {_get(evaluation, 'spec_name')!r}: requirement(s) {', '.join(missing)} "
+            raise AssertionError(f"design {part_of(evaluation, 'spec_name')!r}: requirement(s) {', '.join(missing)} "
                                  f"not checked; the evaluation checked: {', '.join(by_name) or 'none'}")
         reqs = [by_name[n] for n in names]
     failed = [r for r in reqs if not r.passed]
