@@ -185,12 +185,12 @@ class DesignItem(_DesignItemBase):
     """The design itself: its evaluation runs and its simulated closed loop is stable."""
 
     def runtest(self):
-        ev = self._evaluation()
-        from ventctl.testing.asserts import part_of
+        from ventctl.testing.asserts import design_name, part_of
 
+        ev = self._evaluation()
         closed = part_of(ev, "closed_loop")
         if not part_of(closed, "stable", True):
-            raise DesignFailure(f"design {ev.spec_name!r} ({self.path.name}): the simulated closed loop is unstable "
+            raise DesignFailure(f"design {design_name(ev)[0]!r} ({self.path.name}): the simulated closed loop is unstable "
                                 f"(peak pressure {part_of(closed, 'max_pressure', float('nan')):.4g} cmH2O)\n"
                                 f"  full report  {self.config.stash[_CACHE].report_hint(self.path)}")
 
@@ -199,12 +199,12 @@ class RequirementItem(_DesignItemBase):
     """One requirement of the design, checked on the design's (cached) evaluation."""
 
     def runtest(self):
-        from ventctl.testing.asserts import describe_requirement
+        from ventctl.testing.asserts import describe_requirement, design_name
 
         ev = self._evaluation()
         req = next((r for r in ev.requirements if r.name == self.name), None)
         if req is None:
-            raise DesignFailure(f"design {ev.spec_name!r} ({self.path.name}): the evaluation checked no requirement "
+            raise DesignFailure(f"design {design_name(ev)[0]!r} ({self.path.name}): the evaluation checked no requirement "
                                 f"{self.name!r} (checked: {', '.join(r.name for r in ev.requirements) or 'none'})")
         if not req.passed:
             raise DesignFailure(describe_requirement(req, ev, self.config.stash[_CACHE].report_hint(self.path)))

@@ -36,18 +36,10 @@ def _num(v, unit: str = "") -> str:
     return f"{v:.4g} {unit}".rstrip() if isinstance(v, (int, float)) else f"{v} {unit}".rstrip()
 
 
-def _case_text(case) -> str:
-    """A breath / operating point given by the evaluation (string, mapping, number) as text."""
-    if isinstance(case, dict):
-        return ", ".join(f"{k} {_num(v) if isinstance(v, (int, float)) else v}" for k, v in case.items())
-    if isinstance(case, (list, tuple)):
-        return ", ".join(_case_text(c) for c in case)
-    return f"#{case}" if isinstance(case, int) else str(case)
-
-
-def _breath_text(i: int, b, n: int, peep) -> str:
-    pip = part_of(b, "target_pip", part_of(b, "pip"))
-    parts = [f"#{i + 1} of {n}"]
+def _breath_text(i: int, b, n: int, peep, pip=None) -> str:
+    """``#3 of 6, target PIP 25 cmH2O, PEEP 5 cmH2O`` for breath index ``i`` (0-based row)."""
+    pip = pip if pip is not None else part_of(b, "target_pip", part_of(b, "pip"))
+    parts = [f"#{i + 1} of {n}" if n else f"#{i + 1}"]
     if pip is not None:
         parts.append(f"target PIP {pip:g} cmH2O")
     if peep is not None:
@@ -55,29 +47,57 @@ def _breath_text(i: int, b, n: int, peep) -> str:
     return ", ".join(parts)
 
 
-def deciding_case(evaluation, req) -> dict:
-    """The breath, operating point or replay that decided a requirement.
+def _op_text(u_in, ops) -> str:
+    """``u_in 40 %, linearised at 15 cmH2O`` (the pressure when the evaluation gives it)."""
+    row = next((o for o in ops if part_of(o, "u_in") == u_in), None)
+    p = part_of(row, "linearised_at_pressure")
+    if p is None:
+        p = part_of(part_of(row, "plant"), "pressure")
+    return f"u_in {u_in:g} %" + (f", linearised at {p:.3g} cmH2O" if isinstance(p, (int, float)) else "")
 
-    Takes ``req.breath`` / ``req.operating_point`` when the evaluation names them; otherwise finds
-    the case in the evaluation: the worst predicted breath (the one whose metric is the requirement's
-    value; for a missing value the first breath without the metric), the operating point with the
-    lowest margin, the replay with the worst open-loop MAE. Returns a dict with any of ``breath``,
-    ``operating_point``, ``replay`` (text).
+
+def design_name(evaluation) -> tuple[str | None, str | None]:
+    """``(name, spec path)`` of the evaluated design."""
+    spec = part_of(evaluation, "spec")
+    return (part_of(evaluation, "spec_name", part_of(spec, "name")),
+            part_of(evaluation, "spec_path", part_of(spec, "path")) or None)
+
+
+def deciding_case(evaluation, req) -> dict:
+    """The breath, operating point or replay that decided a requirement, as text.
+
+    A requirement that names them (``req.breath``: row of the closed-loop batch, ``req.pip``,
+    ``req.operating_point``: u_in %, ``req.replay``) is taken at its word. For one that does not,
+    the case is found in the evaluation: the worst predicted breath (the one whose metric is the
+    requirement's value; for a missing value the first breath without the metric), the operating
+    point with the lowest margin, the replay with the worst open-loop MAE. Returns a dict with any of
+    ``breath``, ``operating_point``, ``replay``.
     """
     out = {}
-    for key in ("breath", "operating_point", "replay"):
-        given = getattr(req, key, None)
-        if given is not None:
-            out[key] = _case_text(given)
-    if evaluation is None or ("breath" in out or "operating_point" in out):
-        return out
-    value = req.value
     closed = part_of(evaluation, "closed_loop")
     breaths = list(part_of(closed, "per_breath", None) or [])
+    ops = list(part_of(evaluation, "operating_points", None) or [])
+    peep = part_of(breaths[0], "peep") if breaths else None
+    if any(hasattr(req, k) for k in ("breath", "operating_point", "replay")):
+        i, u, replay = (getattr(req, k, None) for k in ("breath", "operating_point", "replay"))
+        if isinstance(i, int):
+            b = breaths[i] if 0 <= i < len(breaths) else None
+            out["breath"] = _breath_text(i, b, len(breaths), peep, getattr(req, "pip", None))
+        elif i is not None:
+            out["breath"] = str(i)
+        if isinstance(u, (int, float)):
+            out["operating_point"] = _op_text(u, ops)
+        elif u is not None:
+            out["operating_point"] = str(u)
+        if replay is not None:
+            out["replay"] = str(replay)
+        return out
+    if evaluation is None:
+        return out
+    value = req.value
     if req.name in BREATH_METRICS and breaths:
         key = BREATH_METRICS[req.name]
         vals = [part_of(b, key) for b in breaths]
-        peep = part_of(breaths[0], "peep")
         if value is None:
             i = next((j for j, v in enumerate(vals) if v is None), None)
             if i is not None:
@@ -94,7 +114,6 @@ def deciding_case(evaluation, req) -> dict:
                 out["breath"] = _breath_text(i, breaths[i], len(breaths), peep)
     elif req.name in MARGIN_METRICS:
         key = MARGIN_METRICS[req.name]
-        ops = list(part_of(evaluation, "operating_points", None) or [])
         rows = [(o, part_of(o, "margins")) for o in ops]
         if value is None:
             bad = next(((o, m) for o, m in rows if not m or not part_of(m, "stable") or part_of(m, key) is None), None)
@@ -105,10 +124,7 @@ def deciding_case(evaluation, req) -> dict:
         else:
             cand = [(abs(part_of(m, key) - value), o) for o, m in rows if m and part_of(m, key) is not None]
             if cand:
-                o = min(cand, key=lambda c: c[0])[1]
-                p = part_of(o, "linearised_at_pressure")
-                out["operating_point"] = f"u_in {part_of(o, 'u_in'):g} %" + (
-                    f", linearised at {p:g} cmH2O" if p is not None else "")
+                out["operating_point"] = _op_text(part_of(min(cand, key=lambda c: c[0])[1], "u_in"), ops)
     elif req.name == "max_open_loop_mae" and "replay" not in out:
         rows = [r for r in (part_of(evaluation, "open_loop", None) or []) if part_of(r, "mae") is not None]
         if rows:
@@ -124,7 +140,7 @@ def describe_requirement(req, evaluation=None, report: str | Path | None = None)
     verdict = "PASSED" if req.passed else "FAILED"
     head = f"requirement {req.name} {verdict}"
     if evaluation is not None:
-        name, path = part_of(evaluation, "spec_name"), part_of(evaluation, "spec_path")
+        name, path = design_name(evaluation)
         head += f" for design {name!r}" + (f" ({path})" if path else "")
     rows = [("measured", _num(req.value, req.unit) + (f"  ({req.detail})" if req.detail else "")),
             ("limit", f"{'<=' if upper else '>='} {req.limit:g} {req.unit}".rstrip())]
@@ -171,7 +187,7 @@ def assert_requirements(evaluation, names=None, report: str | Path | None = None
         by_name = {r.name: r for r in reqs}
         missing = [n for n in names if n not in by_name]
         if missing:
-            raise AssertionError(f"design {part_of(evaluation, 'spec_name')!r}: requirement(s) {', '.join(missing)} "
+            raise AssertionError(f"design {design_name(evaluation)[0]!r}: requirement(s) {', '.join(missing)} "
                                  f"not checked; the evaluation checked: {', '.join(by_name) or 'none'}")
         reqs = [by_name[n] for n in names]
     failed = [r for r in reqs if not r.passed]
