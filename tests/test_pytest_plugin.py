@@ -137,8 +137,8 @@ def test_example_project_fails_on_the_failing_requirement_and_writes_reports(pro
     good, bad = _design_keys(results, PASSING), _design_keys(results, FAILING)
     assert set(good) == set(bad) == {"evaluate", *REQUIREMENTS}
     assert all(v[0] == "passed" for v in good.values())
-    assert {k for k, v in bad.items() if v[0] == "failed"} == {"max_overshoot_pct"}
-    assert sum(v[0] == "failed" for v in results.values()) == 1  # the hand-written tests pass
+    assert {k for k, v in bad.items() if v[0] == "failed"} == {"max_overshoot_pct", "min_phase_margin_deg"}
+    assert sum(v[0] == "failed" for v in results.values()) == 2  # the hand-written tests pass
     # every design evaluated once, shared by its items and the ventctl_design fixture
     assert sum(v[2] is not None for v in good.values()) == 1 and sum(v[2] is not None for v in bad.values()) == 1
     assert "ventctl: 2 evaluation(s) of 2 design(s)" in out
@@ -151,11 +151,12 @@ def test_example_project_fails_on_the_failing_requirement_and_writes_reports(pro
     pass_json = json.loads((reports / "designs/gentle/results.json").read_text())
     assert fail_json["passed"] is False and pass_json["passed"] is True
     req = next(r for r in fail_json["requirements"] if r["name"] == "max_overshoot_pct")
-    # more integral gain on the same lung: more overshoot
+    # twice the proportional gain on the same lung: more overshoot
     over = [b["overshoot"] for b in fail_json["closed_loop"]["per_breath"]]
-    assert max(over) > next(r for r in pass_json["requirements"] if r["name"] == "max_overshoot_pct")["value"]
+    assert max(over) > max(b["overshoot"] for b in pass_json["closed_loop"]["per_breath"])
 
-    # the message: requirement, value and limit with the unit, the deciding breath, where the report is
+    # the messages: requirement, value and limit with the unit, the deciding breath / operating point,
+    # where the report is
     msg = bad["max_overshoot_pct"][1]
     worst = int(np.argmax(over))
     pip = fail_json["closed_loop"]["per_breath"][worst]["target_pip"]
@@ -164,6 +165,9 @@ def test_example_project_fails_on_the_failing_requirement_and_writes_reports(pro
     assert f"limit        <= {req['limit']:g} %" in msg
     assert f"breath       #{worst + 1} of {len(over)}, target PIP {pip:g} cmH2O" in msg
     assert str(reports / "designs/aggressive/report.html") in msg
+    pm = bad["min_phase_margin_deg"][1]
+    assert "requirement min_phase_margin_deg FAILED" in pm and "limit            >= 45 deg" in pm
+    assert "no value" in pm and re.search(r"operating point  u_in 40 %", pm)
     assert msg in out and "Traceback" not in out
 
 
@@ -195,7 +199,7 @@ def test_inert_without_opt_in_naming_convention_slow_mark_and_bad_specs(pytester
     pytester.makepyfile(test_plain="def test_plain():\n    assert 1 + 1 == 2\n")
     (pytester.path / "designs").mkdir()
     (pytester.path / "designs" / "plain.yaml").write_text(design)  # no ini option: not collected
-    searched = design.replace("gains: {kp: 0.5, ki: 3.0}", "tuning: {method: search, operating_point: 40}")
+    searched = design.replace("gains: {kp: 0.5, ki: 5.0}", "tuning: {method: search, operating_point: 40}")
     assert searched != design
     (pytester.path / "tuned.design.yaml").write_text(searched)
     res = run("--collect-only", "-q", "-m", "slow")
@@ -206,7 +210,7 @@ def test_inert_without_opt_in_naming_convention_slow_mark_and_bad_specs(pytester
     assert [ln for ln in res.stdout.lines if "::" in ln] == ["test_plain.py::test_plain"]
 
     # a spec that is not valid: one line naming file, line, field and what would be valid
-    (pytester.path / "tuned.design.yaml").write_text(design.replace("gains: {kp: 0.5, ki: 3.0}", "tuning: {method: imx}"))
+    (pytester.path / "tuned.design.yaml").write_text(design.replace("gains: {kp: 0.5, ki: 5.0}", "tuning: {method: imx}"))
     res = run("-q")
     assert res.ret == pytest.ExitCode.INTERRUPTED
     assert re.search(r"ventctl design spec not valid: \S*tuned\.design\.yaml:5: controller\.tuning\.method: "
@@ -299,12 +303,12 @@ def test_assert_requirements_names_the_failed_requirement(tmp_path):
 
     (tmp_path / "a.yaml").write_text(FILES[FAILING])
     ev = evaluate(load_spec(tmp_path / "a.yaml"))
-    assert_requirements(ev, ["max_rise_time_s", "min_phase_margin_deg"])
+    assert_requirements(ev, ["max_rise_time_s"])
     with pytest.raises(AssertionError) as e:
         assert_requirements(ev, report=tmp_path / "r" / "report.html")
     msg = str(e.value)
     req = next(r for r in ev.requirements if r.name == "max_overshoot_pct")
-    assert msg.startswith("1 of 3 requirement(s) failed")
-    assert f"{req.value:.4g} %" in msg and "<= 10 %" in msg and "breath" in msg and "report.html" in msg
+    assert msg.startswith("2 of 3 requirement(s) failed")
+    assert f"{req.value:.4g} %" in msg and "<= 20 %" in msg and "breath" in msg and "report.html" in msg
     with pytest.raises(AssertionError, match="not checked"):
         assert_requirements(ev, ["max_settling_time_s"])

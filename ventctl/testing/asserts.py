@@ -119,7 +119,7 @@ def deciding_case(evaluation, req) -> dict:
             bad = next(((o, m) for o, m in rows if not m or not part_of(m, "stable") or part_of(m, key) is None), None)
             if bad is not None:
                 o, m = bad
-                why = part_of(o, "note") or ("closed loop unstable" if m and not part_of(m, "stable") else f"no {key}")
+                why = part_of(o, "note") or ("the linearised loop is unstable" if m and not part_of(m, "stable") else f"no {key}")
                 out["operating_point"] = f"u_in {part_of(o, 'u_in'):g} %: {why}"
         else:
             cand = [(abs(part_of(m, key) - value), o) for o, m in rows if m and part_of(m, key) is not None]
