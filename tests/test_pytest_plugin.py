@@ -312,3 +312,25 @@ def test_assert_requirements_names_the_failed_requirement(tmp_path):
     assert f"{req.value:.4g} %" in msg and "<= 20 %" in msg and "breath" in msg and "report.html" in msg
     with pytest.raises(AssertionError, match="not checked"):
         assert_requirements(ev, ["max_settling_time_s"])
+
+
+def test_a_requirement_that_names_its_breath_and_operating_point_is_taken_at_its_word(tmp_path):
+    """Evaluations whose requirements carry ``breath`` (row of the closed-loop batch), ``pip`` and
+    ``operating_point`` (u_in %): the message names exactly those."""
+    from types import SimpleNamespace
+
+    from ventctl.evaluate import evaluate
+    from ventctl.spec import load_spec
+    from ventctl.testing.asserts import describe_requirement
+
+    (tmp_path / "a.yaml").write_text(FILES[FAILING])
+    ev = evaluate(load_spec(tmp_path / "a.yaml"))
+    over = SimpleNamespace(name="max_overshoot_pct", limit=20.0, value=31.7, unit="%", passed=False,
+                           detail="worst breath", breath=0, pip=20.0, operating_point=None, replay=None)
+    msg = describe_requirement(over, ev)
+    assert re.search(r"breath +#1 of 2, target PIP 20 cmH2O, PEEP 5 cmH2O", msg)  # two target breaths
+    pm = SimpleNamespace(name="min_phase_margin_deg", limit=45.0, value=None, unit="deg", passed=False,
+                         detail="unstable loop", breath=None, pip=None, operating_point=40.0, replay=None)
+    msg = describe_requirement(pm, ev)
+    assert "no value" in msg and "(unstable loop)" in msg and re.search(r"operating point +u_in 40 %", msg)
+    assert "breath" not in msg.replace("worst breath", "")

@@ -125,7 +125,7 @@ def deciding_case(evaluation, req) -> dict:
             cand = [(abs(part_of(m, key) - value), o) for o, m in rows if m and part_of(m, key) is not None]
             if cand:
                 out["operating_point"] = _op_text(part_of(min(cand, key=lambda c: c[0])[1], "u_in"), ops)
-    elif req.name == "max_open_loop_mae" and "replay" not in out:
+    elif req.name == "max_open_loop_mae":
         rows = [r for r in (part_of(evaluation, "open_loop", None) or []) if part_of(r, "mae") is not None]
         if rows:
             r = min(rows, key=lambda r: abs(part_of(r, "mae") - (value or 0.0)))
