@@ -7,11 +7,10 @@ plugin loaded through the ``pytest11`` entry point that pyproject.toml declares.
 
 import importlib.metadata
 import importlib.util
-import os
 import json
+import os
 import re
 import shlex
-import sys
 import tomllib
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -179,10 +178,12 @@ def test_example_project_gives_the_same_outcome_under_xdist(project, run):
     a, b = _outcomes(project / "plain.xml"), _outcomes(project / "par.xml")
     assert {k: v[0] for k, v in a.items()} == {k: v[0] for k, v in b.items()}
     assert {k: v[1] for k, v in a.items()} == {k: v[1] for k, v in b.items()}  # the same messages
-    # still one evaluation per design: a design's items stay on one worker
+    # still one evaluation per design for its items: they stay on one worker; a hand-written test that
+    # asks the ventctl_design fixture for a design may run on the other worker and evaluate it there
     for spec in (PASSING, FAILING):
         assert sum(v[2] is not None for v in _design_keys(b, spec).values()) == 1
-    assert "ventctl: 2 evaluation(s) of 2 design(s)" in par.stdout.str()
+    by_fixture = sum(v[2] is not None for k, v in b.items() if k.startswith("tests."))
+    assert f"ventctl: {2 + by_fixture} evaluation(s) of 2 design(s)" in par.stdout.str()
 
 
 def test_select_a_requirement_or_a_design(project, run):

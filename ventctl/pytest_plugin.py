@@ -40,7 +40,7 @@ DESIGN_SUFFIXES = (".design.yaml", ".design.yml")
 SEARCH_METHODS = ("grid", "search")
 #: name of the design's own item
 EVALUATE_ITEM = "evaluate"
-#: user property an item carries when it ran its design's evaluation (seconds taken)
+#: user property of a test that ran a design's evaluation: (spec path, seconds taken)
 EVALUATED_PROPERTY = "ventctl_evaluated_s"
 
 _CACHE = pytest.StashKey["DesignCache"]()
@@ -164,12 +164,22 @@ class DesignFailure(Exception):
     """A design or requirement item's failure: the message is the whole story (no traceback)."""
 
 
+def _record(node, path: Path, seconds: float | None) -> None:
+    """Note on the test that ran it (a user property, which reaches the xdist controller and the
+    junit XML) that a design was evaluated: ``(spec path relative to the rootdir, seconds)``."""
+    if seconds is not None:
+        try:
+            rel = Path(path).resolve().relative_to(node.config.rootpath.resolve()).as_posix()
+        except ValueError:
+            rel = str(path)
+        node.user_properties.append((EVALUATED_PROPERTY, (rel, round(seconds, 3))))
+
+
 class _DesignItemBase(pytest.Item):
     def _evaluation(self):
         cache: DesignCache = self.config.stash[_CACHE]
         ev, seconds = cache.get(self.path)
-        if seconds is not None:
-            self.user_properties.append((EVALUATED_PROPERTY, round(seconds, 3)))
+        _record(self, self.path, seconds)
         return ev
 
     def repr_failure(self, excinfo, style=None):
@@ -226,7 +236,7 @@ class DesignCache:
     def __init__(self, report_root: Path | None, rootpath: Path):
         self.report_root = report_root
         self.rootpath = Path(rootpath)
-        self._results: dict[Path, tuple] = {}
+        self._results: dict[Path, object] = {}  # an Evaluation, or the exception its evaluation raised
 
     def report_dir(self, path: Path) -> Path | None:
         """The report folder of a spec: ``<report root>/<spec path relative to the rootdir, without .yaml>``."""
@@ -288,8 +298,7 @@ class _Summary:
 
     def pytest_runtest_logreport(self, report: pytest.TestReport) -> None:
         if report.when == "call":
-            self.evaluated += [(report.nodeid.split("::")[0], v) for k, v in report.user_properties
-                               if k == EVALUATED_PROPERTY]
+            self.evaluated += [tuple(v) for k, v in report.user_properties if k == EVALUATED_PROPERTY]
 
     def pytest_terminal_summary(self, terminalreporter) -> None:
         if not self.evaluated:
@@ -314,17 +323,19 @@ def _resolve(config: pytest.Config, path) -> Path:
     return q if q.is_absolute() else config.rootpath / q
 
 
-@pytest.fixture(scope="session")
-def ventctl_design(pytestconfig):
+@pytest.fixture()
+def ventctl_design(request):
     """``ventctl_design(path)`` -> the :class:`~ventctl.evaluate.Evaluation` of a design spec (path
     relative to the rootdir), from the session's cache shared with the collected design items."""
-    cache: DesignCache = pytestconfig.stash[_CACHE]
+    cache: DesignCache = request.config.stash[_CACHE]
 
     def load(path):
         try:
-            return cache.get(_resolve(pytestconfig, path))[0]
+            ev, seconds = cache.get(_resolve(request.config, path))
         except DesignFailure as e:
             pytest.fail(str(e), pytrace=False)
+        _record(request.node, _resolve(request.config, path), seconds)
+        return ev
 
     return load
 
