@@ -115,7 +115,7 @@ def _outcomes(xml: Path) -> dict:
         props = {p.get("name"): p.get("value") for p in tc.iter("property")}
         key = f"{tc.get('classname')}::{tc.get('name')}"
         out[key] = ("failed" if fail is not None else "skipped" if tc.find("skipped") is not None else "passed",
-                    "" if fail is None else (fail.text or ""), props.get("ventctl_evaluated_s"))
+                    "" if fail is None else (fail.text or ""), props.get("ventctl_evaluated"))
     return out
 
 

@@ -41,7 +41,7 @@ SEARCH_METHODS = ("grid", "search")
 #: name of the design's own item
 EVALUATE_ITEM = "evaluate"
 #: user property of a test that ran a design's evaluation: (spec path, seconds taken)
-EVALUATED_PROPERTY = "ventctl_evaluated_s"
+EVALUATED_PROPERTY = "ventctl_evaluated"
 
 _CACHE = pytest.StashKey["DesignCache"]()
 _GLOBBED = pytest.StashKey[frozenset]()
