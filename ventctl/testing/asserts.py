@@ -301,7 +301,7 @@ def assert_diagnoses(replay, effect: str, base="single_compartment", **diagnose_
 
     if effect != "none" and effect not in EFFECTS:
         raise ValueError(f"effect {effect!r} is not one of none, {', '.join(EFFECTS)}")
-    d = diagnose(replay, base, **diagnose_kw)
+    d = diagnose(base, replay, **diagnose_kw)
     if same_answer(d.recommended, effect):
         return d
     lines = [f"diagnosis of {_replay_name(replay)} on {d.baseline.model.name}: expected {effect!r}, "

@@ -135,7 +135,7 @@ def identify_lung(replay: Replay, lung_breaths: int = LUNG_BREATHS_DEFAULT) -> L
     from ventctl.identify.diagnose import diagnose
 
     part = head(replay, lung_breaths)
-    d = diagnose(part)
+    d = diagnose("single_compartment", part)
     best = d.best
     note = d.summary()
     res = d.baseline
