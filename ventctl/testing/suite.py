@@ -173,9 +173,26 @@ def suite_cases() -> list[Case]:
     ]
     for name, kw in pairs:
         add(f"{name} {_label(kw)}", "pair", **kw)
+    # --- added later (at the end, so that the seeds of the cases above stay as they were)
+    add("null R5C10 dt5", "null", R=5, C=10, dt=0.005)
     names = [c.name for c in cases]
     assert len(set(names)) == len(names), "suite case names must be unique"
     return cases
+
+
+def target_cases() -> dict[str, list[str]]:
+    """Names of the cases each target of issue 12 is judged on.
+
+    ``recovery`` / ``true_floor``: every effect ventctl models, at dt 5, 10 and 33 ms (the middle strength;
+    the 5 ms delay); ``null_floor``: the null recordings at R5/C10 and R20/C20 at those sample periods.
+    """
+    effect = ("rohrer_resistance K2=15 R20C20", "nonlinear_elastance E2=60 R20C20", "viscoelastic R2=30 C2=15 R20C20",
+              "inertance I=0.03 R10C20", "circuit_compliance Ct=3 R50C10", "leak G=0.01 R20C20",
+              "sensor_delay delay=0.005 R20C20")
+    dts = ("dt5", "dt10", "dt33")
+    eff = [f"{e} {d}" for e in effect for d in dts]
+    nulls = [f"null {rc} {d}" for rc in ("R5C10", "R20C20") for d in dts]
+    return {"recovery": eff, "true_floor": eff, "null_floor": nulls}
 
 
 def _label(kw: dict) -> str:
