@@ -209,43 +209,54 @@ def _cache_dir() -> Path:
     return Path(base) / "ventctl" / "reference"
 
 
-def _key(cfgs: list[Config], integrator: str) -> str:
+def _key(cfg: Config, integrator: str) -> str:
     src = inspect.getsource(ref)
-    return hashlib.sha256((src + integrator + repr(cfgs)).encode()).hexdigest()[:20]
+    return hashlib.sha256((src + integrator + repr(cfg)).encode()).hexdigest()[:24]
+
+
+def _load(path: Path | None):
+    if path is None or not path.exists():
+        return None
+    try:
+        return pickle.loads(path.read_bytes())
+    except Exception:  # a stale or truncated cache file is simply simulated again
+        return None
+
+
+def _store(path: Path | None, rec) -> None:
+    if path is None:
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    tmp.write_bytes(pickle.dumps(rec))
+    os.replace(tmp, path)
 
 
 def simulate_cases(cases: list[Case], cache: bool | str | os.PathLike = True) -> dict[str, "ref.Recording"]:
-    """Simulate ``cases`` (grouped by sample period and integration step, vectorised within a group).
+    """Simulate ``cases``; those not cached are grouped by sample period, duration and integration step
+    and simulated vectorised within a group.
 
     ``cache``: True (default directory: ``$VENTCTL_REFERENCE_CACHE`` or the user cache directory), a
-    directory, or False. Cached groups are keyed by their configurations and the simulator's source, so
-    any change to either re-simulates.
+    directory, or False. Each recording is cached under a key of its configuration and the simulator's
+    source, so any change to either simulates it again.
     """
+    cache_dir = None if cache is False else (_cache_dir() if cache is True else Path(cache))
+    paths = {c.name: None if cache_dir is None else cache_dir / f"{_key(c.config, 'rk4')}.pkl" for c in cases}
+    out: dict[str, ref.Recording] = {}
     groups: dict[tuple, list[Case]] = {}
     for c in cases:
+        rec = _load(paths[c.name])
+        if rec is not None:
+            out[c.name] = rec
+            continue
         cfg = c.config
         h = min(ref.FINE_STEP_S, ref.RK4_STEP_PER_TAU * cfg.fastest_time_constant())
         n_sub = max(1, int(np.ceil(cfg.protocol.dt / h - 1e-9)))
         groups.setdefault((cfg.protocol.dt, cfg.protocol.duration, n_sub), []).append(c)
-    out: dict[str, ref.Recording] = {}
-    cache_dir = None if cache is False else (_cache_dir() if cache is True else Path(cache))
     for group in groups.values():
-        cfgs = [c.config for c in group]
-        path = None if cache_dir is None else cache_dir / f"{_key(cfgs, 'rk4')}.pkl"
-        recs = None
-        if path is not None and path.exists():
-            try:
-                recs = pickle.loads(path.read_bytes())
-            except Exception:  # a stale or truncated cache file is simply re-simulated
-                recs = None
-        if recs is None:
-            recs = ref.simulate_many(cfgs)
-            if path is not None:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_suffix(f".{os.getpid()}.tmp")
-                tmp.write_bytes(pickle.dumps(recs))
-                os.replace(tmp, path)
-        out.update({c.name: r for c, r in zip(group, recs)})
+        for c, rec in zip(group, ref.simulate_many([c.config for c in group])):
+            _store(paths[c.name], rec)
+            out[c.name] = rec
     return {c.name: out[c.name] for c in cases}
 
 
@@ -398,12 +409,12 @@ def measure_suite(cases=None, *, run_diagnosis: bool = True, cache=True, progres
 
 def markdown_table(rows: list[Measurement]) -> str:
     """The measured table: per case, recovery (%), MAE / floor, diagnosis."""
-    lines = ["| case | dt ms | breaths | truth | recovery % (each parameter) | true MAE / floor | single comp. "
-             "MAE / floor | diagnosis |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| case | dt ms | breaths | truth | recovery % (each parameter) | true MAE / floor | true MAE / "
+             "added noise | single comp. MAE / floor | diagnosis |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for m in rows:
         rec = ", ".join(f"{k} {v:+.1f}" for k, v in m.recovery.items()) or (m.error[:60] if m.error else "–")
         diag = m.recommended + ("" if m.diagnosis_right is None else (" ✓" if m.diagnosis_right else " ✗"))
         lines.append(f"| {m.case} | {1000 * m.dt:g} | {m.breath_type[:3]} | {m.truth.replace('single_compartment', 'sc')} "
-                     f"| {rec} | {m.true_ratio:.2f} | {m.sc_ratio:.2f} | {diag} |")
+                     f"| {rec} | {m.true_ratio:.2f} | {m.true_mae / m.known_floor:.2f} | {m.sc_ratio:.2f} | {diag} |")
     return "\n".join(lines) + "\n"

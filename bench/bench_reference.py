@@ -1,0 +1,104 @@
+"""ventctl's identification on data it did not make (issue 12): the independent reference-simulator
+suite (:mod:`ventctl.testing.suite`) side by side with ``synth.py`` data of the same settings, in one run.
+
+For every case that an issue-12 target names (each effect at dt 5, 10 and 33 ms; the R5/C10 and R20/C20
+nulls) the true model is fitted to the reference recording and to a ``synth.py`` recording of the same
+lung, sample period, noise and length; the figures are the share of cases whose every parameter is
+recovered within 10 %, the share whose true model reaches <= 1.1x the noise floor, and the median
+MAE / floor ratio, for each source. A gap between the two columns is what ventctl's own data cannot show.
+The full run also diagnoses every case of the suite (right first recommendation, issue 13) and times the
+suite's simulation without the cache (target: well under a minute).
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+import numpy as np
+
+from bench.common import Result
+from ventctl.errors import VentctlError
+from ventctl.identify.fit import fit
+from ventctl.identify.residuals import noise_floor
+from ventctl.physics.lung import LungModel
+from ventctl.synth import SynthConfig, synthesize
+from ventctl.testing.suite import (FLOOR_RATIO_TARGET, RECOVERY_TARGET_PCT, measure, simulate_cases, suite_cases,
+                                   target_cases)
+
+#: synth.py breath period at its default rate (20 /min), s
+SYNTH_BREATH_S = 3.0
+#: cases of the quick (smoke) run
+QUICK_CASES = ("null R20C20 dt33", "rohrer_resistance K2=15 R20C20 dt33")
+
+
+def synth_twin(case):
+    """A ``synth.py`` recording of the case's lung, sample period, sensor noise and record length."""
+    L, s = case.lung, case.config.sensors
+    params = {k: v for k, v in case.true_params().items() if k not in ("R", "C", "K1")}
+    if "rohrer_resistance" in case.effects:
+        params["K1"] = L.R
+    cfg = SynthConfig(R=L.R, C=L.C, dt=case.dt, breaths=max(2, int(round(case.config.protocol.duration / SYNTH_BREATH_S))),
+                      pressure_noise=s.pressure_noise, flow_noise=s.flow_noise, seed=case.config.seed,
+                      effects=tuple(e for e in case.effects), effect_params=params)
+    return synthesize(cfg)
+
+
+def fit_figures(case, replay) -> dict:
+    """Worst parameter error (%) and MAE / noise floor of the true model fitted to ``replay``."""
+    try:
+        res = fit(LungModel.from_chain(case.chain), replay)
+    except VentctlError as e:
+        return {"max_recovery_pct": float("nan"), "ratio": float("nan"), "error": str(e)}
+    truth = case.true_params()
+    rec = {n: 100.0 * (res.params[n] - v) / v for n, v in truth.items() if n in res.params and v}
+    floor = noise_floor(res.residual, replay.breath_index())
+    return {"recovery_pct": rec, "max_recovery_pct": max(abs(v) for v in rec.values()),
+            "ratio": res.mae / floor if floor > 0 else float("nan"), "error": ""}
+
+
+def _share(xs, ok) -> float:
+    return 100.0 * sum(1 for x in xs if ok(x)) / max(len(xs), 1)
+
+
+def run(quick: bool = False) -> list[Result]:
+    all_cases = suite_cases()
+    names = set(QUICK_CASES) if quick else set(sum(target_cases().values(), []))
+    cases = [c for c in all_cases if c.name in names]
+    recs = simulate_cases(cases)
+    rows = []
+    for c in cases:
+        ref_fig = fit_figures(c, recs[c.name].replay)
+        syn_fig = fit_figures(c, synth_twin(c))
+        rows.append({"case": c.name, "reference": ref_fig, "synth": syn_fig})
+    out = []
+    for what, key, ok in (("parameters within 10 %", "max_recovery_pct", lambda x: x <= RECOVERY_TARGET_PCT),
+                          (f"true model <= {FLOOR_RATIO_TARGET:g}x noise floor", "ratio",
+                           lambda x: x <= FLOOR_RATIO_TARGET)):
+        # recovery is judged on the effect cases, the floor on every case (the nulls' true model is the base)
+        sel = [r for r in rows if key == "ratio" or not r["case"].startswith("null")]
+        for src, label in (("reference", "reference simulator"), ("synth", "synth.py, same settings")):
+            v = _share([r[src][key] for r in sel], ok)
+            out.append(Result(f"{label}: {what} ({len(sel)} cases)", v, "% of cases", target="100 %",
+                              met=None if quick or src == "synth" else v >= 100.0,
+                              extra={"rows": rows} if (key == "ratio" and src == "reference") else {}))
+    for src, label in (("reference", "reference simulator"), ("synth", "synth.py, same settings")):
+        ratios = [r[src]["ratio"] for r in rows if np.isfinite(r[src]["ratio"])]
+        med = statistics.median(ratios) if ratios else float("nan")
+        out.append(Result(f"{label}: median true-model MAE / noise floor", med, "x floor",
+                          target=f"<= {FLOOR_RATIO_TARGET:g}",
+                          met=None if quick or src == "synth" else med <= FLOOR_RATIO_TARGET))
+    if not quick:
+        t0 = time.perf_counter()
+        simulate_cases(all_cases, cache=False)
+        t_sim = time.perf_counter() - t0
+        out.append(Result(f"reference suite simulation ({len(all_cases)} replays, no cache)", t_sim, "s",
+                          target="< 60 s", met=t_sim < 60.0))
+        ms = [measure(c, r, run_diagnosis=True) for c, r in zip(all_cases, simulate_cases(all_cases).values())]
+        right = [m for m in ms if m.diagnosis_right]
+        out.append(Result(f"diagnose: right first recommendation on the reference suite ({len(ms)} cases)",
+                          100.0 * len(right) / len(ms), "% of cases", target=">= 95 %",
+                          met=100.0 * len(right) / len(ms) >= 95.0,
+                          extra={"median_diagnose_s": statistics.median(m.diagnose_s for m in ms),
+                                 "rows": [m.row() for m in ms]}))
+    return out
