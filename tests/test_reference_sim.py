@@ -197,6 +197,18 @@ def test_replay_is_labelled_synthetic_deterministic_and_not_always_at_rest():
     assert 0.0 <= a.replay.u_in.min() and a.replay.u_in.max() <= 100.0
 
 
+def test_replay_round_trips_through_the_canonical_csv(tmp_path):
+    from ventctl.io import read_replay
+
+    rec = simulate(Config(lung=Lung(R=5, C=10, K2=8.0), protocol=short()))
+    rec.write(tmp_path / "ref.csv")
+    back = read_replay(tmp_path / "ref.csv")
+    np.testing.assert_array_equal(back.pressure, rec.replay.pressure)
+    np.testing.assert_array_equal(back.flow, rec.replay.flow)
+    assert back.meta.source == rec.replay.meta.source
+    assert json.loads(back.meta.extra["true_params"])["K2"] == 8.0
+
+
 @pytest.mark.parametrize("lung, what", [(Lung(C=0.0), "C"), (Lung(Ct=-1.0), "Ct"), (Lung(C2=5.0), "R2"),
                                         (Lung(I=0.01, G=0.01), "circuit compliance")])
 def test_bad_configuration_is_a_model_error(lung, what):

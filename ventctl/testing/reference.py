@@ -332,6 +332,12 @@ class Recording:
     truth: dict
     config: Config
 
+    def write(self, path) -> None:
+        """Write the replay as a canonical ventctl CSV (its labels and the truth in the metadata)."""
+        from ventctl.io import canonical
+
+        canonical.write(self.replay, path)
+
 
 # ============================================================================ schedule
 def _gain_per_percent(vent: Ventilator) -> float:
@@ -346,7 +352,8 @@ def schedule(cfg: Config, n: int, rng: np.random.Generator) -> Schedule:
     (g the valve's flow per %, kp_n uniform in ``protocol.kp``: the proportional loop gain through the
     airway resistance stays below 1 for every R) and ``ki = kp ω_i`` (ω_i uniform in ``protocol.ki``, 1/s).
     Volume control: inspiratory flow ``C ΔP / ti`` with ΔP uniform in ``protocol.pip`` minus PEEP (a tidal
-    volume that raises the elastic pressure by ΔP), at most ``VC_MAX_FLOW_SHARE`` of the valve's flow.
+    volume that raises the elastic pressure by ΔP), at most ``VC_MAX_FLOW_SHARE`` of the valve's flow and at
+    most ``VC_MAX_RESISTIVE_DROP / R``.
     """
     p, v, L = cfg.protocol, cfg.ventilator, cfg.lung
     dt = p.dt
