@@ -18,13 +18,9 @@ import time
 import numpy as np
 
 from bench.common import Result
-from ventctl.errors import VentctlError
-from ventctl.identify.fit import fit
-from ventctl.identify.residuals import noise_floor
-from ventctl.physics.lung import LungModel
 from ventctl.synth import SynthConfig, synthesize
-from ventctl.testing.suite import (FLOOR_RATIO_TARGET, RECOVERY_TARGET_PCT, measure, simulate_cases, suite_cases,
-                                   target_cases)
+from ventctl.testing.suite import (FLOOR_RATIO_TARGET, RECOVERY_TARGET_PCT, fit_true_model, measure, simulate_cases,
+                                   suite_cases, target_cases)
 
 #: synth.py breath period at its default rate (20 /min), s
 SYNTH_BREATH_S = 3.0
@@ -40,21 +36,16 @@ def synth_twin(case):
         params["K1"] = L.R
     cfg = SynthConfig(R=L.R, C=L.C, dt=case.dt, breaths=max(2, int(round(case.config.protocol.duration / SYNTH_BREATH_S))),
                       pressure_noise=s.pressure_noise, flow_noise=s.flow_noise, seed=case.config.seed,
-                      effects=tuple(e for e in case.effects), effect_params=params)
+                      effects=case.effects, effect_params=params)
     return synthesize(cfg)
 
 
 def fit_figures(case, replay) -> dict:
     """Worst parameter error (%) and MAE / noise floor of the true model fitted to ``replay``."""
-    try:
-        res = fit(LungModel.from_chain(case.chain), replay)
-    except VentctlError as e:
-        return {"max_recovery_pct": float("nan"), "ratio": float("nan"), "error": str(e)}
-    truth = case.true_params()
-    rec = {n: 100.0 * (res.params[n] - v) / v for n, v in truth.items() if n in res.params and v}
-    floor = noise_floor(res.residual, replay.breath_index())
-    return {"recovery_pct": rec, "max_recovery_pct": max(abs(v) for v in rec.values()),
-            "ratio": res.mae / floor if floor > 0 else float("nan"), "error": ""}
+    f = fit_true_model(case, replay)
+    worst = max((abs(v) for v in f["recovery"].values()), default=float("nan"))
+    ratio = f["mae"] / f["floor"] if f["floor"] > 0 else float("nan")
+    return {"recovery_pct": f["recovery"], "max_recovery_pct": worst, "ratio": ratio, "error": f["error"]}
 
 
 def _share(xs, ok) -> float:

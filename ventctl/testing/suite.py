@@ -347,6 +347,22 @@ def _gauss_mae(x: np.ndarray) -> float:
     return float(np.sqrt(2.0 / np.pi) * np.std(x))
 
 
+def fit_true_model(case: Case, replay) -> dict:
+    """Fit the case's true chain to ``replay`` (any replay of that lung: the reference recording or a
+    ``synth.py`` twin): ``recovery`` (parameter -> signed error, %), ``mae`` and ``floor`` (the noise
+    floor of its residual), cmH2O, and ``error`` (why the fit failed, else "")."""
+    from ventctl.identify.fit import fit
+    from ventctl.identify.residuals import noise_floor
+    from ventctl.physics.lung import LungModel
+
+    try:
+        res = fit(LungModel.from_chain(case.chain), replay)
+    except VentctlError as e:
+        return {"recovery": {}, "mae": float("nan"), "floor": float("nan"), "error": str(e)}
+    return {"recovery": _recovery(case, res.params), "mae": res.mae,
+            "floor": noise_floor(res.residual, replay.breath_index()), "error": ""}
+
+
 def measure(case: Case, recording, *, run_diagnosis: bool = True) -> Measurement:
     """Fit the true model and the single compartment to ``recording`` and diagnose it (see :class:`Measurement`)."""
     from ventctl.identify.diagnose import diagnose, same_answer
@@ -355,29 +371,15 @@ def measure(case: Case, recording, *, run_diagnosis: bool = True) -> Measurement
     from ventctl.physics.lung import LungModel
 
     replay = recording.replay
-    bidx = replay.breath_index()
     t0 = time.perf_counter()
     sc = fit(LungModel.from_chain("single_compartment"), replay)
-    sc_floor = noise_floor(sc.residual, bidx)
-    error, recovery = "", {}
-    true_mae, true_floor = float("nan"), float("nan")
-    if case.kind == "null":
-        true_mae, true_floor = sc.mae, sc_floor
-        recovery = _recovery(case, sc.params)
-    else:
-        try:
-            tf = fit(LungModel.from_chain(case.chain), replay)
-            true_mae, true_floor = tf.mae, noise_floor(tf.residual, bidx)
-            recovery = _recovery(case, tf.params)
-        except VentctlError as e:
-            error = str(e)
+    true = fit_true_model(case, replay)
     fit_s = time.perf_counter() - t0
     recommended, right, diag_s = "", None, 0.0
     if run_diagnosis:
         t1 = time.perf_counter()
         try:
-            d = diagnose(replay)
-            recommended = d.recommended
+            recommended = diagnose(replay).recommended
         except VentctlError as e:
             recommended = f"error: {e}"
         diag_s = time.perf_counter() - t1
@@ -386,9 +388,10 @@ def measure(case: Case, recording, *, run_diagnosis: bool = True) -> Measurement
         else:
             right = any(same_answer(recommended, e) for e in case.effects)
     return Measurement(case=case.name, kind=case.kind, dt=case.dt, breath_type=case.breath_type, truth=case.chain,
-                       modelled=case.modelled, recovery=recovery, true_mae=true_mae, true_floor=true_floor,
-                       sc_mae=sc.mae, sc_floor=sc_floor, known_floor=_gauss_mae(recording.truth["pressure_noise"]),
-                       recommended=recommended, diagnosis_right=right, fit_s=fit_s, diagnose_s=diag_s, error=error)
+                       modelled=case.modelled, recovery=true["recovery"], true_mae=true["mae"],
+                       true_floor=true["floor"], sc_mae=sc.mae, sc_floor=noise_floor(sc.residual, replay.breath_index()),
+                       known_floor=_gauss_mae(recording.truth["pressure_noise"]), recommended=recommended,
+                       diagnosis_right=right, fit_s=fit_s, diagnose_s=diag_s, error=true["error"])
 
 
 def _recovery(case: Case, fitted: dict) -> dict:
