@@ -48,7 +48,7 @@ compliances are given in mL/cmH2O and used in L/cmH2O)::
 
 The state is advanced with a fixed-step classical RK4 at a step of at most ``FINE_STEP_S`` (smaller when
 a time constant of the case is short: ``RK4_STEP_PER_TAU`` × the fastest one), or with
-``scipy.integrate.solve_ivp`` (LSODA, tight tolerances) over every sample interval; both integrate the
+``scipy.integrate.solve_ivp`` (LSODA, tight tolerances) between sample times; both integrate the
 same right-hand side, and many cases are integrated at once (vectorised over cases).
 """
 
@@ -282,6 +282,12 @@ class Config:
                        ventilator=replace(self.ventilator, **(ventilator or {})),
                        sensors=replace(self.sensors, **(sensors or {})),
                        protocol=replace(self.protocol, **(protocol or {})), **changes)
+
+    def fine_step(self, max_step: float = FINE_STEP_S) -> float:
+        """RK4 step of this case, s: the sample period divided into equal steps of at most ``max_step`` and
+        at most ``RK4_STEP_PER_TAU`` × the fastest time constant."""
+        h = min(max_step, RK4_STEP_PER_TAU * self.fastest_time_constant())
+        return self.protocol.dt / max(1, int(np.ceil(self.protocol.dt / h - 1e-9)))
 
     def fastest_time_constant(self) -> float:
         """Shortest time constant of the continuous dynamics, s (sets the RK4 step)."""
@@ -549,94 +555,118 @@ def _noise(rng, sigma: float, n: int, dt: float, corr_time: float) -> np.ndarray
 
 
 def simulate_many(cfgs: list[Config], integrator: str = "rk4", max_step: float = FINE_STEP_S) -> list[Recording]:
-    """Simulate several recordings that share the sample period and duration, vectorised over cases.
+    """Simulate several recordings, vectorised over the cases that share the record length and the fine
+    integration step (:meth:`Config.fine_step`; their sample periods may differ). Each case's result does
+    not depend on the others.
 
     Parameters
     ----------
     cfgs : list of Config
-        The recordings (same ``protocol.dt`` and ``protocol.duration``).
+        The recordings.
     integrator : {"rk4", "solve_ivp"}
         Fixed-step classical RK4 (default), or ``scipy.integrate.solve_ivp`` (LSODA, rtol
-        ``SOLVE_IVP_RTOL``) over each sample interval.
+        ``SOLVE_IVP_RTOL``) between consecutive sample times.
     max_step : float
         Largest fine step, s (RK4 step; solve_ivp's ``max_step`` and the grid the delay line reads).
 
     Raises
     ------
     ModelError
-        Invalid configurations, or configurations that do not share dt and duration.
+        Invalid configurations.
     """
     if integrator not in ("rk4", "solve_ivp"):
         raise ModelError(f"integrator {integrator!r} must be 'rk4' or 'solve_ivp'")
     for c in cfgs:
         c.validate()
-    dt, dur = cfgs[0].protocol.dt, cfgs[0].protocol.duration
-    if any(c.protocol.dt != dt or c.protocol.duration != dur for c in cfgs):
-        raise ModelError("simulate_many: every configuration must share protocol.dt and protocol.duration")
-    n = int(round(dur / dt))
+    groups: dict[tuple, list[int]] = {}
+    for i, c in enumerate(cfgs):
+        groups.setdefault((c.protocol.duration, c.fine_step(max_step)), []).append(i)
+    out: list = [None] * len(cfgs)
+    for (_, h), members in groups.items():
+        for i, rec in zip(members, _simulate_group([cfgs[i] for i in members], h, integrator)):
+            out[i] = rec
+    return out
+
+
+def _simulate_group(cfgs: list[Config], h: float, integrator: str) -> list[Recording]:
+    """Simulate cases that share the record length and the fine step ``h`` (s), vectorised over cases."""
+    dur = cfgs[0].protocol.duration
     m = len(cfgs)
-    h_target = min([max_step] + [RK4_STEP_PER_TAU * c.fastest_time_constant() for c in cfgs])
-    n_sub = max(1, int(np.ceil(dt / h_target - 1e-9)))
-    h = dt / n_sub
+    dts = np.array([c.protocol.dt for c in cfgs])
+    nsub = np.array([int(round(c.protocol.dt / h)) for c in cfgs])
+    ns = np.array([int(round(dur / c.protocol.dt)) for c in cfgs])
+    n_max, n_fine = int(ns.max()), int((ns * nsub).max())
     P = _Params(cfgs)
     rngs = [np.random.default_rng(c.seed) for c in cfgs]
-    sch = [schedule(c, n, r) for c, r in zip(cfgs, rngs)]
-    S = {f: np.stack([getattr(s, f) for s in sch], axis=1) for f in Schedule.__dataclass_fields__}
-    pn = np.stack([_noise(r, c.sensors.pressure_noise, n, dt, c.sensors.noise_correlation_time)
-                   for c, r in zip(cfgs, rngs)], axis=1)
-    qn = np.stack([_noise(r, c.sensors.flow_noise, n, dt, c.sensors.noise_correlation_time)
-                   for c, r in zip(cfgs, rngs)], axis=1)
-    drift = np.outer(np.arange(n) * dt, [c.sensors.pressure_drift for c in cfgs])
+    sch = [schedule(c, n, r) for c, n, r in zip(cfgs, ns, rngs)]
+
+    def padded(arrays, fill=0.0):
+        out = np.full((n_max, m), fill, dtype=np.result_type(*arrays))
+        for c_i, a_i in enumerate(arrays):
+            out[:len(a_i), c_i] = a_i
+        return out
+    S = {f: padded([getattr(s_, f) for s_ in sch]) for f in Schedule.__dataclass_fields__}
+    pn = padded([_noise(r, c.sensors.pressure_noise, n, c.protocol.dt, c.sensors.noise_correlation_time)
+                 for c, n, r in zip(cfgs, ns, rngs)])
+    qn = padded([_noise(r, c.sensors.flow_noise, n, c.protocol.dt, c.sensors.noise_correlation_time)
+                 for c, n, r in zip(cfgs, ns, rngs)])
+    drift = np.array([c.sensors.pressure_drift for c in cfgs])
     delay_steps = np.array([c.lung.delay for c in cfgs]) / h
     bias_flow = np.array([c.ventilator.bias_flow for c in cfgs])
     vc = np.array([c.protocol.breath_type == "volume" for c in cfgs])
     g = P.qmax / (100.0 - P.dz)
 
     y = _initial_state(P)
-    hist = np.empty((n * n_sub + 1, m))       # sensed pressure (filtered or not) on the fine grid
-    _, pc0, q0, _ = _rhs(P, y, np.zeros(m), np.ones(m), np.zeros(m))
-    hist[0] = np.where(P.tau_sp > 0, y[_SP], pc0)
-    out = {k: np.empty((n, m)) for k in ("pc", "q", "qaw", "sp", "sq", "v1", "v2", "vdel", "vleak")}
-    u_rec = np.empty((n, m))
-    meas_p = np.empty((n, m))
-    meas_q = np.empty((n, m))
+    hist = np.empty((n_fine + 1, m))       # sensed pressure (filtered or not) on the fine grid
+    out = {k: np.zeros((n_max, m)) for k in ("pc", "q", "qaw", "sp", "sq", "v1", "v2", "vdel", "vleak")}
+    u_rec, meas_p, meas_q = np.zeros((n_max, m)), np.zeros((n_max, m)), np.zeros((n_max, m))
     integ = np.zeros(m)
-    pc, q, qaw = pc0, q0, np.zeros(m)
-    cols = np.arange(m)
-    for k in range(n):
-        i = k * n_sub
-        # --- sample at t_k (left limit: the command computed from this sample acts after it)
-        pos = np.maximum(i - delay_steps, 0.0)
-        j = np.minimum(np.floor(pos).astype(int), i)
+    # inputs held over the current sample interval of each case (at rest before the first sample)
+    a_cmd, uo, bias = np.zeros(m), np.ones(m), np.zeros(m)
+    sample_steps = np.unique(np.concatenate([np.arange(n) * k for n, k in zip(ns, nsub)] + [[n_fine]]))
+    for i0, i1 in zip(sample_steps[:-1], sample_steps[1:]):
+        # --- left limits at fine step i0 (the held commands still acting): the sensed pressure, and what
+        #     the cases that sample now read
+        _, pc, q, qaw = _rhs(P, y, a_cmd, uo, bias)
+        hist[i0] = np.where(P.tau_sp > 0, y[_SP], pc)
+        idx = np.flatnonzero((i0 % nsub == 0) & (i0 // nsub < ns))
+        k = i0 // nsub[idx]
+        pos = np.maximum(i0 - delay_steps[idx], 0.0)
+        j = np.minimum(np.floor(pos).astype(int), i0)
         f = pos - j
-        sensed = (1.0 - f) * hist[j, cols] + f * hist[np.minimum(j + 1, i), cols]
-        meas_p[k] = sensed + pn[k] + drift[k]
-        q_sensed = np.where(P.tau_sq > 0, y[_SQ], q)
-        meas_q[k] = q_sensed + qn[k]
-        for key, val in (("pc", pc), ("q", q), ("qaw", qaw), ("sp", sensed), ("sq", q_sensed), ("v1", y[_V1]),
-                         ("v2", y[_V2]), ("vdel", y[_VDEL]), ("vleak", y[_VLEAK])):
-            out[key][k] = val
-        # --- controller (zero-order hold over [t_k, t_k+1))
-        insp = S["u_out"][k] < 0.5
-        integ = np.where(S["breath_start"][k], 0.0, integ)
-        e = S["target"][k] - meas_p[k]
-        u_try = S["kp"][k] * e + S["ki"][k] * (integ + e * dt) + P.dz + S["excitation"][k]
+        sensed = (1.0 - f) * hist[j, idx] + f * hist[np.minimum(j + 1, i0), idx]
+        mp = sensed + pn[k, idx] + (k * dts[idx]) * drift[idx]
+        q_sensed = np.where(P.tau_sq[idx] > 0, y[_SQ, idx], q[idx])
+        meas_p[k, idx], meas_q[k, idx] = mp, q_sensed + qn[k, idx]
+        for key, val in (("pc", pc[idx]), ("q", q[idx]), ("qaw", qaw[idx]), ("sp", sensed), ("sq", q_sensed),
+                         ("v1", y[_V1, idx]), ("v2", y[_V2, idx]), ("vdel", y[_VDEL, idx]),
+                         ("vleak", y[_VLEAK, idx])):
+            out[key][k, idx] = val
+        # --- controllers of the sampling cases (zero-order hold until their next sample)
+        sk = {name: S[name][k, idx] for name in ("u_out", "breath_start", "target", "kp", "ki", "excitation",
+                                                 "flow_set")}
+        dt_i, dz = dts[idx], P.dz[idx]
+        insp = sk["u_out"] < 0.5
+        it = np.where(sk["breath_start"], 0.0, integ[idx])
+        e = sk["target"] - mp
+        u_try = sk["kp"] * e + sk["ki"] * (it + e * dt_i) + dz + sk["excitation"]
         # anti-windup: integrate only while the command is not saturated in the direction of the error
         ok = insp & ~(((u_try > 100.0) & (e > 0)) | ((u_try < 0.0) & (e < 0)))
-        integ = np.where(ok, integ + e * dt, integ)
-        u_pc = np.clip(S["kp"][k] * e + S["ki"][k] * integ + P.dz + S["excitation"][k], 0.0, 100.0)
-        u_vc = np.where(S["flow_set"][k] > 0, P.dz + S["flow_set"][k] / g, 0.0)
-        u = np.where(insp, np.where(vc, u_vc, u_pc), 0.0)
-        u_rec[k] = u
-        a_cmd = np.clip((u - P.dz) / (100.0 - P.dz), 0.0, 1.0)
-        uo = S["u_out"][k]
-        bias = np.where(insp, 0.0, bias_flow)
-        # --- advance the continuous state over the interval
+        it = np.where(ok, it + e * dt_i, it)
+        integ[idx] = it
+        u_pc = np.clip(sk["kp"] * e + sk["ki"] * it + dz + sk["excitation"], 0.0, 100.0)
+        u_vc = np.where(sk["flow_set"] > 0, dz + sk["flow_set"] / g[idx], 0.0)
+        u = np.where(insp, np.where(vc[idx], u_vc, u_pc), 0.0)
+        u_rec[k, idx] = u
+        a_cmd[idx] = np.clip((u - dz) / (100.0 - dz), 0.0, 1.0)
+        uo[idx] = sk["u_out"]
+        bias[idx] = np.where(insp, 0.0, bias_flow[idx])
+        # --- advance the continuous state to the next sample time of any case
         if integrator == "rk4":
-            for s in range(n_sub):
+            for i in range(i0, i1):
                 k1, pc_s, _, _ = _rhs(P, y, a_cmd, uo, bias)
-                if s:
-                    hist[i + s] = np.where(P.tau_sp > 0, y[_SP], pc_s)
+                if i > i0:
+                    hist[i] = np.where(P.tau_sp > 0, y[_SP], pc_s)
                 k2 = _rhs(P, y + 0.5 * h * k1, a_cmd, uo, bias)[0]
                 k3 = _rhs(P, y + 0.5 * h * k2, a_cmd, uo, bias)[0]
                 k4 = _rhs(P, y + h * k3, a_cmd, uo, bias)[0]
@@ -644,25 +674,22 @@ def simulate_many(cfgs: list[Config], integrator: str = "rk4", max_step: float =
         else:
             def fun(_t, yy):
                 return _rhs(P, yy.reshape(N_STATES, m), a_cmd, uo, bias)[0].ravel()
-            t_eval = np.arange(1, n_sub + 1) * h
-            sol = scipy.integrate.solve_ivp(fun, (0.0, dt), y.ravel(), method="LSODA", t_eval=t_eval,
-                                            rtol=SOLVE_IVP_RTOL, atol=SOLVE_IVP_ATOL, max_step=h)
+            n_int = int(i1 - i0)
+            sol = scipy.integrate.solve_ivp(fun, (0.0, n_int * h), y.ravel(), method="LSODA",
+                                            t_eval=np.arange(1, n_int + 1) * h, rtol=SOLVE_IVP_RTOL,
+                                            atol=SOLVE_IVP_ATOL, max_step=h)
             if not sol.success:
-                raise ModelError(f"reference simulation failed at t = {k * dt:g} s: {sol.message}")
-            for s in range(1, n_sub):
+                raise ModelError(f"reference simulation failed at t = {i0 * h:g} s: {sol.message}")
+            for s in range(1, n_int):
                 ys = sol.y[:, s - 1].reshape(N_STATES, m)
-                hist[i + s] = np.where(P.tau_sp > 0, ys[_SP], _rhs(P, ys, a_cmd, uo, bias)[1])
+                hist[i0 + s] = np.where(P.tau_sp > 0, ys[_SP], _rhs(P, ys, a_cmd, uo, bias)[1])
             y = sol.y[:, -1].reshape(N_STATES, m)
-        # left limit at the next sample time (the held command still acting)
-        _, pc, q, qaw = _rhs(P, y, a_cmd, uo, bias)
-        hist[i + n_sub] = np.where(P.tau_sp > 0, y[_SP], pc)
     if not np.all(np.isfinite(y)):
         raise ModelError("reference simulation diverged (non-finite state)")
     recs = []
     for c_i, cfg in enumerate(cfgs):
-        last = np.flatnonzero(S["breath_id"][:, c_i] >= 0)[-1] + 1
-        sl = slice(0, last)
-        recs.append(_package(cfg, dt, sl, c_i, S, meas_p, meas_q, u_rec, out, pn))
+        last = np.flatnonzero(S["breath_id"][:ns[c_i], c_i] >= 0)[-1] + 1
+        recs.append(_package(cfg, cfg.protocol.dt, slice(0, last), c_i, S, meas_p, meas_q, u_rec, out, pn))
     return recs
 
 

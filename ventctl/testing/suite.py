@@ -233,8 +233,7 @@ def _store(path: Path | None, rec) -> None:
 
 
 def simulate_cases(cases: list[Case], cache: bool | str | os.PathLike = True) -> dict[str, "ref.Recording"]:
-    """Simulate ``cases``; those not cached are grouped by sample period, duration and integration step
-    and simulated vectorised within a group.
+    """Simulate ``cases`` (those not cached, with :func:`ventctl.testing.reference.simulate_many`).
 
     ``cache``: True (default directory: ``$VENTCTL_REFERENCE_CACHE`` or the user cache directory), a
     directory, or False. Each recording is cached under a key of its configuration and the simulator's
@@ -243,20 +242,16 @@ def simulate_cases(cases: list[Case], cache: bool | str | os.PathLike = True) ->
     cache_dir = None if cache is False else (_cache_dir() if cache is True else Path(cache))
     paths = {c.name: None if cache_dir is None else cache_dir / f"{_key(c.config, 'rk4')}.pkl" for c in cases}
     out: dict[str, ref.Recording] = {}
-    groups: dict[tuple, list[Case]] = {}
+    missing = []
     for c in cases:
         rec = _load(paths[c.name])
-        if rec is not None:
+        if rec is None:
+            missing.append(c)
+        else:
             out[c.name] = rec
-            continue
-        cfg = c.config
-        h = min(ref.FINE_STEP_S, ref.RK4_STEP_PER_TAU * cfg.fastest_time_constant())
-        n_sub = max(1, int(np.ceil(cfg.protocol.dt / h - 1e-9)))
-        groups.setdefault((cfg.protocol.dt, cfg.protocol.duration, n_sub), []).append(c)
-    for group in groups.values():
-        for c, rec in zip(group, ref.simulate_many([c.config for c in group])):
-            _store(paths[c.name], rec)
-            out[c.name] = rec
+    for c, rec in zip(missing, ref.simulate_many([c.config for c in missing])):
+        _store(paths[c.name], rec)
+        out[c.name] = rec
     return {c.name: out[c.name] for c in cases}
 
 
