@@ -12,6 +12,7 @@ suite's simulation without the cache (target: well under a minute).
 
 from __future__ import annotations
 
+import os
 import statistics
 import time
 
@@ -80,11 +81,13 @@ def run(quick: bool = False) -> list[Result]:
                           target=f"<= {FLOOR_RATIO_TARGET:g}",
                           met=None if quick or src == "synth" else med <= FLOOR_RATIO_TARGET))
     if not quick:
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         simulate_cases(all_cases, cache=False)
-        t_sim = time.perf_counter() - t0
+        t_sim, cpu_sim = time.perf_counter() - t0, time.process_time() - c0
+        # wall time on a shared machine is mostly other processes' load; CPU time is reported beside it
         out.append(Result(f"reference suite simulation ({len(all_cases)} replays, no cache)", t_sim, "s",
-                          target="< 60 s", met=t_sim < 60.0))
+                          target="< 60 s", met=t_sim < 60.0,
+                          extra={"cpu_s": cpu_sim, "load_average": os.getloadavg()}))
         ms = [measure(c, r, run_diagnosis=True) for c, r in zip(all_cases, simulate_cases(all_cases).values())]
         right = [m for m in ms if m.diagnosis_right]
         out.append(Result(f"diagnose: right first recommendation on the reference suite ({len(ms)} cases)",
