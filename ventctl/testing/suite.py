@@ -3,8 +3,8 @@ the measurement harness that scores ventctl's identification and diagnosis on it
 
 Every case is a seeded :class:`~ventctl.testing.reference.Config` plus its truth: the true model as a
 ventctl chain and its parameters in ventctl's names and units. :func:`reference_suite` simulates them
-(vectorised over the cases that share a sample period and integration step; cached on disk, keyed by the
-configurations and the simulator's source). :func:`measure` fits, on one case, the true model (parameter
+(vectorised over the cases that share the record length and fine step; each recording cached on disk, keyed by
+its configuration and the simulator's source). :func:`measure` fits, on one case, the true model (parameter
 recovery, MAE against the noise floor), the single compartment, and runs the diagnosis; its figures are
 what ``tests/test_validation_reference.py`` judges and ``bench/bench_reference.py`` reports.
 
