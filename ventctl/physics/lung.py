@@ -387,11 +387,9 @@ class LungModel:
 
     @property
     def tissue(self):
-        """The component that defines the states behind the airway."""
-        for e in self._effects:
-            if e.slot == "tissue":
-                return type(e)
-        return type(self._base)
+        """The component class that defines the states behind the airway (the base, or an effect such as
+        ``viscoelastic`` that takes over the tissue)."""
+        return next((type(e) for e in self._effects if isinstance(e, fx.Tissue)), type(self._base))
 
     @property
     def delay(self) -> float:
@@ -497,9 +495,8 @@ class LungModel:
         """Ventilator flow (L/s) that holds the model at rest at pressure ``p`` (default P0): what the
         leaks take (``G p`` for a linear leak)."""
         p = np.asarray(self._params["P0"] if p is None else p, dtype=float)
-        f = self.equations.shunt
-        pv = self.param_vector()
-        out = np.array([float(f(x, pv)) for x in p.ravel()]).reshape(p.shape)
+        flat = p.reshape(1, -1)
+        out = np.asarray(self.equations.shunt.map(flat.shape[1])(flat, self.param_vector())).reshape(p.shape)
         return out if out.ndim else float(out)
 
     def static_compliance(self) -> float:
