@@ -20,7 +20,9 @@ from bench.common import Result, peak_memory_mb, timed
 from ventctl.physics.lung import SingleCompartment
 from ventctl.physics.valve import TanhValve
 from ventctl.replay import Replay, ReplayMeta
-from ventctl.sim.openloop import R_EXHALE_DEFAULT, command_phase_systems, simulate_command_driven
+from ventctl.sim.actuator import R_EXHALE_DEFAULT
+from ventctl.sim.openloop import simulate_command_driven
+from ventctl.sim.plant import command_phase_systems
 
 DT = 0.03  # s
 STEPS = 80  # per breath, as in the Kaggle data
