@@ -40,8 +40,10 @@ from ventctl.physics.valve import TanhValve, flow_sequence
 from ventctl.replay import Replay
 from ventctl.sim.actuator import R_EXHALE_DEFAULT, FlowSource, ValveAndLimb
 from ventctl.sim.delay import shift_delay
-# command_phase_systems and exhalation_convention stay importable from here (observer, fit, bench)
-from ventctl.sim.plant import SampledPlant, command_phase_systems, exhalation_convention  # noqa: F401
+# the plant's conventions, importable from here as before
+from ventctl.sim.plant import (HELD_MIN_TAU_SAMPLES, SampledPlant, command_phase_systems,  # noqa: F401
+                               exhalation_convention, simulate_switched)
+from ventctl.sim.rk4 import MAP_THREADS  # noqa: F401
 
 
 @dataclass(frozen=True)
