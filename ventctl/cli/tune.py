@@ -90,7 +90,7 @@ def tune_doc(design) -> dict:
     doc = {"method": info.method, "gains": info.gains, "lung": design.lung.name, "params": dict(design.lung.params),
            "plant": {"R_eff": lp.R, "C_eff": lp.C, "dt": design.spec.dt, "peep": design.spec.target.peep,
                      "pip": list(design.spec.target.pip), "u0": lp.u0},
-           "operating_points": {f"{op.u_in:g}": op.margins.to_dict() if op.margins else None
+           "operating_points": {f"{op.u_in:.4g}": op.margins.to_dict() if op.margins else None
                                 for op in design.operating_points},
            "metrics": metrics, "margins": None}
     if info.gains is not None:
@@ -118,7 +118,7 @@ def _print(doc: dict) -> None:
                (f": kp {g['kp']:.4g} %/cmH2O, ki {g['ki']:.4g} %/(cmH2O s), kd {g['kd']:.4g} % s/cmH2O" if g else ""))
     m = doc["margins"]
     if m:
-        click.echo(f"margins at u0 = {m['operating_point_pct']:g} %: {'stable' if m['stable'] else 'UNSTABLE'}, "
+        click.echo(f"margins at u0 = {m['operating_point_pct']:.4g} %: {'stable' if m['stable'] else 'UNSTABLE'}, "
                    f"GM {_num(m['gain_margin_db'], '.1f')} dB, PM {_num(m['phase_margin_deg'], '.1f')} deg, "
                    f"delay margin {_num(m['delay_margin_s'], '.3f')} s, disk margin {_num(m['disk_margin'], '.2f')}, "
                    f"Ms {_num(m['ms'], '.2f')}")
