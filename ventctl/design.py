@@ -112,7 +112,7 @@ class ControllerInfo:
     details : dict
         Method-specific: ``design`` (analytic: params, predicted step, detune factor, margins),
         ``search`` (evaluations, constraints met), ``schedule`` (gain table), ``horizon``,
-        ``weights`` (MPC), ``solver`` (MPC statistics after a run).
+        ``weights`` (MPC), ``solver`` (MPC statistics, added by the evaluation after its run).
     """
 
     type: str
@@ -137,8 +137,15 @@ class OperatingPointAnalysis:
 
     Attributes
     ----------
-    plant : LinearPlant
-        The linearisation (valve gain, effective R and C, the operating point's pressure and flows).
+    u_in : float
+        Valve command, %.
+    valve_flow : float
+        Valve flow there, L/s.
+    valve_gain : float
+        Valve small-signal gain there, (L/s)/%.
+    plant : LinearPlant or None
+        The linearisation (effective R and C, the operating point's pressure and flows); None when
+        there is none (closed or saturated valve: see ``note``).
     gains : dict or None
         The PID gains in force there (None: no PID).
     scale : float
@@ -428,10 +435,10 @@ def analyse_operating_points(spec: DesignSpec, plant: Plant, controller, info: C
         except VentctlError as e:
             out.append(OperatingPointAnalysis(u0, q, g, None, gains, note=str(e)))
             continue
-        row = OperatingPointAnalysis(u0, q, g, lp, gains, tuning.feedforward_scale(lp, ff_gain))
-        if gains is not None:
-            row = OperatingPointAnalysis(u0, q, g, lp, gains, row.scale, tuning.margins(row.loop()))
-        out.append(row)
+        scale = tuning.feedforward_scale(lp, ff_gain)
+        m = None if gains is None else tuning.margins(tuning.loop(gains["kp"], gains["ki"], gains.get("kd", 0.0),
+                                                                  lp, scale=scale))
+        out.append(OperatingPointAnalysis(u0, q, g, lp, gains, scale, m))
     return out
 
 

@@ -15,7 +15,7 @@ Deterministic: the same spec and data give the same numbers (seeded noise, no wa
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -422,7 +422,8 @@ def evaluate(spec: DesignSpec | str | Path | None = None, progress=None) -> Eval
     closed = closed_loop_section(design)
     if design.info.type == "mpc":
         st = design.controller.stats()
-        design.info.details["solver"] = {"solves": int(np.sum(st.solves)), "fallbacks": int(np.sum(st.fallbacks))}
+        solver = {"solves": int(np.sum(st.solves)), "fallbacks": int(np.sum(st.fallbacks))}
+        design = replace(design, info=replace(design.info, details={**design.info.details, "solver": solver}))
     tick("metrics")
     comparison = []
     models = {design.lung.name: design.lung}
