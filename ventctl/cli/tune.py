@@ -93,7 +93,7 @@ def tune_doc(design) -> dict:
     doc = {"method": info.method, "gains": info.gains, "lung": design.lung.name, "params": dict(design.lung.params),
            "plant": {"R_eff": lp.R, "C_eff": lp.C, "dt": design.spec.dt, "peep": design.spec.target.peep,
                      "pip": list(design.spec.target.pip), "u0": lp.u0},
-           "operating_points": {f"{op.u_in:g}": op.margins.to_dict() if op.margins else None
+           "operating_points": {f"{op.u_in:.4g}": op.margins.to_dict() if op.margins else None
                                 for op in design.operating_points},
            "metrics": metrics, "margins": None}
     if info.gains is not None:
