@@ -65,7 +65,8 @@ def measure(trees: tuple[Path, ...] = (ROOT,), rounds: int = ROUNDS) -> dict[str
     for tree in trees:
         env = {**os.environ, "PYTHONPATH": str(tree)}
         for name, argv in contenders().items():
-            if name.startswith("ventctl") or tree == trees[0]:
+            # other trees (e.g. before this work): only the start-up figures, not the refusals
+            if tree == trees[0] or (name.startswith("ventctl") and "exit 2" not in name):
                 cs[f"{name} [{tree}]" if len(trees) > 1 and name.startswith("ventctl") else name] = (argv, env, tree)
     def once(name, argv, env, cwd):
         return _once(argv, env, cwd, expect=2 if "exit 2" in name else 0)
