@@ -248,7 +248,8 @@ def kaggle_index(path: str | os.PathLike) -> KaggleIndex | None:
 
 def kaggle_items(path: str, index: KaggleIndex, breaths_per_item: int = KAGGLE_BREATHS_PER_ITEM):
     """Items of a Kaggle file: its breaths grouped by (R, C) setting (order of first appearance), in
-    parts of ``breaths_per_item`` breaths in file order (0: one item per setting).
+    parts of at most ``breaths_per_item`` breaths in file order, of equal sizes within one (a fit needs
+    two breaths: no part of one breath is left over); 0: one item per setting.
 
     Returns a list of ``(key, breath positions in the index, source dict)``.
     """
@@ -258,11 +259,10 @@ def kaggle_items(path: str, index: KaggleIndex, breaths_per_item: int = KAGGLE_B
     for i in sorted(first):
         R, C = float(index.R[i]), float(index.C[i])
         pos = np.flatnonzero((index.R == R) & (index.C == C))
-        size = breaths_per_item or len(pos)
-        for k in range(0, len(pos), size):
-            part = pos[k:k + size]
+        n_parts = -(-len(pos) // breaths_per_item) if breaths_per_item else 1
+        for k, part in enumerate(np.array_split(pos, n_parts)):  # sizes differ by one at most
             ids = index.breath_id[part]
-            key = f"{path}::R{R:g}_C{C:g}::{k // size:05d}"
+            key = f"{path}::R{R:g}_C{C:g}::{k:05d}"
             out.append((key, part, {"file": path, "format": kaggle.FORMAT, "R": R, "C": C,
                                     "breath_ids": [int(b) for b in ids]}))
     return out

@@ -45,8 +45,8 @@ def connect(scheduler: str | None = None, workers: int | None = None, memory_lim
     ----------
     scheduler : str, optional
         Address of an existing Dask scheduler (``tcp://127.0.0.1:8786``). Default: start a
-        ``LocalCluster`` of ``workers`` single-threaded worker processes on 127.0.0.1, without a
-        dashboard.
+        ``LocalCluster`` of ``workers`` single-threaded worker processes on 127.0.0.1 (its HTTP endpoint
+        on a free port).
     workers : int, optional
         Worker processes of the embedded cluster (default :func:`default_workers`).
     memory_limit : str
