@@ -5,9 +5,10 @@ columns, 80 rows per breath at about 33 ms, R in {5, 20, 50} cmH2O/(L/s) and C i
 mL/cmH2O drawn per breath, for tests and benchmarks of the Kaggle reader and of batch jobs. Every
 file starts with a ``#`` line saying it is synthetic (the Kaggle reader skips ``#`` lines).
 
-Each breath is one breath of :func:`ventctl.synth.synthesize`: a single compartment (R, C) with the
-QuickLung's effects (an orifice resistor, tubing compliance) under a per-breath random PI with
-command excitation and sensor noise, simulated at the nominal step. The recorded ``time_step`` gets
+Each breath is one breath of :func:`ventctl.synth.synthesize`: a single compartment (R, C) (plus
+optional hidden effects; none by default, which keeps the linear fast path: a 75,000-breath file in
+about a minute) under a per-breath random PI with command excitation and sensor noise, simulated at
+the nominal step. The recorded ``time_step`` gets
 a seeded per-step jitter (:data:`TIME_JITTER`, the Kaggle rig's loop timing varies by a few %).
 The file is written in chunks of breaths: memory stays bounded whatever the size.
 """
@@ -21,7 +22,7 @@ import numpy as np
 
 from ventctl.errors import VentctlError
 from ventctl.io import kaggle
-from ventctl.synth import BUNDLED_CT, BUNDLED_EFFECTS, QUICKLUNG_C, QUICKLUNG_R, SynthConfig, synthesize
+from ventctl.synth import QUICKLUNG_C, QUICKLUNG_R, SynthConfig, synthesize
 
 #: nominal sample period of the Kaggle recordings, s
 KAGGLE_DT_S = 0.033
@@ -36,7 +37,8 @@ LABEL = "# SYNTHETIC Kaggle-shaped ventilator file written by ventctl.synth_kagg
 HEADER = "id,breath_id,R,C,time_step,u_in,u_out,pressure"
 
 
-def _chunk(first_breath: int, n: int, rng: np.random.Generator, seed: int) -> np.ndarray:
+def _chunk(first_breath: int, n: int, rng: np.random.Generator, seed: int, effects: tuple,
+           effect_params: dict) -> np.ndarray:
     """Rows (n * 80, 8) of breaths ``first_breath .. first_breath + n - 1`` (0-based)."""
     L = kaggle.BREATH_LEN
     settings = [(r, c) for r in QUICKLUNG_R for c in QUICKLUNG_C]
@@ -48,7 +50,7 @@ def _chunk(first_breath: int, n: int, rng: np.random.Generator, seed: int) -> np
         if not sel.size:
             continue
         cfg = SynthConfig(R=R, C=C, dt=KAGGLE_DT_S, ti=KAGGLE_TI_S, rr=rr, breaths=int(sel.size), with_flow=False,
-                          effects=BUNDLED_EFFECTS, effect_params={"Ct": BUNDLED_CT},
+                          effects=tuple(effects), effect_params=dict(effect_params),
                           seed=int(rng.integers(2**31)) ^ seed)
         rep = synthesize(cfg)
         rows[sel, :, 2] = R
@@ -66,8 +68,11 @@ def _chunk(first_breath: int, n: int, rng: np.random.Generator, seed: int) -> np
 
 
 def write_kaggle_synthetic(path: str | os.PathLike, n_breaths: int, seed: int = 0,
-                           chunk_breaths: int = CHUNK_BREATHS) -> Path:
+                           chunk_breaths: int = CHUNK_BREATHS, effects=(), effect_params=None) -> Path:
     """Write a SYNTHETIC Kaggle-shaped CSV of ``n_breaths`` breaths (80 rows each) to ``path``.
+
+    ``effects`` / ``effect_params``: hidden effects of every breath's lung, as in
+    :class:`ventctl.synth.SynthConfig` (nonlinear effects take the RK4 path: about 20 ms per breath).
 
     Deterministic for a given ``(n_breaths, seed, chunk_breaths)``. Written to a temporary file
     beside ``path`` and renamed: an interrupted run leaves nothing half-written.
@@ -89,7 +94,7 @@ def write_kaggle_synthetic(path: str | os.PathLike, n_breaths: int, seed: int = 
         with open(tmp, "w", encoding="utf-8") as f:
             f.write(f"{LABEL}\n# breaths {n_breaths}, seed {seed}\n{HEADER}\n")
             for start in range(0, n_breaths, chunk_breaths):
-                rows = _chunk(start, min(chunk_breaths, n_breaths - start), rng, seed)
+                rows = _chunk(start, min(chunk_breaths, n_breaths - start), rng, seed, effects, effect_params or {})
                 np.savetxt(f, rows, fmt=fmt, delimiter=",")
         os.replace(tmp, p)
     finally:
