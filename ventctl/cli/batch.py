@@ -12,6 +12,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
+from ventctl.batch.items import KAGGLE_BREATHS_PER_ITEM
 from ventctl.cli.app import cli
 
 #: error records listed in the summary (the rest are counted)
@@ -38,9 +39,7 @@ def cluster_options(fn):
 
 def _execute(tasks, out, scheduler, workers, resume, show_progress, kind) -> None:
     from ventctl.batch import connect, run
-    from ventctl.batch.output import check_output
 
-    check_output(out, resume)
     err = Console(stderr=True)
     if show_progress is None:
         show_progress = sys.stderr.isatty()
@@ -109,9 +108,8 @@ def batch() -> None:
               help="diagnose: the missing-effect diagnosis of every item; fit: only the model's fit (fast).")
 @click.option("--model", default="single_compartment", show_default=True,
               help="Model chain to diagnose or fit, e.g. single_compartment+rohrer_resistance.")
-@click.option("--kaggle-breaths", type=int, default=None,
-              help="Breaths of one (R, C) setting per item of a Kaggle file (0: one item per setting). "
-                   "Default: 100.")
+@click.option("--kaggle-breaths", type=int, default=KAGGLE_BREATHS_PER_ITEM, show_default=True,
+              help="Breaths of one (R, C) setting per item of a Kaggle file (0: one item per setting).")
 @cluster_options
 def diagnose_cmd(paths, analysis, model, kaggle_breaths, out, scheduler, workers, resume, show_progress) -> None:
     """Diagnose (or fit) every recording in PATHS (files, folders, glob patterns) on a Dask cluster.
@@ -119,10 +117,11 @@ def diagnose_cmd(paths, analysis, model, kaggle_breaths, out, scheduler, workers
     A Kaggle-format CSV is split by breath_id into groups of breaths of one (R, C) setting, each
     read from its byte range only. Every item gives one JSON record in --out (status ok with the
     result, or error with the message); a summary table follows."""
-    from ventctl.batch import KAGGLE_BREATHS_PER_ITEM, diagnosis_tasks
+    from ventctl.batch import diagnosis_tasks
+    from ventctl.batch.output import check_output
 
-    kb = KAGGLE_BREATHS_PER_ITEM if kaggle_breaths is None else kaggle_breaths
-    tasks = diagnosis_tasks(paths, analysis=analysis, model=model, kaggle_breaths=kb)
+    check_output(out, resume)  # before the Kaggle scans and the cluster
+    tasks = diagnosis_tasks(paths, analysis=analysis, model=model, kaggle_breaths=kaggle_breaths)
     _execute(tasks, out, scheduler, workers, resume, show_progress, analysis)
 
 
@@ -149,6 +148,8 @@ def sweep_cmd(spec, over, chunk, out, scheduler, workers, resume, show_progress)
     JSON record per point in --out (verdict, requirements, gains, closed-loop means, and the
     closed loop on the mismatched plant), then a summary."""
     from ventctl.batch import sweep_tasks
+    from ventctl.batch.output import check_output
 
+    check_output(out, resume)
     tasks = sweep_tasks(spec, over, chunk)
     _execute(tasks, out, scheduler, workers, resume, show_progress, "sweep")
