@@ -138,8 +138,9 @@ def _kaggle(quick: bool, tmp: Path) -> list[Result]:
     gen_s = time.perf_counter() - t0
     size_mb = path.stat().st_size / 1e6
     t0 = time.perf_counter()
+    kaggle_index(str(path))
+    index_s = time.perf_counter() - t0  # timed without tracemalloc, which slows the line loop ~30x
     index_mem = peak_memory_mb(lambda: kaggle_index(str(path)))
-    index_s = time.perf_counter() - t0
     parts = diagnosis_tasks([path], analysis="fit")
     step = max(1, len(parts) // (4 if quick else KAGGLE_SAMPLE_PARTS))
     sample = parts[::step]

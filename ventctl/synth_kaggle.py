@@ -6,8 +6,8 @@ mL/cmH2O drawn per breath, for tests and benchmarks of the Kaggle reader and of 
 file starts with a ``#`` line saying it is synthetic (the Kaggle reader skips ``#`` lines).
 
 Each breath is one breath of :func:`ventctl.synth.synthesize`: a single compartment (R, C) (plus
-optional hidden effects; none by default, which keeps the linear fast path: a 75,000-breath file in
-about a minute) under a per-breath random PI with command excitation and sensor noise, simulated at
+optional hidden effects; none by default, which keeps the linear fast path: a 75,000-breath file,
+259 MB, in 100 s on a loaded 2-core machine) under a per-breath random PI with command excitation and sensor noise, simulated at
 the nominal step. The recorded ``time_step`` gets
 a seeded per-step jitter (:data:`TIME_JITTER`, the Kaggle rig's loop timing varies by a few %).
 The file is written in chunks of breaths: memory stays bounded whatever the size.
