@@ -104,6 +104,18 @@ def test_an_unterminated_last_line_is_cut_off_and_its_item_done_again(tmp_path):
     assert out.read_bytes().endswith(b"\n") and len(out.read_bytes().splitlines()) == 2
 
 
+def test_resume_keeps_the_undone_points_of_a_partly_done_chunk():
+    from ventctl.batch import Task
+    from ventctl.batch.runner import pending
+
+    chunk = Task(("a", "b", "c"), dict, (), items=(1, 2, 3), sources=({"i": 1}, {"i": 2}, {"i": 3}))
+    single = Task(("d",), dict, ())
+    left = pending([chunk, single], {"b", "d"})
+    assert len(left) == 1 and left[0].keys == ("a", "c") and left[0].items == (1, 3)
+    assert left[0].sources == ({"i": 1}, {"i": 3})
+    assert pending([chunk], set()) == [chunk] and pending([chunk], {"a", "b", "c"}) == []
+
+
 def test_resume_of_a_file_that_is_not_a_results_file_is_refused(tmp_path):
     out = tmp_path / "r.jsonl"
     out.write_text("time,pressure\n0,1\n")

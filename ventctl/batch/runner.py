@@ -118,10 +118,10 @@ def pending(tasks: list[Task], done: set[str]) -> list[Task]:
     """The tasks with their already-done items removed (a task of several items keeps the others)."""
     out = []
     for t in tasks:
-        if not any(k in done for k in t.keys):
+        keep = [i for i, k in enumerate(t.keys) if k not in done]
+        if len(keep) == len(t.keys):
             out.append(t)
-        elif len(t.keys) > 1 and not all(k in done for k in t.keys):
-            keep = [i for i, k in enumerate(t.keys) if k not in done]
+        elif keep:
             out.append(t.narrow(keep))
     return out
 
