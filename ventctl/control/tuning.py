@@ -61,6 +61,7 @@ near ``u0``; across a PEEP -> PIP step the tanh valve sweeps from closed to satu
 
 from __future__ import annotations
 
+import functools
 import warnings
 
 from dataclasses import asdict, dataclass
@@ -220,7 +221,11 @@ class LinearPlant:
         return control.tf(self.sys)
 
     def discrete(self) -> control.TransferFunction:
-        """Sampled plant from u[t] to p[t] (zoh) as a transfer function in z."""
+        """Sampled plant from u[t] to p[t] (zoh) as a transfer function in z (computed once)."""
+        return self._discrete
+
+    @functools.cached_property
+    def _discrete(self) -> control.TransferFunction:
         return control.ss2tf(control.c2d(self.sys, self.dt, method="zoh"))
 
 
