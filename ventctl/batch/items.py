@@ -91,7 +91,7 @@ def diagnose_replay(replay, model: str):
     from ventctl.identify.diagnose import diagnose
     from ventctl.physics.lung import LungModel
 
-    return diagnose(replay, LungModel.from_chain(model))
+    return diagnose(LungModel.from_chain(model), replay)
 
 
 def analyse(replay, analysis: str, model: str) -> dict:
