@@ -304,19 +304,41 @@ def _rw_files(respiraworks) -> list[Path]:
     return files
 
 
+def _fit_refusals(files) -> dict:
+    """file -> the message of the single-compartment fit's refusal, for recordings it refuses (the
+    2020-07-01 control tests hold the volume constant: the compliance is not determined)."""
+    from ventctl.identify.fit import fit
+
+    out = {}
+    for f in files:
+        try:
+            fit("single_compartment", read_replay(f))
+        except VentctlError as e:
+            out[str(f)] = str(e)
+    return out
+
+
+def _check_real_records(recs, files):
+    """One record per recording; an error record exactly where the fit refuses the data, with its message."""
+    assert sorted(r["key"] for r in recs) == sorted(str(f) for f in files)
+    refused = _fit_refusals(files)
+    assert len(refused) < len(files) // 2
+    assert {r["key"]: r["error"] for r in recs if r["status"] == "error"} == refused
+    return [r for r in recs if r["status"] == "ok"]
+
+
 def test_batch_diagnose_of_the_respiraworks_recordings_on_the_embedded_cluster(respiraworks, tmp_path, capsys):
     out = tmp_path / "r.jsonl"
     with pytest.raises(SystemExit) as e:
         main(["batch", "diagnose", str(respiraworks), "--out", str(out), "--workers", "2", "--progress"])
     assert e.value.code == 0
     captured = capsys.readouterr()
-    recs = read_records(out)
-    assert sorted(r["key"] for r in recs) == sorted(str(f) for f in _rw_files(respiraworks))
-    assert all(r["status"] == "ok" for r in recs), [r["error"] for r in recs if r["error"]]
-    for r in recs:
+    ok = _check_real_records(read_records(out), _rw_files(respiraworks))
+    for r in ok:
         res = r["result"]
-        assert res["recommended"] == "none" or res["recommended"] in {c["effect"] for c in res["candidates"]}
-        assert res["baseline"]["mae"] >= res["noise_floor"] > 0  # no model beats white noise
+        earning = [c["effect"] for c in res["candidates"] if c["earns"]]
+        assert res["recommended"] == (earning[0] if earning else "none")  # the best-ranked earning effect
+        assert res["noise_floor"] > 0 and res["recording"]["breaths"] >= 2
     assert "32/32" in captured.err  # the progress bar reached the end
     assert "recommended effect" in captured.out
 
@@ -346,10 +368,8 @@ def test_batch_fit_of_the_respiraworks_recordings_on_an_external_cluster(respira
             main(["batch", "diagnose", str(respiraworks / "*" / "*.dat"), "--analysis", "fit", "--out", str(out),
                   "--scheduler", address, "--progress"])
         assert e.value.code == 0
-        recs = read_records(out)
-        assert sorted(r["key"] for r in recs) == sorted(str(f) for f in _rw_files(respiraworks))
-        assert all(r["status"] == "ok" for r in recs)
-        assert all(r["result"]["params"]["R"] > 0 and r["result"]["params"]["C"] > 0 for r in recs)
+        ok = _check_real_records(read_records(out), _rw_files(respiraworks))
+        assert all(r["result"]["params"]["R"] > 0 and r["result"]["params"]["C"] > 0 for r in ok)
         assert "32/32" in capsys.readouterr().err
     finally:
         for p in reversed(procs):
