@@ -1,4 +1,4 @@
-# A design for sweeps (`ventctl sweep designs/sweep_pid.yaml --over designs/sweep_population.yaml`):
+# A design for sweeps (`ventctl sweep designs/sweep_pid.yaml --over designs/populations/quicklung_extremes.yaml`):
 # a given single-compartment lung (no fit, so one point evaluates in about a second), a SIMC PI behind
 # the valve's inverse, one breath per PIP level.
 name: sweep - SIMC PI on a given lung

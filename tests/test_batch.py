@@ -213,7 +213,7 @@ def test_a_worker_killed_mid_task_loses_nothing(tmp_path):
 
 # ------------------------------------------------------------------------- sweeps
 def test_grid_population_is_every_combination_and_random_draws_are_seeded(tmp_path):
-    over = load_over(DESIGNS / "sweep_population.yaml")
+    over = load_over(DESIGNS / "populations/quicklung_extremes.yaml")
     pts = population(over)
     assert len(pts) == 2 * 2 * 2 * 2 and len({json.dumps(p, sort_keys=True) for p in pts}) == 16
     f = tmp_path / "random.yaml"
