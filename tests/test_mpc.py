@@ -58,6 +58,9 @@ def test_first_move_is_lq_optimal_feedback(lung):
         sol = qp.solve(solver, x0, 0.0, np.full(30, lung.P0))
         assert sol.ok
         assert sol.q0 == pytest.approx(float(-(K @ x0)[0]), abs=1e-6)
+        # the fast path's affine map: the same move, and exact (no constraint here)
+        q_fast, exact = qp.unconstrained(np.r_[x0, 0.0, np.full(30, lung.P0)][None, :], np.array([np.inf]))
+        assert exact[0] and q_fast[0] == pytest.approx(float(-(K @ x0)[0]), abs=1e-6)
     # a constant non-zero reference: the same feedback about the steady state that holds it
     r = 20.0
     x0 = np.append(rng.uniform(0.0, 0.3, qp.nl), 0.2)
@@ -66,6 +69,8 @@ def test_first_move_is_lq_optimal_feedback(lung):
     xs_us = np.linalg.lstsq(M, np.r_[np.zeros(len(x0)), r - lung.P0], rcond=None)[0]
     xs, us = xs_us[:-1], xs_us[-1]
     assert sol.q0 == pytest.approx(us - float((K @ (x0 - xs))[0]), abs=1e-6)
+    q_fast, exact = qp.unconstrained(np.r_[x0, 0.0, np.full(30, r)][None, :], np.array([np.inf]))
+    assert exact[0] and q_fast[0] == pytest.approx(us - float((K @ (x0 - xs))[0]), abs=1e-6)
 
 
 def _run(plant, model, pips=(15.0, 25.0, 35.0), **kw):
@@ -103,11 +108,12 @@ def test_constraints_hold_in_closed_loop(R, C):
 
 
 def test_forced_solver_failure_falls_back_to_pid():
-    """max_iter=1: every solve fails, each is counted, and the loop is exactly the fallback PID's."""
+    """max_iter=1 and no fast path: every solve fails, each is counted, and the loop is exactly the
+    fallback PID's (which lags behind and is replayed when needed: same output as running it every step)."""
     lung = SingleCompartment(20.0, 20.0)
     pid = PID(kp=1.0, ki=30.0, kd=0.0, dt=DT, bias=30.0)
     tg, uo = breath_train((25.0, 25.0), DT)
-    mpc = PressureMPC(lung, DT, target=tg, u_out=uo, fallback=pid, osqp_settings={"max_iter": 1})
+    mpc = PressureMPC(lung, DT, target=tg, u_out=uo, fallback=pid, osqp_settings={"max_iter": 1}, fast_path=False)
     res = simulate_closed_loop(lung, mpc, tg, uo, DT)
     st = mpc.stats()
     n_insp = int((uo < 0.5).sum())
@@ -119,10 +125,11 @@ def test_forced_solver_failure_falls_back_to_pid():
 
 
 def test_too_slow_solves_fall_back():
-    """A budget no solve can meet: every result is discarded (as too slow or timed out) and counted."""
+    """A budget no OSQP solve can meet (fast path off): every result is discarded (as too slow or timed
+    out) and counted."""
     lung = SingleCompartment(20.0, 20.0)
     tg, uo = breath_train((25.0,), DT)
-    mpc = PressureMPC(lung, DT, target=tg, u_out=uo, solve_budget=1e-9)
+    mpc = PressureMPC(lung, DT, target=tg, u_out=uo, solve_budget=1e-9, fast_path=False)
     simulate_closed_loop(lung, mpc, tg, uo, DT)
     st = mpc.stats()
     assert st.fallbacks[0] == st.solves[0] > 0

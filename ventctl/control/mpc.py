@@ -42,6 +42,19 @@ inspiration cannot be lowered by an inflow-only valve).
 matrices are set up once per loop; each step changes only ``q``, ``l`` and ``u``
 (``OSQP.update``) and warm-starts from the previous solution.
 
+**Exact unconstrained fast path.** With the slacks fixed at zero and the inequality constraints
+dropped, the QP is an equality-constrained quadratic programme whose minimiser (states, flows) is
+an affine function of ``v = [x0, w, r_0..r_{N-1}]``; :class:`TrackingQP` solves its KKT system once
+(from the same matrices and vectors OSQP gets, so it is the same problem) and keeps the affine map of
+every inequality row (flow bounds, rate limits, pressure limits over the horizon) evaluated at that
+minimiser. Each step costs one small matrix-vector product per loop. When every row holds, the
+point is the QP's optimum, exactly: for any feasible ``(X, U, S)`` the cost is
+``J(X, U) + sum(w_s1 s + w_s2 s^2) >= J(X, U) >= J(X*, U*)`` (the slack cost is >= 0 on ``S >= 0``
+and ``J(X*, U*)`` is the minimum of ``J`` under the dynamics alone), and ``(X*, U*, S = 0)`` is feasible
+and attains that bound; the QP is strictly convex (the condensed Hessian in the flows is positive
+definite, checked at set-up, and ``w_s2 > 0``), so that minimiser is unique. Only when some row is
+violated is OSQP solved (warm-started from its own last solution). :class:`MPCStats` counts both.
+
 **Robustness.** Every solve's status is checked; a solve that is not ``solved`` (or ``solved
 inaccurate``), returns a non-finite move, or exceeds the time budget is replaced by the fallback PID's
 output for that step and counted (:class:`MPCStats`). The PID runs alongside at every step so its state
@@ -95,6 +108,9 @@ ACCEPTED_STATUSES = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVE
 #: fallback PID gains (a moderate PI on u_in %, with the valve's cracking command as bias), used when
 #: no fallback controller is given: kp %/cmH2O, ki %/(cmH2O s), bias %
 FALLBACK_KP, FALLBACK_KI, FALLBACK_BIAS_PCT = 2.0, 20.0, 30.0
+#: most steps the fallback PID may lag behind before it is brought up to date (bounds the cost of a
+#: fallback step: it replays at most this many PID steps)
+PID_CATCH_UP_STEPS = 64
 
 
 @dataclass(frozen=True)
@@ -269,6 +285,79 @@ class TrackingQP:
         self._l_base, self._u_base = lo, hi
         self._ipres = slice(nX + 2 * N, nX + 3 * N)
         self.osqp_settings = {**OSQP_DEFAULTS, **(osqp_settings or {})}
+        self._build_unconstrained()
+
+    #: length of the fast path's input ``v = [x0 (nx), w, refs (N)]``
+    @property
+    def nv(self) -> int:
+        return self.nx + 1 + self.N
+
+    def _build_unconstrained(self) -> None:
+        """The unconstrained optimum (slacks 0, only the dynamics) as an affine map of ``v``.
+
+        Sets ``exact_fast_path`` (False when the condensed Hessian is not positive definite or a slack
+        weight is negative: then the minimiser need not be unique or the slack need not be 0 at the
+        optimum, and every step goes to OSQP), ``_g0`` (3N,) and ``_Gv`` (3N, nv): the bound, rate and
+        pressure rows of the constraint matrix at the minimiser, ``g = _g0 + _Gv v``, whose first entry
+        (the first flow-bound row) is the first move ``q_0``.
+        """
+        N, nx, nX = self.N, self.nx, self.nX
+        nxu = nX + N
+        P = self.P[:nxu, :nxu]
+        P = (P + P.T - sp.diags(P.diagonal())).toarray()
+        Aeq = self.Acon[:nX, :nxu].toarray()
+        # X = Gam U + (terms of x0, w): the dynamics determine the states from the flows
+        Gam = np.vstack([-np.linalg.solve(Aeq[:, :nX], Aeq[:, nX:]), np.eye(N)])
+        H = Gam.T @ P @ Gam
+        try:
+            np.linalg.cholesky(0.5 * (H + H.T))
+            pd = True
+        except np.linalg.LinAlgError:
+            pd = False
+        self.exact_fast_path = pd and self.weights.slack_linear >= 0.0 and self.weights.slack_quadratic > 0.0
+        kkt = np.block([[P, Aeq.T], [Aeq, np.zeros((nX, nX))]])
+
+        def rhs(v):
+            q, lo, _ = self.vectors(v[:nx], v[nx], v[nx + 1:], np.inf)
+            return np.concatenate([-q[:nxu], lo[:nX]])
+
+        nv = self.nv
+        r0 = rhs(np.zeros(nv))
+        Rv = np.column_stack([rhs(e) - r0 for e in np.eye(nv)])     # vectors() is affine in v
+        sol = np.linalg.solve(kkt, np.column_stack([r0, Rv]))[:nxu] if pd else np.zeros((nxu, nv + 1))
+        Gin = self.Acon[nX:nX + 3 * N, :nxu].toarray()              # bound, rate, pressure rows (S = 0)
+        g = Gin @ sol
+        self._g0, self._GvT = g[:, 0].copy(), np.ascontiguousarray(g[:, 1:].T)
+        self._lo2, self._hi2 = self._l_base[nX:nX + 2 * N].copy(), self._u_base[nX:nX + 2 * N].copy()
+
+    def unconstrained(self, v: np.ndarray, p_limit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """First moves of the unconstrained optimum for a batch, and whether it is the QP optimum.
+
+        Parameters
+        ----------
+        v : ndarray (n, nv)
+            Rows ``[x0 (nx: x_lung, q_prev L/s), w (L/s), refs (N, cmH2O)]``, the arguments of
+            :meth:`solve` (x_lung in the lung's own units, about the rest state).
+        p_limit : ndarray (n,)
+            Pressure limits, cmH2O.
+
+        Returns
+        -------
+        q0 : ndarray (n,)
+            First valve flow of the unconstrained optimum, L/s.
+        exact : ndarray of bool (n,)
+            Every flow bound, rate limit and pressure limit over the horizon holds at that optimum
+            (with zero slack), so that it is the QP's unique optimum (see the module docstring).
+        """
+        N2 = 2 * self.N
+        g = v @ self._GvT
+        g += self._g0
+        hp = p_limit - self.P0 - self.D * (v[:, self.nx] - self.q_rest)
+        gb = g[:, :N2]
+        ok = (gb >= self._lo2).all(axis=1) & (gb <= self._hi2).all(axis=1) & (g[:, N2:] <= hp[:, None]).all(axis=1)
+        if not self.exact_fast_path:
+            ok[:] = False
+        return g[:, 0], ok
 
     def steady_state(self, rho: float, w: float) -> np.ndarray:
         """Steady state ``[x_s, q_s]`` (nx + 1,) holding the model output at ``rho`` (pressure - P0 -
@@ -337,7 +426,13 @@ class MPCState:
     phase_prev : ndarray of int (n,)
         Phase of the previous step (0 inspiration, 1 expiration).
     fallbacks, solves, inaccurate : ndarray of int (n,)
-        Steps on the fallback PID, QP solves, solves accepted with status "solved inaccurate".
+        Steps on the fallback PID, OSQP solves, solves accepted with status "solved inaccurate".
+    fast : ndarray of int (n,)
+        Steps whose move is the unconstrained optimum (the exact fast path; no OSQP solve).
+    pid_pending : list
+        ``(r, y, active)`` of the steps the fallback PID has not run yet (it is brought up to date,
+        exactly, when it is needed, when no loop is in inspiration, or after
+        :data:`PID_CATCH_UP_STEPS` steps).
     reasons : dict
         Fallback count per reason (status name or "too_slow").
     solve_times, step_times, step_cpu_times, iterations : list
@@ -355,6 +450,8 @@ class MPCState:
     fallbacks: np.ndarray
     solves: np.ndarray
     inaccurate: np.ndarray
+    fast: np.ndarray
+    pid_pending: list = field(default_factory=list)
     reasons: dict = field(default_factory=dict)
     solve_times: list = field(default_factory=list)
     step_times: list = field(default_factory=list)
@@ -369,7 +466,7 @@ class MPCStats:
     Attributes
     ----------
     solves, fallbacks, inaccurate : ndarray of int (n,)
-        Per loop: QP solves, steps that fell back to the PID, solves accepted as "solved inaccurate".
+        Per loop: OSQP solves, steps that fell back to the PID, solves accepted as "solved inaccurate".
     reasons : dict
         Fallbacks per reason.
     solve_times, step_times : ndarray
@@ -378,6 +475,8 @@ class MPCStats:
         Per-step thread CPU time, s (the wall time less preemption by other processes).
     iterations : ndarray of int
         OSQP iterations per solve.
+    fast : ndarray of int (n,)
+        Per loop: steps that took the exact unconstrained fast path (no OSQP solve).
     """
 
     solves: np.ndarray
@@ -388,6 +487,13 @@ class MPCStats:
     step_times: np.ndarray
     iterations: np.ndarray
     step_cpu_times: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    fast: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+
+    @property
+    def fast_fraction(self) -> float:
+        """Fraction of the inspiratory loop-steps that took the fast path (0 when there were none)."""
+        n = int(np.sum(self.fast) + np.sum(self.solves))
+        return float(np.sum(self.fast)) / n if n else 0.0
 
     def timing_summary(self) -> dict:
         """Median, p90, p99 and max of the per-step, per-step CPU and per-solve times, ms."""
@@ -439,6 +545,8 @@ class PressureMPC:
         Overrides of :data:`OSQP_DEFAULTS` (e.g. ``max_iter=1`` to force failures).
     flow_bounds : (float, float), optional
         Override of the valve-flow bounds, L/s (default: the valve's flow at 0 % and at 100 %).
+    fast_path : bool
+        Use the exact unconstrained fast path (default); False solves every step with OSQP.
     """
 
     name = "mpc"
@@ -449,8 +557,9 @@ class PressureMPC:
                  pressure_ceiling: float | None = None, rate_limit: float | None = FLOW_RATE_LIMIT_LPS_PER_S,
                  observer: ObserverTuning = ObserverTuning(), fallback=None, solve_budget: float | None = None,
                  terminal: str = "dare", osqp_settings: dict | None = None,
-                 flow_bounds: tuple[float, float] | None = None):
+                 flow_bounds: tuple[float, float] | None = None, fast_path: bool = True):
         self.lung = lung
+        self.fast_path = bool(fast_path)
         self.dt = float(dt)
         self.valve = valve or TanhValve()
         if flow_bounds is None:
@@ -507,16 +616,45 @@ class PressureMPC:
         z = np.zeros(n, dtype=np.int64)
         st = MPCState(t=0, obs=self.observer.init(n), pid=self.fallback.init(n),
                       solvers=[self.qp.new_solver() for _ in range(n)], q_prev=np.zeros(n),
-                      phase_prev=np.ones(n, dtype=np.int64), fallbacks=z.copy(), solves=z.copy(), inaccurate=z.copy())
+                      phase_prev=np.ones(n, dtype=np.int64), fallbacks=z.copy(), solves=z.copy(), inaccurate=z.copy(),
+                      fast=z.copy())
         self.last_state = st
         return st
 
-    def _window(self, i: int, t: int, r: float) -> tuple[np.ndarray, float]:
-        """Reference over the horizon (cmH2O) and the pressure limit (cmH2O) of loop i at step t."""
+    def qp_inputs(self, state: MPCState, t: int, r: np.ndarray, act: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The QP data of the loops ``act`` at step ``t`` (after the observer update of that step).
+
+        Returns
+        -------
+        v : ndarray (len(act), nv)
+            Rows ``[x_lung - x_rest, q_prev (L/s), w (L/s), refs (N, cmH2O)]``: the initial state, the
+            disturbance estimate and the reference over the horizon (see :meth:`TrackingQP.unconstrained`).
+        p_limit : ndarray (len(act),)
+            Pressure limits, cmH2O.
+        """
+        qp = self.qp
+        nl, nx = qp.nl, qp.nx
+        z = state.obs.z[act]
+        v = np.empty((act.size, qp.nv))
+        v[:, :nl] = z[:, :nl] - self._x_rest
+        v[:, nl] = state.q_prev[act]
+        v[:, nx] = z[:, nl]
         if self._target is None:
-            return np.full(self.horizon, r), min(self.pressure_ceiling, r + self.pressure_margin)
-        idx = np.minimum(t + self._k, self._seg_end[i, t] - 1)
-        return self._target[i, idx], min(self.pressure_ceiling, self._seg_pip[i, t] + self.pressure_margin)
+            ra = r[act]
+            v[:, nx + 1:] = ra[:, None]
+            return v, np.minimum(self.pressure_ceiling, ra + self.pressure_margin)
+        idx = np.minimum(t + self._k, self._seg_end[act, t][:, None] - 1)
+        v[:, nx + 1:] = self._target[act[:, None], idx]
+        return v, np.minimum(self.pressure_ceiling, self._seg_pip[act, t] + self.pressure_margin)
+
+    def _pid_catch_up(self, state: MPCState) -> np.ndarray | None:
+        """Run the fallback PID over its pending steps (in order: exactly what running it at every step
+        gives); returns its output of the last of them (None if none was pending)."""
+        u = None
+        for r, y, active in state.pid_pending:
+            u = self.fallback.step(state.pid, r, y, active)
+        state.pid_pending.clear()
+        return u
 
     def step(self, state: MPCState, r: np.ndarray, y: np.ndarray, active: np.ndarray) -> np.ndarray:
         """One control step for every loop; returns u_in (%).
@@ -529,26 +667,34 @@ class PressureMPC:
             Inspiration. Inactive loops output 0 (the expiratory valve is open) and only their
             observer runs.
         """
+        c0 = time.thread_time()          # (a system call of a few us: outside the wall-time window)
         t0 = time.perf_counter()
-        c0 = time.thread_time()
         t = state.t
+        r = np.array(r, dtype=float)
         if self._target is not None:
-            if t >= self._target.shape[1] or not np.allclose(self._target[:, t], r):
+            if t >= self._target.shape[1] or not (np.abs(self._target[:, t] - r) <= 1e-8 + 1e-5 * np.abs(r)).all():
                 raise ControllerError(f"step {t}: the loop's target does not match the target the MPC was given "
                                  "(give the MPC the same target array, and a fresh init() per run)")
-        y = np.asarray(y, dtype=float)
-        z = self.observer.update(state.obs, y, state.q_prev, state.phase_prev)
-        u_pid = self.fallback.step(state.pid, r, y, active)
-        u = np.zeros(len(r))
+        y = np.array(y, dtype=float)
+        active = np.array(active, dtype=bool)
+        self.observer.update(state.obs, y, state.q_prev, state.phase_prev)
+        # the fallback PID lags behind (its steps are replayed when its output is needed)
+        state.pid_pending.append((r, y, active))
         act = np.flatnonzero(active)
+        u = np.zeros(len(r))
         if act.size:
-            nl = self.qp.nl
-            q0 = np.empty(act.size)
-            ok = np.zeros(act.size, bool)
-            for j, i in enumerate(act):
-                refs, p_lim = self._window(i, t, float(r[i]))
-                x0 = np.append(z[i, :nl] - self._x_rest, state.q_prev[i])
-                sol = self.qp.solve(state.solvers[i], x0, float(z[i, nl]), refs, p_lim)
+            qp = self.qp
+            v, p_lim = self.qp_inputs(state, t, r, act)
+            if self.fast_path:
+                q0, ok = qp.unconstrained(v, p_lim)
+            else:
+                q0, ok = np.empty(act.size), np.zeros(act.size, bool)
+            state.fast[act[ok]] += 1
+            fell = []
+            nx = qp.nx
+            for j in np.flatnonzero(~ok):
+                i = act[j]
+                sol = qp.solve(state.solvers[i], v[j, :nx], v[j, nx], v[j, nx + 1:], p_lim[j])
                 state.solves[i] += 1
                 state.solve_times.append(sol.solve_time)
                 state.iterations.append(sol.iterations)
@@ -563,18 +709,24 @@ class PressureMPC:
                     if sol.status != osqp.SolverStatus.OSQP_SOLVED:
                         state.inaccurate[i] += 1
                 else:
+                    fell.append(j)
                     state.fallbacks[i] += 1
                     state.reasons[reason] = state.reasons.get(reason, 0) + 1
-            lo, hi = self.qp.flow_bounds
-            u_mpc = self.valve.inverse(np.clip(np.where(ok, q0, lo), lo, hi))
-            u[act] = np.where(ok, u_mpc, u_pid[act])
-        u = np.clip(u, U_MIN_PCT, U_MAX_PCT)
+            lo, hi = qp.flow_bounds
+            u[act] = self.valve.inverse(np.clip(q0, lo, hi) if not fell else np.clip(np.where(ok, q0, lo), lo, hi))
+            if fell:
+                u_pid = self._pid_catch_up(state)
+                u[act[fell]] = u_pid[act[fell]]
+        if not act.size or len(state.pid_pending) >= PID_CATCH_UP_STEPS:
+            self._pid_catch_up(state)
+        np.clip(u, U_MIN_PCT, U_MAX_PCT, out=u)
         state.q_prev = np.asarray(self.valve.flow(u), dtype=float)
         state.phase_prev = np.where(active, 0, 1)
         state.t = t + 1
         if act.size:
-            state.step_times.append(time.perf_counter() - t0)
+            wall = time.perf_counter() - t0
             state.step_cpu_times.append(time.thread_time() - c0)
+            state.step_times.append(wall)
         return u
 
     def stats(self, state: MPCState | None = None) -> MPCStats:
@@ -585,7 +737,7 @@ class PressureMPC:
         return MPCStats(solves=st.solves.copy(), fallbacks=st.fallbacks.copy(), inaccurate=st.inaccurate.copy(),
                         reasons=dict(st.reasons), solve_times=np.asarray(st.solve_times),
                         step_times=np.asarray(st.step_times), iterations=np.asarray(st.iterations, dtype=int),
-                        step_cpu_times=np.asarray(st.step_cpu_times))
+                        step_cpu_times=np.asarray(st.step_cpu_times), fast=st.fast.copy())
 
 
 #: keys ``mpc_from_config`` accepts, and the constructor argument each maps to
