@@ -621,8 +621,11 @@ class PressureMPC:
         self.last_state = st
         return st
 
-    def qp_inputs(self, state: MPCState, t: int, r: np.ndarray, act: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The QP data of the loops ``act`` at step ``t`` (after the observer update of that step).
+    def qp_inputs(self, z: np.ndarray, q_prev: np.ndarray, t: int, r: np.ndarray,
+                  act: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The QP data of the loops ``act`` at step ``t``, from the observer's estimate ``z`` (n, nl + 1)
+        of that step, the flows ``q_prev`` (n,) L/s applied over the previous step and the targets ``r``
+        (n,) cmH2O.
 
         Returns
         -------
@@ -634,10 +637,10 @@ class PressureMPC:
         """
         qp = self.qp
         nl, nx = qp.nl, qp.nx
-        z = state.obs.z[act]
+        z = z[act]
         v = np.empty((act.size, qp.nv))
         v[:, :nl] = z[:, :nl] - self._x_rest
-        v[:, nl] = state.q_prev[act]
+        v[:, nl] = q_prev[act]
         v[:, nx] = z[:, nl]
         if self._target is None:
             ra = r[act]
@@ -677,14 +680,14 @@ class PressureMPC:
                                  "(give the MPC the same target array, and a fresh init() per run)")
         y = np.array(y, dtype=float)
         active = np.array(active, dtype=bool)
-        self.observer.update(state.obs, y, state.q_prev, state.phase_prev)
+        z = self.observer.update(state.obs, y, state.q_prev, state.phase_prev)
         # the fallback PID lags behind (its steps are replayed when its output is needed)
         state.pid_pending.append((r, y, active))
         act = np.flatnonzero(active)
         u = np.zeros(len(r))
         if act.size:
             qp = self.qp
-            v, p_lim = self.qp_inputs(state, t, r, act)
+            v, p_lim = self.qp_inputs(z, state.q_prev, t, r, act)
             if self.fast_path:
                 q0, ok = qp.unconstrained(v, p_lim)
             else:
