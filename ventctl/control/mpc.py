@@ -111,6 +111,8 @@ FALLBACK_KP, FALLBACK_KI, FALLBACK_BIAS_PCT = 2.0, 20.0, 30.0
 #: most steps the fallback PID may lag behind before it is brought up to date (bounds the cost of a
 #: fallback step: it replays at most this many PID steps)
 PID_CATCH_UP_STEPS = 64
+#: largest difference between the loop's target and the target the MPC was given, cmH2O
+TARGET_TOL_CMH2O = 1e-6
 
 
 @dataclass(frozen=True)
@@ -297,9 +299,11 @@ class TrackingQP:
 
         Sets ``exact_fast_path`` (False when the condensed Hessian is not positive definite or a slack
         weight is negative: then the minimiser need not be unique or the slack need not be 0 at the
-        optimum, and every step goes to OSQP), ``_g0`` (3N,) and ``_Gv`` (3N, nv): the bound, rate and
-        pressure rows of the constraint matrix at the minimiser, ``g = _g0 + _Gv v``, whose first entry
-        (the first flow-bound row) is the first move ``q_0``.
+        optimum, and every step goes to OSQP), ``_g0`` (3N,) and ``_GvT`` (nv, 3N): the bound, rate and
+        pressure rows of the constraint matrix at the minimiser, ``g = _g0 + v _GvT``, whose first
+        entry (the first flow-bound row) is the first move ``q_0``. The pressure rows carry their
+        disturbance-dependent bound (``p_k - P0 - D (w - q_rest) <= p_limit``), so that every row's
+        bound is a constant but the pressure rows', ``p_limit`` itself.
         """
         N, nx, nX = self.N, self.nx, self.nX
         nxu = nX + N
@@ -327,8 +331,11 @@ class TrackingQP:
         sol = np.linalg.solve(kkt, np.column_stack([r0, Rv]))[:nxu] if pd else np.zeros((nxu, nv + 1))
         Gin = self.Acon[nX:nX + 3 * N, :nxu].toarray()              # bound, rate, pressure rows (S = 0)
         g = Gin @ sol
+        g[2 * N:, 0] += self.P0 - self.D * self.q_rest
+        g[2 * N:, 1 + nx] += self.D
         self._g0, self._GvT = g[:, 0].copy(), np.ascontiguousarray(g[:, 1:].T)
-        self._lo2, self._hi2 = self._l_base[nX:nX + 2 * N].copy(), self._u_base[nX:nX + 2 * N].copy()
+        self._lo_in = np.concatenate([self._l_base[nX:nX + 2 * N], np.full(N, -np.inf)])
+        self._hi_in = np.concatenate([self._u_base[nX:nX + 2 * N], np.zeros(N)])
 
     def unconstrained(self, v: np.ndarray, p_limit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """First moves of the unconstrained optimum for a batch, and whether it is the QP optimum.
@@ -349,15 +356,14 @@ class TrackingQP:
             Every flow bound, rate limit and pressure limit over the horizon holds at that optimum
             (with zero slack), so that it is the QP's unique optimum (see the module docstring).
         """
-        N2 = 2 * self.N
         g = v @ self._GvT
         g += self._g0
-        hp = p_limit - self.P0 - self.D * (v[:, self.nx] - self.q_rest)
-        gb = g[:, :N2]
-        ok = (gb >= self._lo2).all(axis=1) & (gb <= self._hi2).all(axis=1) & (g[:, N2:] <= hp[:, None]).all(axis=1)
+        q0 = g[:, 0].copy()
+        g[:, 2 * self.N:] -= p_limit[:, None]      # pressure rows: p_k <= p_limit
+        ok = ((g >= self._lo_in) & (g <= self._hi_in)).all(axis=1)
         if not self.exact_fast_path:
             ok[:] = False
-        return g[:, 0], ok
+        return q0, ok
 
     def steady_state(self, rho: float, w: float) -> np.ndarray:
         """Steady state ``[x_s, q_s]`` (nx + 1,) holding the model output at ``rho`` (pressure - P0 -
@@ -600,7 +606,8 @@ class PressureMPC:
             for s0, s1 in zip(starts, stops):
                 seg_end[b, s0:s1] = s1
                 seg_pip[b, s0:s1] = target[b, s0:s1].max()
-        self._target, self._seg_end, self._seg_pip = target, seg_end, seg_pip
+        self._target, self._seg_last = target, seg_end - 1
+        self._p_limit = np.minimum(self.pressure_ceiling, seg_pip + self.pressure_margin)
         self._k = np.arange(self.horizon)
 
     def to_nlsys(self, name: str = "mpc"):
@@ -637,18 +644,54 @@ class PressureMPC:
         """
         qp = self.qp
         nl, nx = qp.nl, qp.nx
-        z = z[act]
+        every = act.size == len(z)
+        if not every:
+            z, q_prev = z[act], q_prev[act]
         v = np.empty((act.size, qp.nv))
         v[:, :nl] = z[:, :nl] - self._x_rest
-        v[:, nl] = q_prev[act]
+        v[:, nl] = q_prev
         v[:, nx] = z[:, nl]
         if self._target is None:
             ra = r[act]
             v[:, nx + 1:] = ra[:, None]
             return v, np.minimum(self.pressure_ceiling, ra + self.pressure_margin)
-        idx = np.minimum(t + self._k, self._seg_end[act, t][:, None] - 1)
-        v[:, nx + 1:] = self._target[act[:, None], idx]
-        return v, np.minimum(self.pressure_ceiling, self._seg_pip[act, t] + self.pressure_margin)
+        if act.size == 1:
+            i = act[0]
+            last = self._seg_last[i, t]
+            if t + self.horizon - 1 <= last:               # the window lies inside the inspiration
+                v[0, nx + 1:] = self._target[i, t:t + self.horizon]
+            else:
+                v[0, nx + 1:] = self._target[i, np.minimum(t + self._k, last)]
+        else:
+            idx = np.minimum(t + self._k, self._seg_last[act, t][:, None])
+            v[:, nx + 1:] = self._target[act[:, None], idx]
+        return v, self._p_limit[act, t]
+
+    def _solve_osqp(self, state: MPCState, act, v, p_lim, ok, q0) -> list:
+        """OSQP for the loops ``act[j]`` with ``ok[j]`` False: writes their moves into ``q0``, counts the
+        solves; returns the indices j whose solve is unusable (failed or too slow: fallback)."""
+        qp, nx = self.qp, self.qp.nx
+        fell = []
+        for j in np.flatnonzero(~ok):
+            i = act[j]
+            sol = qp.solve(state.solvers[i], v[j, :nx], v[j, nx], v[j, nx + 1:], p_lim[j])
+            state.solves[i] += 1
+            state.solve_times.append(sol.solve_time)
+            state.iterations.append(sol.iterations)
+            reason = None
+            if not sol.ok:
+                reason = sol.status.name
+            elif sol.solve_time > self.solve_budget:
+                reason = "too_slow"
+            if reason is None:
+                q0[j] = sol.q0
+                if sol.status != osqp.SolverStatus.OSQP_SOLVED:
+                    state.inaccurate[i] += 1
+            else:
+                fell.append(j)
+                state.fallbacks[i] += 1
+                state.reasons[reason] = state.reasons.get(reason, 0) + 1
+        return fell
 
     def _pid_catch_up(self, state: MPCState) -> np.ndarray | None:
         """Run the fallback PID over its pending steps (in order: exactly what running it at every step
@@ -675,7 +718,7 @@ class PressureMPC:
         t = state.t
         r = np.array(r, dtype=float)
         if self._target is not None:
-            if t >= self._target.shape[1] or not (np.abs(self._target[:, t] - r) <= 1e-8 + 1e-5 * np.abs(r)).all():
+            if t >= self._target.shape[1] or np.abs(self._target[:, t] - r).max() > TARGET_TOL_CMH2O:
                 raise ControllerError(f"step {t}: the loop's target does not match the target the MPC was given "
                                  "(give the MPC the same target array, and a fresh init() per run)")
         y = np.array(y, dtype=float)
@@ -690,39 +733,20 @@ class PressureMPC:
             v, p_lim = self.qp_inputs(z, state.q_prev, t, r, act)
             if self.fast_path:
                 q0, ok = qp.unconstrained(v, p_lim)
+                state.fast[act] += ok
             else:
                 q0, ok = np.empty(act.size), np.zeros(act.size, bool)
-            state.fast[act[ok]] += 1
-            fell = []
-            nx = qp.nx
-            for j in np.flatnonzero(~ok):
-                i = act[j]
-                sol = qp.solve(state.solvers[i], v[j, :nx], v[j, nx], v[j, nx + 1:], p_lim[j])
-                state.solves[i] += 1
-                state.solve_times.append(sol.solve_time)
-                state.iterations.append(sol.iterations)
-                reason = None
-                if not sol.ok:
-                    reason = sol.status.name
-                elif sol.solve_time > self.solve_budget:
-                    reason = "too_slow"
-                if reason is None:
-                    ok[j] = True
-                    q0[j] = sol.q0
-                    if sol.status != osqp.SolverStatus.OSQP_SOLVED:
-                        state.inaccurate[i] += 1
-                else:
-                    fell.append(j)
-                    state.fallbacks[i] += 1
-                    state.reasons[reason] = state.reasons.get(reason, 0) + 1
+            fell = [] if ok.all() else self._solve_osqp(state, act, v, p_lim, ok, q0)
             lo, hi = qp.flow_bounds
-            u[act] = self.valve.inverse(np.clip(q0, lo, hi) if not fell else np.clip(np.where(ok, q0, lo), lo, hi))
+            if fell:
+                q0[fell] = lo
+            u[act] = self.valve.inverse(np.minimum(np.maximum(q0, lo), hi))
             if fell:
                 u_pid = self._pid_catch_up(state)
                 u[act[fell]] = u_pid[act[fell]]
         if not act.size or len(state.pid_pending) >= PID_CATCH_UP_STEPS:
             self._pid_catch_up(state)
-        np.clip(u, U_MIN_PCT, U_MAX_PCT, out=u)
+        np.minimum(np.maximum(u, U_MIN_PCT, out=u), U_MAX_PCT, out=u)
         state.q_prev = np.asarray(self.valve.flow(u), dtype=float)
         state.phase_prev = np.where(active, 0, 1)
         state.t = t + 1
