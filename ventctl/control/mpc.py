@@ -718,7 +718,8 @@ class PressureMPC:
         t = state.t
         r = np.array(r, dtype=float)
         if self._target is not None:
-            if t >= self._target.shape[1] or np.abs(self._target[:, t] - r).max() > TARGET_TOL_CMH2O:
+            if t >= self._target.shape[1] or ((self._target[:, t] != r).any()
+                                              and np.abs(self._target[:, t] - r).max() > TARGET_TOL_CMH2O):
                 raise ControllerError(f"step {t}: the loop's target does not match the target the MPC was given "
                                  "(give the MPC the same target array, and a fresh init() per run)")
         y = np.array(y, dtype=float)
@@ -727,7 +728,7 @@ class PressureMPC:
         # the fallback PID lags behind (its steps are replayed when its output is needed)
         state.pid_pending.append((r, y, active))
         act = np.flatnonzero(active)
-        u = np.zeros(len(r))
+        u = np.zeros(r.size)
         if act.size:
             qp = self.qp
             v, p_lim = self.qp_inputs(z, state.q_prev, t, r, act)
