@@ -57,10 +57,13 @@ violated is OSQP solved (warm-started from its own last solution). :class:`MPCSt
 
 **Robustness.** Every solve's status is checked; a solve that is not ``solved`` (or ``solved
 inaccurate``), returns a non-finite move, or exceeds the time budget is replaced by the fallback PID's
-output for that step and counted (:class:`MPCStats`). The PID runs alongside at every step so its state
-is current when it is needed.
+output for that step and counted (:class:`MPCStats`). The PID's state must be current when it is
+needed: its inputs ``(r, y, active)`` are kept and it is run over them, in order, when a step falls
+back, when no loop is in inspiration, or every :data:`PID_CATCH_UP_STEPS` steps (the same outputs and
+state as running it at every step, tested; it costs an inspiratory step nothing).
 
-**Batch.** One OSQP problem per loop, solved in a Python loop over the active loops at each step. This
+**Batch.** The fast path is one matrix product for all active loops. One OSQP problem per loop, solved
+in a Python loop over the loops whose fast path is not exact. This
 costs the Python overhead of one ``update`` + ``solve`` per loop and step (roughly half of the ~0.12 ms
 a warm-started solve takes here); for the comparison (one loop per lung setting) that is fine. One
 block-diagonal QP over 9 loops was measured at 0.21 ms per step against 0.35 ms for 9 separate
