@@ -185,11 +185,17 @@ class DisturbanceObserver:
         """
         z = state.z
         ph = phase_prev
-        rows = np.arange(len(y))
-        y_hat = np.einsum("bi,bi->b", self.Cz[ph], z) + self.Dq[ph] * q_prev + state.d[rows, ph]
-        innov = y - y_hat
-        z_new = (np.einsum("bij,bj->bi", self.A[ph], z) + self.Bq[ph] * q_prev[:, None]
-                 + state.c[rows, ph] + self.L[ph] * innov[:, None])
+        p0 = int(ph[0])
+        if (ph == p0).all():          # every loop in the same phase (the usual case): plain products
+            y_hat = z @ self.Cz[p0] + self.Dq[p0] * q_prev + state.d[:, p0]
+            innov = y - y_hat
+            z_new = z @ self.A[p0].T + self.Bq[p0] * q_prev[:, None] + state.c[:, p0] + self.L[p0] * innov[:, None]
+        else:
+            rows = np.arange(len(y))
+            y_hat = np.einsum("bi,bi->b", self.Cz[ph], z) + self.Dq[ph] * q_prev + state.d[rows, ph]
+            innov = y - y_hat
+            z_new = (np.einsum("bij,bj->bi", self.A[ph], z) + self.Bq[ph] * q_prev[:, None]
+                     + state.c[rows, ph] + self.L[ph] * innov[:, None])
         if state.fresh.any():
             f = state.fresh
             z_new[f, :self.nx] = self.rest_state(y[f])
