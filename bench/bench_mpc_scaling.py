@@ -40,8 +40,10 @@ def run(quick: bool = False) -> list[Result]:
             medians[N] = float(np.median(st))
             out.append(Result(f"mpc per-step time, horizon {N} ({label})", medians[N], "ms", target="(scaling)",
                               extra={"p99_ms": float(np.percentile(st, 99)), "steps": int(st.size)}))
+        if quick:      # two tiny runs: the exponent is noise (and may be negative)
+            continue
         Ns = np.array(sorted(medians))
         slope = float(np.polyfit(np.log(Ns), np.log([medians[n] for n in Ns]), 1)[0])
         out.append(Result(f"mpc per-step time growth exponent vs horizon ({label})", slope, "1",
-                          target="<= 1 (linear)", met=None if quick else slope <= 1.1))
+                          target="<= 1 (linear)", met=slope <= 1.1))
     return out
