@@ -69,3 +69,34 @@ def twin_fit(files, out, lung_breaths, fig_dir, no_cv, as_json) -> None:
                    f"exhale MAE {row['exhale_mae']:.3f}, net MAE {row['net_mae']:.3f} L/s")
     for f in figures:
         click.echo(f"  figure {f}")
+
+
+@twin_group.command("predict")
+@click.argument("twin_file", type=click.Path(dir_okay=False))
+@click.argument("file", type=click.Path(dir_okay=False))
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout and nothing else.")
+def twin_predict(twin_file, file, as_json) -> None:
+    """Closed-loop free run of a twin on a recording's set point, compared breath by breath.
+
+    The recorded controller drives the twin's valves (the leave-one-test-out fold that held FILE
+    out) into FILE's identified lung; breaths after those the lung was fitted on are scored.
+    Units: pressure cmH2O, overshoot % of the PEEP-to-PIP span, rise time s."""
+    from ventctl.twin.model import load_twin
+    from ventctl.twin.predict import check_replay, predict, score_start
+
+    twin = load_twin(twin_file)
+    replay = read_replay(file)
+    check_replay(replay)  # every input checked before the free run
+    score_start(replay, twin.lung(replay.path).breaths_fitted)
+    pred = predict(twin, replay)
+    if as_json:
+        click.echo(json.dumps(pred.to_dict(), allow_nan=False))
+        return
+    s = pred.comparison["summary"]
+    click.echo(f"{Path(file).name}: closed-loop free run, {s['n_breaths_scored']} breaths scored from "
+               f"{pred.score_from * replay.dt:.1f} s ({'cross-validated' if pred.cross_validated else 'self-fit'} "
+               f"actuators)")
+    click.echo(f"  pressure MAE {s['pressure_mae']:.2f} cmH2O, overshoot error {s['overshoot_error_pts']:.1f} pts, "
+               f"rise-time error {s['rise_time_error_s'] * 1e3:.0f} ms ({s['rise_time_error_samples']:.1f} samples), "
+               f"ring crossings recorded {s['ring_crossings_recorded']:.1f} / predicted "
+               f"{s['ring_crossings_predicted']:.1f} per breath")

@@ -117,6 +117,8 @@ class RespiraWorksPI:
     name = "respiraworks_pi"
     #: the loop regulates PEEP too: drivers keep it active through expiration
     always_on = True
+    #: the exhale-valve command (0-1) is left in ``state.exhale`` for the driver's actuator
+    commands_exhale = True
 
     def __post_init__(self):
         g = np.asarray(self.ki, float)

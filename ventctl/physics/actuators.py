@@ -5,9 +5,14 @@ these model what RespiraWorks' ventilator does (identified from its own recordin
 :mod:`ventctl.twin.actuators`). Commands are the firmware's 0-1 valve positions, pressure cmH2O,
 flow L/s.
 
-Inhale (blower at full power behind a pinch valve), an orifice fed from a supply pressure::
+Inhale (blower at full power behind a pinch valve), an orifice fed from a supply pressure that
+falls with the flow drawn (the blower's fan curve, linearised: an internal resistance
+``P_supply(q) = P_0 − R_b q``)::
 
-    q_in = g_in(u_eff) · sqrt(max(P_supply − P, 0))
+    q_in = g_in(u_eff) · sqrt(max(P_supply(q_in) − P, 0))
+         = sqrt(g⁴R_b²/4 + g²·max(P_0 − P, 0)) − g²R_b/2       (the positive root)
+
+``R_b = 0``: a stiff supply. (A droop in q² would not be identifiable: it only rescales g.)
 
 Exhale (pinch valve to atmosphere), a command-dependent opening with a pressure-flow exponent n
 (0.5 = turbulent orifice, 1 = laminar)::
@@ -28,12 +33,14 @@ exhale conductance).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 import scipy.signal
 
 from ventctl.errors import ModelError
+from ventctl.units import PERCENT_PER_FRACTION
 
 #: pressure scale below which the exhale conductance q/P is taken as its limit, cmH2O
 CONDUCTANCE_P_MIN_CMH2O = 0.5
@@ -122,16 +129,24 @@ class InhalePinchValve(_Valve):
     opening : tuple of float
         g_in at the knots, L/s/cmH2O^0.5 (non-decreasing).
     supply_cmh2o : float
-        Blower pressure behind the valve, cmH2O.
+        Blower pressure behind the valve at zero flow, P_0, cmH2O.
+    supply_droop : float
+        Fall of the supply pressure with the flow drawn, R_b, cmH2O/(L/s) (0: stiff supply).
     tau_s, delay_steps, hysteresis : float, int, float
         Opening lag (s), transport delay (samples), backlash width (0-1 command).
     """
 
     supply_cmh2o: float = 60.0
+    supply_droop: float = 0.0
 
     def flow(self, u_eff, p) -> np.ndarray:
         """Static flow at an effective command ``u_eff`` (0-1) and circuit pressure ``p`` (cmH2O), L/s."""
-        return self.g(u_eff) * np.sqrt(np.maximum(self.supply_cmh2o - np.asarray(p, float), 0.0))
+        g2 = self.g(u_eff) ** 2
+        head = np.maximum(self.supply_cmh2o - np.asarray(p, float), 0.0)
+        if self.supply_droop == 0.0:
+            return np.sqrt(g2 * head)
+        half = 0.5 * g2 * self.supply_droop
+        return g2 * head / (np.sqrt(half * half + g2 * head) + half)  # the root, without cancellation
 
 
 @dataclass(frozen=True)
@@ -215,15 +230,43 @@ class VentilatorActuators:
         lagged = a * lagged + (1 - a) * delayed
         return lagged, play, line
 
-    def step(self, state: ActuatorState, u_in, u_ex, p) -> tuple[np.ndarray, np.ndarray]:
-        """Advance one sample with commands ``u_in``, ``u_ex`` (0-1, shape (n,)) at pressure ``p``
-        (cmH2O); returns (inhale flow, exhale flow), L/s. Matches :meth:`_Valve.flow_sequence`."""
+    def _advance_both(self, state: ActuatorState, u_in, u_ex) -> None:
         u_in, u_ex = np.asarray(u_in, float), np.asarray(u_ex, float)
         state.lag_in, state.play_in, state.line_in = self._advance(self.inhale, u_in, state.play_in, state.lag_in,
                                                                   state.line_in)
         state.lag_ex, state.play_ex, state.line_ex = self._advance(self.exhale, u_ex, state.play_ex, state.lag_ex,
                                                                   state.line_ex)
+
+    def step(self, state: ActuatorState, u_in, u_ex, p) -> tuple[np.ndarray, np.ndarray]:
+        """Advance one sample with commands ``u_in``, ``u_ex`` (0-1, shape (n,)) at pressure ``p``
+        (cmH2O); returns (inhale flow, exhale flow), L/s. Matches :meth:`_Valve.flow_sequence`."""
+        self._advance_both(state, u_in, u_ex)
         return self.inhale.flow(state.lag_in, p), self.exhale.flow(state.lag_ex, p)
+
+    # -- the sampled plant's actuator protocol (ventctl.sim.actuator.Actuator) ------------------------
+    @property
+    def g_max(self) -> float:
+        """Largest exhale chord conductance (valve fully open, at ``CONDUCTANCE_P_MIN_CMH2O``), L/s/cmH2O."""
+        return float(self.exhale.conductance(self.exhale.knots[-1], 0.0))
+
+    def inputs(self, state: ActuatorState, u_in, u_out, p):
+        """One sample for :class:`~ventctl.sim.plant.SampledPlant`: inhale command ``u_in`` in %,
+        exhale command ``u_out`` 0-1 (a ``commands_exhale`` controller's), pressure ``p`` cmH2O of the
+        previous sample. Returns ``(q_in L/s, exhale chord conductance L/s/cmH2O, 0.0)``: the exhale
+        valve vents to atmosphere (0 cmH2O gauge).
+
+        The driver's own sample convention already puts one sample between a pressure and the
+        command computed from it (the firmware logs both in the same loop), so a closed loop uses
+        :meth:`for_driver` to keep the recorded transport delays."""
+        self._advance_both(state, np.asarray(u_in, float) / PERCENT_PER_FRACTION, u_out)
+        return self.inhale.flow(state.lag_in, p), self.exhale.conductance(state.lag_ex, p), 0.0
+
+    def for_driver(self, driver_delay_steps: int = 1) -> "VentilatorActuators":
+        """The same valves with ``driver_delay_steps`` fewer samples of transport delay (never below 0):
+        what the closed-loop driver's sample timing (:mod:`ventctl.sim.plant`) leaves to the actuator."""
+        def cut(v):
+            return dataclasses.replace(v, delay_steps=max(v.delay_steps - driver_delay_steps, 0))
+        return dataclasses.replace(self, inhale=cut(self.inhale), exhale=cut(self.exhale))
 
     def to_dict(self) -> dict:
         """Plain data (YAML/JSON): parameters with units in their names."""
@@ -233,6 +276,7 @@ class VentilatorActuators:
                     "hysteresis": float(v.hysteresis), **extra}
         return {"dt_s": float(self.dt),
                 "inhale": valve(self.inhale, {"supply_cmh2o": float(self.inhale.supply_cmh2o),
+                                              "supply_droop_cmh2o_per_lps": float(self.inhale.supply_droop),
                                               "opening_unit": "L/s/cmH2O^0.5"}),
                 "exhale": valve(self.exhale, {"exponent": float(self.exhale.exponent),
                                               "opening_unit": "L/s/cmH2O^exponent"})}
@@ -244,7 +288,8 @@ class VentilatorActuators:
             return dict(knots=tuple(v["knots"]), opening=tuple(v["opening"]), tau_s=float(v["tau_s"]),
                         delay_steps=int(v["delay_steps"]), hysteresis=float(v["hysteresis"]))
         try:
-            return cls(inhale=InhalePinchValve(**args(d["inhale"]), supply_cmh2o=float(d["inhale"]["supply_cmh2o"])),
+            return cls(inhale=InhalePinchValve(**args(d["inhale"]), supply_cmh2o=float(d["inhale"]["supply_cmh2o"]),
+                                               supply_droop=float(d["inhale"].get("supply_droop_cmh2o_per_lps", 0.0))),
                        exhale=ExhalePinchValve(**args(d["exhale"]), exponent=float(d["exhale"]["exponent"])),
                        dt=float(d["dt_s"]))
         except (KeyError, TypeError, ValueError) as e:

@@ -12,6 +12,14 @@ its PEEP -- on either backend.
 Controllers follow the batch-first protocol ``init(n) -> state`` and ``step(state, r, y, active) -> u``
 (``r``, ``y`` (n,) cmH2O, ``active`` (n,) bool = inspiration, ``u`` (n,) %), e.g.
 :class:`ventctl.control.pid.PID` with gain arrays of shape (n,) or :class:`ventctl.control.mpc.PressureMPC`.
+Two optional class attributes let a controller that runs a real ventilator's whole breath drive the
+loop (e.g. :class:`ventctl.control.respiraworks.RespiraWorksPI`):
+
+- ``always_on = True``: the controller regulates in both phases; the driver passes ``active`` all
+  True (``u_out`` then only says which phase the set point is in);
+- ``commands_exhale = True``: after each ``step`` the controller leaves its exhale-valve command
+  (n,) in ``state.exhale``; the driver hands it to the actuator as ``u_out`` (in place of the
+  phase) and records it in :attr:`ClosedLoopResult.u_out`.
 """
 
 from __future__ import annotations
@@ -38,7 +46,8 @@ class ClosedLoopResult:
     measured : pressure the controller saw, cmH2O (delayed by the lung's sensor delay, with sensor noise)
     flow : net flow into the patient at the ventilator, L/s (noise-free)
     u_in : valve command, %
-    u_out : expiratory valve state, 0/1
+    u_out : expiratory valve state, 0/1 (what the actuator was given: the phase, or the exhale
+        command of a ``commands_exhale`` controller)
     target : target pressure, cmH2O
     dt : sample period, s
     stable : bool (n_batch,) -- False where the trajectory diverged (non-finite or beyond
@@ -136,7 +145,10 @@ def simulate_closed_loop(lung, controller, target: np.ndarray, u_out: np.ndarray
     out["measured"] = out["pressure"] if clean else np.empty((nt, nb))
     noise = rng.normal(0.0, noise_std, size=(nt, nb)) if noise_std > 0 else None
     u_out_t = np.ascontiguousarray(np.asarray(u_out, dtype=float).T)
-    active_t = u_out_t < 0.5
+    active_t = np.ones_like(u_out_t, bool) if getattr(controller, "always_on", False) else u_out_t < 0.5
+    exhale_cmd = bool(getattr(controller, "commands_exhale", False))
+    if exhale_cmd:
+        out["u_out"] = np.empty((nt, nb))
     target_t = np.ascontiguousarray(target.T)
     exc_t = None if u_excitation is None else np.ascontiguousarray(np.asarray(u_excitation, float).T)
     stable = np.ones(nb, bool)
@@ -147,7 +159,11 @@ def simulate_closed_loop(lung, controller, target: np.ndarray, u_out: np.ndarray
         u = controller.step(ctrl_state, target_t[t], y, active)
         if exc_t is not None:
             u = np.where(active, np.clip(u + exc_t[t], 0.0, 100.0), u)
-        qv, g, p_ref = actuator.inputs(act_state, u, u_out_t[t], p_seen)
+        if exhale_cmd:
+            u_act = out["u_out"][t] = ctrl_state.exhale
+        else:
+            u_act = u_out_t[t]
+        qv, g, p_ref = actuator.inputs(act_state, u, u_act, p_seen)
         qdot = None
         if plant.improper:
             qv = np.asarray(qv, dtype=float)
@@ -174,4 +190,5 @@ def simulate_closed_loop(lung, controller, target: np.ndarray, u_out: np.ndarray
                 y = y + noise[t]
             out["measured"][t] = y
     out = {k: v.T for k, v in out.items()}
-    return ClosedLoopResult(target=target, u_out=np.asarray(u_out, float), dt=dt, stable=stable, **out)
+    out.setdefault("u_out", np.asarray(u_out, float))
+    return ClosedLoopResult(target=target, dt=dt, stable=stable, **out)

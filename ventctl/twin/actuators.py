@@ -38,6 +38,8 @@ SUPPLY_BOUNDS_CMH2O = (40.0, 300.0)
 EXPONENT_BOUNDS = (0.2, 1.5)
 TAU_BOUNDS_S = (0.0, 0.3)
 HYSTERESIS_BOUNDS = (0.0, 0.2)
+#: bounds of the blower supply's droop R_b (P_supply = P_0 − R_b q), cmH2O/(L/s)
+DROOP_BOUNDS = (0.0, 100.0)
 #: transport delays scanned, samples
 DELAY_SCAN = (0, 1, 2, 3, 4)
 #: relative step of the numerical Jacobian for the standard errors
@@ -90,7 +92,7 @@ def _cum_basis(u: np.ndarray, knots) -> np.ndarray:
     return np.cumsum(w[..., ::-1], axis=-1)[..., ::-1]
 
 
-# theta layout per valve: (pressure parameter, tau_s, hysteresis)
+# theta layout per valve: (pressure parameter, tau_s, hysteresis, supply droop (inhale; 0 for the exhale))
 _KINDS = {
     "inhale": dict(knots=INHALE_KNOTS, cls=InhalePinchValve, pname="supply_cmh2o", pbounds=SUPPLY_BOUNDS_CMH2O,
                    u="u_in", q="q_in"),
@@ -99,10 +101,14 @@ _KINDS = {
 }
 
 
-def _pressure_term(kind: str, theta0: float, p: np.ndarray) -> np.ndarray:
+def _pressure_term(kind: str, theta, d: ValveData) -> np.ndarray:
+    """The factor the opening multiplies. Inhale: sqrt(P_supply(q) − P) with the supply's droop taken
+    at the measured flow (equation error: keeps the flow linear in the opening curve); exhale:
+    sign(P)|P|^n."""
+    p = d.pressure
     if kind == "inhale":
-        return np.sqrt(np.maximum(theta0 - p, 0.0))
-    return np.sign(p) * np.abs(p) ** theta0
+        return np.sqrt(np.maximum(theta[0] - theta[3] * d.q_in - p, 0.0))
+    return np.sign(p) * np.abs(p) ** theta[0]
 
 
 def _design(kind: str, data: list[ValveData], theta, delay: int) -> tuple[np.ndarray, np.ndarray]:
@@ -110,7 +116,7 @@ def _design(kind: str, data: list[ValveData], theta, delay: int) -> tuple[np.nda
     rows, ys = [], []
     for d in data:
         u_eff = lag(backlash(getattr(d, spec["u"]), theta[2]), theta[1], d.dt, delay)
-        rows.append(_cum_basis(u_eff, spec["knots"]) * _pressure_term(kind, theta[0], d.pressure)[:, None])
+        rows.append(_cum_basis(u_eff, spec["knots"]) * _pressure_term(kind, theta, d)[:, None])
         ys.append(getattr(d, spec["q"]))
     return np.concatenate(rows), np.concatenate(ys)
 
@@ -151,17 +157,20 @@ class ValveFit:
 
 def _param_names(kind: str) -> list[str]:
     spec = _KINDS[kind]
-    return [f"opening_{k:g}" for k in spec["knots"]] + [spec["pname"], "tau_s", "hysteresis"]
+    return [f"opening_{k:g}" for k in spec["knots"]] + [spec["pname"], "tau_s", "hysteresis"] + \
+        (["supply_droop"] if kind == "inhale" else [])
 
 
 def fit_valve(kind: str, data: list[ValveData], *, delays=DELAY_SCAN, hysteresis: bool = True,
-              with_stderr: bool = True) -> ValveFit:
+              droop: bool = True, with_stderr: bool = True) -> ValveFit:
     """Identify the ``kind`` (``"inhale"``/``"exhale"``) valve from recordings (module docstring).
 
     Parameters
     ----------
     hysteresis : bool
         Fit the backlash width (else it is 0).
+    droop : bool
+        Inhale: fit the supply's droop with flow (else a stiff supply).
     with_stderr : bool
         Compute the (J'J)^-1 standard errors (one numerical Jacobian).
     """
@@ -170,9 +179,12 @@ def fit_valve(kind: str, data: list[ValveData], *, delays=DELAY_SCAN, hysteresis
         raise FitError("actuator identification needs at least one recording")
     pmax = max(float(np.max(d.pressure)) for d in data)
     plo = max(spec["pbounds"][0], pmax + 1.0) if kind == "inhale" else spec["pbounds"][0]
-    lo = np.array([plo, TAU_BOUNDS_S[0], HYSTERESIS_BOUNDS[0]])
-    hi = np.array([spec["pbounds"][1], TAU_BOUNDS_S[1], HYSTERESIS_BOUNDS[1] if hysteresis else 1e-9])
-    x0 = np.array([max(plo * 1.3, 70.0) if kind == "inhale" else 0.5, 0.03, 0.02 if hysteresis else 0.0])
+    fit_droop = droop and kind == "inhale"
+    lo = np.array([plo, TAU_BOUNDS_S[0], HYSTERESIS_BOUNDS[0], DROOP_BOUNDS[0]])
+    hi = np.array([spec["pbounds"][1], TAU_BOUNDS_S[1], HYSTERESIS_BOUNDS[1] if hysteresis else 1e-9,
+                   DROOP_BOUNDS[1] if fit_droop else 1e-9])
+    x0 = np.array([max(plo * 1.3, 70.0) if kind == "inhale" else 0.5, 0.03, 0.02 if hysteresis else 0.0,
+                   5.0 if fit_droop else 0.0])
     x0 = np.clip(x0, lo, hi)
 
     def resid(theta, delay):
@@ -186,30 +198,33 @@ def fit_valve(kind: str, data: list[ValveData], *, delays=DELAY_SCAN, hysteresis
             x[free] = z
             return resid(x, delay)
         sol = scipy.optimize.least_squares(r, x_start[free], bounds=(lo[free], hi[free]), diff_step=1e-3,
-                                           x_scale=np.array([10.0, 0.02, 0.02])[free], max_nfev=40)
+                                           x_scale=np.array([10.0, 0.02, 0.02, 5.0])[free], max_nfev=40)
         x = x_start.copy()
         x[free] = sol.x
         return x, sol.cost
 
     # stage 1: the delay scan without backlash (cheap); stage 2: the backlash at the best delay
-    no_play = np.array([0, 1])
-    scans = [(*solve(np.array([x0[0], x0[1], 0.0]), d, no_play), d) for d in delays]
+    no_play = np.array([0, 1, 3]) if fit_droop else np.array([0, 1])
+    scans = [(*solve(np.array([x0[0], x0[1], 0.0, x0[3]]), d, no_play), d) for d in delays]
     theta, cost, delay = min(scans, key=lambda t: t[1])
     if hysteresis:
-        theta_h, cost_h = solve(np.array([theta[0], theta[1], x0[2]]), delay, np.array([0, 1, 2]))
+        theta_h, cost_h = solve(np.array([theta[0], theta[1], x0[2], theta[3]]), delay,
+                                np.append(no_play, 2))
         if cost_h < cost:
             theta = theta_h
     X, y = _design(kind, data, theta, delay)
     inc = _solve_increments(X, y)
     opening = np.cumsum(inc)
+    extra = {"supply_droop": float(theta[3])} if kind == "inhale" else {}
     valve = spec["cls"](knots=tuple(spec["knots"]), opening=tuple(opening), tau_s=float(theta[1]),
-                        delay_steps=int(delay), hysteresis=float(theta[2]), **{spec["pname"]: float(theta[0])})
+                        delay_steps=int(delay), hysteresis=float(theta[2]), **{spec["pname"]: float(theta[0])}, **extra)
     names = _param_names(kind)
+    theta = theta if kind == "inhale" else theta[:3]
     values = np.concatenate([opening, theta])
     r = X @ inc - y
     stderr = dict.fromkeys(names, float("nan"))
     if with_stderr:
-        stderr = _stderr(kind, data, inc, theta, delay, names, lo, hi)
+        stderr = _stderr(kind, data, inc, theta, delay, names, lo[:len(theta)], hi[:len(theta)])
     return ValveFit(kind=kind, valve=valve, params=dict(zip(names, map(float, values))), stderr=stderr,
                     mae=float(np.mean(np.abs(r))))
 
@@ -272,6 +287,9 @@ class Identification:
         valves fitted on the others.
     jackknife_stderr : dict
         ``{"inhale": {param: se}, "exhale": {...}}`` from the folds.
+    folds : dict
+        Held-out recording name -> the :class:`VentilatorActuators` fitted on the others (the twin's
+        cross-validated free run uses them).
     """
 
     actuators: VentilatorActuators
@@ -279,6 +297,7 @@ class Identification:
     exhale: ValveFit
     cv: list = field(default_factory=list)
     jackknife_stderr: dict = field(default_factory=dict)
+    folds: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         def vf(f: ValveFit):
@@ -307,19 +326,21 @@ def identify_actuators(replays, *, cross_validate: bool = True, hysteresis: bool
     if len(dts) != 1:
         raise FitError(f"actuator identification needs one sample period, got {sorted(dts)} s")
     fits = {k: fit_valve(k, data, hysteresis=hysteresis) for k in ("inhale", "exhale")}
-    cv, folds = [], {"inhale": [], "exhale": []}
+    cv, folds, fold_valves = [], {"inhale": [], "exhale": []}, {}
     if cross_validate and len(data) > 1:
         for i, held in enumerate(data):
             rest = data[:i] + data[i + 1:]
             row = {"name": held.name}
-            pred = {}
+            pred, valves = {}, {}
             for k in ("inhale", "exhale"):
                 f = fit_valve(k, rest, delays=(fits[k].valve.delay_steps,), hysteresis=hysteresis, with_stderr=False)
                 folds[k].append(f.params)
+                valves[k] = f.valve
                 pred[k] = predict(f.valve, held, k)
                 row[f"{k}_mae"] = float(np.mean(np.abs(pred[k] - getattr(held, _KINDS[k]["q"]))))
             row["net_mae"] = float(np.mean(np.abs((pred["inhale"] - pred["exhale"]) - (held.q_in - held.q_ex))))
             cv.append(row)
+            fold_valves[held.name] = VentilatorActuators(dt=float(held.dt), **valves)
     act = VentilatorActuators(inhale=fits["inhale"].valve, exhale=fits["exhale"].valve, dt=float(data[0].dt))
     return Identification(actuators=act, inhale=fits["inhale"], exhale=fits["exhale"], cv=cv,
-                          jackknife_stderr={k: _jackknife(v) for k, v in folds.items() if v})
+                          jackknife_stderr={k: _jackknife(v) for k, v in folds.items() if v}, folds=fold_valves)

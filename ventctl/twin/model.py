@@ -82,13 +82,24 @@ class LungEntry:
 @dataclass(frozen=True)
 class Twin:
     """Lungs, actuators, controller (module docstring). ``identification`` and ``reconstruction`` are
-    the evidence (plain data) written beside the model."""
+    the evidence (plain data) written beside the model; ``folds`` maps a recording's file to the
+    valves of the leave-one-test-out fold that held it out."""
 
     lungs: list
     actuators: VentilatorActuators
     mapping: ValveMapping = BLOWER_MAPPING
     identification: dict = field(default_factory=dict)
     reconstruction: list = field(default_factory=list)
+    folds: dict = field(default_factory=dict)
+
+    def actuators_for(self, file) -> tuple[VentilatorActuators, bool]:
+        """``(valves, cross_validated)`` to predict recording ``file``: the fold fitted without it when
+        the twin has one (matched by path, else base name), else the valves fitted on all (False)."""
+        name = Path(str(file)).name
+        for k, act in self.folds.items():
+            if str(file) == k or Path(k).name == name:
+                return act, True
+        return self.actuators, False
 
     def lung(self, file_or_test) -> LungEntry:
         """The lung of a recording, by file name (or its base name) or CoVent test number."""
@@ -110,7 +121,8 @@ class Twin:
                                        "exhale_open": self.mapping.exhale_open,
                                        "exhale_slope": self.mapping.exhale_slope},
                            "reconstruction": self.reconstruction},
-            "actuators": {**self.actuators.to_dict(), "identification": self.identification},
+            "actuators": {**self.actuators.to_dict(), "identification": self.identification,
+                          "folds": [{"held_out": k, **a.to_dict()} for k, a in self.folds.items()]},
             "lungs": [{"file": e.file, "labels": e.labels, "model": e.model.name,
                        "params": {k: float(v) for k, v in e.model.params.items()}, "mae_cmh2o": e.mae,
                        "breaths_fitted": e.breaths_fitted, "diagnosis": e.diagnosis,
@@ -203,7 +215,8 @@ def fit_twin(replays, *, lung_breaths: int = LUNG_BREATHS_DEFAULT, cross_validat
         say(f"lung of {Path(r.path).name} identified")
     ident_d = ident.to_dict()
     ident_d.pop("model")
-    return Twin(lungs=lungs, actuators=ident.actuators, identification=ident_d, reconstruction=recs)
+    return Twin(lungs=lungs, actuators=ident.actuators, identification=ident_d, reconstruction=recs,
+                folds=ident.folds)
 
 
 def check_output_path(path) -> Path:
@@ -263,9 +276,10 @@ def load_twin(path) -> Twin:
                            mae=float(e["mae_cmh2o"]), breaths_fitted=int(e["breaths_fitted"]),
                            diagnosis=str(e["diagnosis"]), pip=float(e["pip_cmh2o"]), peep=float(e["peep_cmh2o"]))
                  for e in d["lungs"]]
+        folds = {str(f["held_out"]): VentilatorActuators.from_dict(f) for f in d["actuators"].get("folds") or []}
     except VentctlError as e:
         raise TwinError(f"{p}: {e}") from None
     except (KeyError, TypeError, ValueError) as e:
         raise TwinError(f"{p}: missing or invalid field {e}") from None
     return Twin(lungs=lungs, actuators=act, mapping=mapping, identification=d["actuators"].get("identification", {}),
-                reconstruction=d["controller"].get("reconstruction", []))
+                reconstruction=d["controller"].get("reconstruction", []), folds=folds)

@@ -1,0 +1,97 @@
+"""The twin's closed-loop free run through ventctl's one driver: the protocol a real ventilator's
+controller and valves need (always-on loop, exhale command carried to the actuator), the blower's
+supply droop, and the free run against the real recordings."""
+
+import numpy as np
+import pytest
+
+from ventctl.control.respiraworks import RespiraWorksPI
+from ventctl.physics.actuators import ExhalePinchValve, InhalePinchValve, VentilatorActuators
+from ventctl.physics.lung import LungModel
+from ventctl.sim.closed_loop import simulate_closed_loop
+from ventctl.twin.actuators import ValveData, fit_valve
+
+DT = 0.01
+INHALE = InhalePinchValve(knots=(0.05, 0.5, 1.0), opening=(0.01, 0.08, 0.2), supply_cmh2o=50.0, tau_s=0.015,
+                          delay_steps=2)
+EXHALE = ExhalePinchValve(knots=(0.05, 0.3, 0.6), opening=(0.05, 0.1, 0.17), exponent=0.5, tau_s=0.01,
+                          delay_steps=2)
+LUNG = LungModel("single_compartment", (), {"R": 10.0, "C": 20.0})
+
+
+def _breaths(pip, peep, n_breaths=4, period_s=3.0, ti_s=1.0):
+    t = np.arange(int(n_breaths * period_s / DT)) * DT
+    insp = (t % period_s) < ti_s
+    return np.where(insp, pip, peep)[None, :], (~insp).astype(float)[None, :]
+
+
+def test_supply_droop_solves_the_implicit_fan_curve_and_vanishes_at_zero():
+    droopy = InhalePinchValve(knots=INHALE.knots, opening=INHALE.opening, supply_cmh2o=50.0, supply_droop=8.0)
+    u, p = np.linspace(0.05, 1, 20), np.linspace(0, 45, 20)
+    q = droopy.flow(u, p)
+    # q = g sqrt(P0 - R_b q - P): the flow is what the drooped supply drives through the opening
+    np.testing.assert_allclose(q, droopy.g(u) * np.sqrt(50.0 - 8.0 * q - p), rtol=1e-12)
+    assert np.all(q < INHALE.flow(u, p))
+    np.testing.assert_allclose(InhalePinchValve(knots=INHALE.knots, opening=INHALE.opening, supply_cmh2o=50.0,
+                                                supply_droop=0.0).flow(u, p), INHALE.flow(u, p))
+
+
+def test_the_plant_protocol_gives_the_valves_flows():
+    act = VentilatorActuators(INHALE, EXHALE, dt=DT)
+    s1, s2 = act.init(3), act.init(3)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        u_in, u_ex, p = rng.uniform(0.05, 1, 3), rng.uniform(0.05, 0.6, 3), rng.uniform(1, 40, 3)
+        q_in, q_ex = act.step(s1, u_in, u_ex, p)
+        qv, g, p_ref = act.inputs(s2, 100 * u_in, u_ex, p)   # inhale in %, as a controller returns it
+        np.testing.assert_allclose(qv, q_in)
+        np.testing.assert_allclose(g * (p - p_ref), q_ex)     # chord conductance to atmosphere
+    assert act.g_max >= float(np.max(EXHALE.conductance(0.6, np.linspace(0, 50, 100))))
+    d = act.for_driver()
+    assert (d.inhale.delay_steps, d.exhale.delay_steps) == (1, 1)
+    assert act.for_driver(5).inhale.delay_steps == 0
+
+
+def test_the_recorded_controller_regulates_pip_and_peep_through_the_driver():
+    """The always-on PI with integral action reaches both levels of a square set point (no steady
+    error) and the driver hands its exhale command to the exhale valve (recorded in u_out)."""
+    target, u_out = _breaths(25.0, 5.0, n_breaths=3, period_s=6.0, ti_s=3.0)
+    ctl = RespiraWorksPI.for_settings(25.0, 5.0)
+    act = VentilatorActuators(INHALE, EXHALE, dt=DT).for_driver()
+    res = simulate_closed_loop(LUNG, ctl, target, u_out, DT, actuator=act)
+    assert res.stable.all()
+    p = res.pressure[0]
+    k = int(6.0 / DT)
+    assert p[2 * k + int(2.9 / DT)] == pytest.approx(25.0, abs=0.3)   # end of the third plateau
+    assert p[3 * k - 2] == pytest.approx(5.0, abs=0.3)                # end of its expiration: PEEP
+    out = res.u_in[0] / 100 - ctl.mapping.inhale_offset
+    unclamped = (res.u_in[0] > 5.01) & (res.u_in[0] < 99.99)
+    np.testing.assert_allclose(res.u_out[0][unclamped], ctl.mapping.exhale(out)[unclamped], atol=1e-12)
+    # a phase-driven controller still gets the phase as u_out
+    from ventctl.control.pid import PID
+
+    r2 = simulate_closed_loop(LUNG, PID(kp=1.0, ki=10.0, kd=0.0, dt=DT), target, u_out, DT)
+    np.testing.assert_array_equal(r2.u_out, u_out)
+
+
+def test_droop_is_recovered_from_synthetic_data():
+    """SYNTHETIC: flows made with a known droop R_b = 6 cmH2O/(L/s); the fit finds it."""
+    from ventctl.twin.actuators import INHALE_KNOTS
+
+    k = np.array(INHALE_KNOTS)
+    truth = InhalePinchValve(knots=INHALE_KNOTS, opening=tuple(0.01 + 0.29 * k ** 2), supply_cmh2o=60.0,
+                             supply_droop=6.0, tau_s=0.015, delay_steps=2)
+    rng = np.random.default_rng(3)
+    data = []
+    for seed in range(2):
+        m = 1200
+        t = np.arange(m) * DT
+        u_in = np.clip(0.5 + 0.45 * np.sin(2 * np.pi * t / 2.0 + seed) + rng.normal(0, 0.03, m), 0.05, 1.0)
+        p = 5 + 30 * (0.5 + 0.5 * np.sin(2 * np.pi * t / 1.3 + 2 * seed))
+        q = truth.flow_sequence(u_in, p, DT) + rng.normal(0, 0.005, m)
+        data.append(ValveData(f"synthetic-{seed}", DT, u_in, 0.6 - 0.55 * u_in, p, q, np.zeros(m)))
+    f = fit_valve("inhale", data, delays=(2,), hysteresis=False, with_stderr=False)
+    assert f.params["supply_droop"] == pytest.approx(6.0, rel=0.2)  # P_0 and R_b share a shallow valley
+    assert f.params["supply_cmh2o"] == pytest.approx(60.0, rel=0.05)
+    stiff = fit_valve("inhale", data, delays=(2,), hysteresis=False, droop=False, with_stderr=False)
+    assert stiff.mae > 1.5 * f.mae
