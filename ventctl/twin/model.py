@@ -21,6 +21,7 @@ import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import yaml
 
 from ventctl.control.respiraworks import (BLOWER_MAPPING, KI_MAX, KI_MIN, KI_OFFSET_CMH2O, KP_PER_KPA,
@@ -36,6 +37,10 @@ from ventctl.replay import Replay
 TWIN_FORMAT = 1
 #: breaths of each recording the lung is identified from (the rest are for scoring)
 LUNG_BREATHS_DEFAULT = 3
+#: a fitted leak must draw the measured end-expiratory flow within this, L/s
+LEAK_FLOW_TOLERANCE_LPS = 0.05
+#: the part of each expiration whose mean flow is the end-expiratory flow
+END_EXPIRATION_FRACTION = 0.2
 #: the firmware the controller was checked against
 FIRMWARE = ("RespiraWorks/Ventilator 8c17f209 (2020-07-01), controller/lib/core/controller.cpp "
             "Controller::Run, controller/lib/pid/pid.cpp PID::Compute")
@@ -142,25 +147,58 @@ def head(replay: Replay, n_breaths: int) -> Replay:
     return replay.with_(extra_columns={k: v[:stop] for k, v in replay.extra_columns.items()}, **cut)
 
 
+def end_expiratory_flow(replay) -> float:
+    """Mean net flow over the last ``END_EXPIRATION_FRACTION`` of every expiration, L/s: what a leak
+    would draw at PEEP (zero for a sealed circuit)."""
+    exp = ~replay.inspiration()
+    q = replay.flow_or_derived()
+    vals = []
+    for b in replay.complete_breaths():
+        idx = np.arange(b.start, b.stop)[exp[b.start:b.stop]]
+        if len(idx) >= 5:
+            vals.append(q[idx[-max(2, int(len(idx) * END_EXPIRATION_FRACTION)):]])
+    return float(np.mean(np.concatenate(vals))) if vals else float("nan")
+
+
+def _contradicted_leak(model: LungModel, peep: float, q_end: float) -> str | None:
+    """Why a fitted leak is not what the recording shows (its flow at PEEP differs from the measured
+    end-expiratory flow by more than ``LEAK_FLOW_TOLERANCE_LPS``), else None."""
+    q_leak = float(model.rest_flow(peep))
+    if np.isfinite(q_end) and abs(q_leak - q_end) > LEAK_FLOW_TOLERANCE_LPS:
+        return (f"its flow at PEEP {q_leak:.3f} L/s is not the measured end-expiratory flow {q_end:.3f} L/s "
+                f"(tolerance {LEAK_FLOW_TOLERANCE_LPS} L/s)")
+    return None
+
+
 def identify_lung(replay: Replay, lung_breaths: int = LUNG_BREATHS_DEFAULT) -> LungEntry:
-    """Diagnose and fit the lung of one recording on its first ``lung_breaths`` breaths."""
+    """Diagnose and fit the lung of one recording on its first ``lung_breaths`` breaths.
+
+    The lung is the first of diagnose's earning candidates (in its ranking) whose fit has no warning
+    and, for a leak, whose leak flow at PEEP is the measured end-expiratory flow; else the baseline.
+    (A leak the circuit does not have can still lower a flow-driven fit's error by absorbing a
+    nonlinear resistance; in closed loop it would then steal the flow that makes the rise.)"""
     from ventctl.identify.diagnose import diagnose
 
     part = head(replay, lung_breaths)
     d = diagnose("single_compartment", part)
-    best = d.best
-    note = d.summary()
-    res = d.baseline
-    if best is not None and best.fit is not None:
-        if best.fit.warnings:  # e.g. a parameter on its bound: the effect is not adopted
-            note += f" Not adopted: {'; '.join(best.fit.warnings)}"
-        else:
-            res = best.fit
     pip, peep = replay_settings(replay)
+    q_end = end_expiratory_flow(part)
+    res, notes = d.baseline, [d.summary()]
+    for c in d.candidates:
+        if not c.earns or c.fit is None:
+            continue
+        why = "; ".join(c.fit.warnings) if c.fit.warnings else _contradicted_leak(c.fit.model, peep, q_end)
+        if why:
+            notes.append(f"Not adopted: {c.effect} ({why}).")
+            continue
+        res = c.fit
+        if c.effect != d.recommended:
+            notes.append(f"Adopted instead: {c.effect}.")
+        break
     m = replay.meta
     labels = {"R": m.R, "C": m.C, "PIP": m.PIP, "PEEP": m.PEEP, "covent_test": m.extra.get("covent_test")}
     return LungEntry(file=replay.path, model=res.model, labels=labels, mae=float(res.mae),
-                     breaths_fitted=min(lung_breaths, len(replay.complete_breaths())), diagnosis=note,
+                     breaths_fitted=min(lung_breaths, len(replay.complete_breaths())), diagnosis=" ".join(notes),
                      pip=pip, peep=peep)
 
 
