@@ -26,7 +26,7 @@ def _nanmean_abs(x) -> float:
     return float(np.mean(x)) if len(x) else float("nan")
 
 
-def compare_breaths(replay, predicted_pressure, *, score_from: int = 0) -> dict:
+def compare_breaths(replay, predicted_pressure, *, score_from: int = 0, predicted_measured=None) -> dict:
     """Recorded vs predicted metrics per breath, and their summary.
 
     Parameters
@@ -37,6 +37,10 @@ def compare_breaths(replay, predicted_pressure, *, score_from: int = 0) -> dict:
         Predicted airway pressure at the recording's samples, cmH2O.
     score_from : int
         First sample scored: breaths with an earlier onset, and samples before it, are not scored.
+    predicted_measured : array (len(replay),), optional
+        The prediction as the sensor reads it (with the sensor's noise), cmH2O: the per-breath
+        metrics are taken from it, like the recording's from its noisy sensor; the pressure MAE stays
+        on ``predicted_pressure``. Default: ``predicted_pressure``.
 
     Returns
     -------
@@ -60,7 +64,10 @@ def compare_breaths(replay, predicted_pressure, *, score_from: int = 0) -> dict:
     if not np.all(np.isfinite(pred)):
         raise TwinError("predicted pressure is not finite (a diverged simulation?)")
     rec = replay_metrics(replay)
-    prd = replay_metrics(replay.with_(pressure=pred))
+    seen = pred if predicted_measured is None else np.asarray(predicted_measured, float)
+    if seen.shape != pred.shape or not np.all(np.isfinite(seen)):
+        raise TwinError("predicted sensor reading must be finite and as long as the recording")
+    prd = replay_metrics(replay.with_(pressure=seen))
     keep = rec.onset >= score_from
     if not keep.any():
         raise TwinError(f"no complete breath starts at or after sample {score_from} "

@@ -116,3 +116,44 @@ def plot_reconstruction(replays: list, recs: list, path) -> Path:
         ax[j // cols, j % cols].axis("off")
     fig.tight_layout()
     return _save(fig, path)
+
+
+#: breaths shown per recording in the free-run figure
+FREE_RUN_BREATHS = 2
+
+
+def plot_free_run(replays: list, predictions: list, path) -> Path:
+    """Recorded pressure and the twin's closed-loop free run (same set point), the first scored
+    breaths of each recording.
+
+    Parameters
+    ----------
+    replays : list of Replay
+    predictions : list of ventctl.twin.predict.Prediction
+    """
+    n = len(replays)
+    cols = 2 if n > 1 else 1
+    rows = int(np.ceil(n / cols))
+    fig, ax = plt.subplots(rows, cols, figsize=(6 * cols, 2.4 * rows), squeeze=False)
+    for i, (r, pr) in enumerate(zip(replays, predictions)):
+        a = ax[i // cols, i % cols]
+        onsets = [int(round(b["onset_s"] / r.dt)) for b in pr.comparison["breaths"]]
+        stop = onsets[FREE_RUN_BREATHS] if len(onsets) > FREE_RUN_BREATHS else len(r)
+        s = slice(onsets[0], stop)
+        t = r.time[s] - r.time[onsets[0]]
+        a.plot(t, r.target[s], color="0.6", lw=1.0, ls=":", label="set point")
+        a.plot(t, r.pressure[s], "k", lw=1.6, label="recorded")
+        a.plot(t, pr.result.measured[0][s], "C1", lw=1.0, label="twin (free run)")
+        sm = pr.comparison["summary"]
+        a.set_title(f"{Path(r.path).name}: MAE {sm['pressure_mae']:.2f} cmH2O, overshoot err "
+                    f"{sm['overshoot_error_pts']:.1f} pts, rise err {sm['rise_time_error_samples']:.1f} samples",
+                    fontsize=8)
+        a.set_ylabel("cmH2O")
+        if i == 0:
+            a.legend(fontsize=7, loc="upper right")
+    for a in ax[-1]:
+        a.set_xlabel("time from the first scored breath (s)")
+    for j in range(n, rows * cols):
+        ax[j // cols, j % cols].axis("off")
+    fig.tight_layout()
+    return _save(fig, path)

@@ -162,9 +162,10 @@ def end_expiratory_flow(replay) -> float:
 
 def _contradicted_leak(model: LungModel, peep: float, q_end: float) -> str | None:
     """Why a fitted leak is not what the recording shows (its flow at PEEP differs from the measured
-    end-expiratory flow by more than ``LEAK_FLOW_TOLERANCE_LPS``), else None."""
+    end-expiratory flow by more than ``LEAK_FLOW_TOLERANCE_LPS``), else None (also for a model
+    without a leak)."""
     q_leak = float(model.rest_flow(peep))
-    if np.isfinite(q_end) and abs(q_leak - q_end) > LEAK_FLOW_TOLERANCE_LPS:
+    if q_leak != 0.0 and np.isfinite(q_end) and abs(q_leak - q_end) > LEAK_FLOW_TOLERANCE_LPS:
         return (f"its flow at PEEP {q_leak:.3f} L/s is not the measured end-expiratory flow {q_end:.3f} L/s "
                 f"(tolerance {LEAK_FLOW_TOLERANCE_LPS} L/s)")
     return None

@@ -23,6 +23,11 @@ from ventctl.sim.closed_loop import ClosedLoopResult, simulate_closed_loop
 from ventctl.twin.compare import compare_breaths
 from ventctl.twin.model import Twin, TwinError
 
+#: median absolute deviation -> standard deviation of a normal distribution
+MAD_TO_SD = 1.4826
+#: seed of the simulated sensor noise (a prediction is reproducible)
+NOISE_SEED = 0
+
 
 @dataclass(frozen=True)
 class Prediction:
@@ -80,7 +85,16 @@ def check_replay(replay) -> None:
                         "none (valid: RespiraWorks .dat files with a pc_setpoint column)")
 
 
-def free_run(twin: Twin, replay, *, actuators=None, lung=None, controller=None) -> ClosedLoopResult:
+def sensor_noise_std(replay) -> float:
+    """The pressure sensor's noise, cmH2O: a robust (MAD) standard deviation of the recording's second
+    differences, which for white noise have variance 6 sigma² (the breath's own steps are outliers
+    the median ignores)."""
+    d2 = np.diff(np.asarray(replay.pressure, float), 2)
+    return float(MAD_TO_SD * np.median(np.abs(d2 - np.median(d2))) / np.sqrt(6.0))
+
+
+def free_run(twin: Twin, replay, *, actuators=None, lung=None, controller=None, noise_std=None,
+             seed: int = NOISE_SEED) -> ClosedLoopResult:
     """Closed-loop free run of the twin over a recording's set point (module docstring).
 
     Parameters
@@ -95,6 +109,11 @@ def free_run(twin: Twin, replay, *, actuators=None, lung=None, controller=None) 
     controller : optional
         Default: the recorded controller at the recording's settings. Any batch-first controller
         (``always_on`` / ``commands_exhale`` as :mod:`ventctl.sim.closed_loop` describes).
+    noise_std : float, optional
+        Sensor noise the controller sees, cmH2O (default: :func:`sensor_noise_std` of the recording;
+        0 for none). ``result.measured`` is the sensor reading, ``result.pressure`` the noise-free one.
+    seed : int
+        Seed of the noise.
     """
     check_replay(replay)
     entry = twin.lung(replay.path) if lung is None or controller is None else None
@@ -104,7 +123,9 @@ def free_run(twin: Twin, replay, *, actuators=None, lung=None, controller=None) 
     target = np.asarray(replay.target, float)[None, :]
     u_out = (np.asarray(replay.u_out, float) if replay.u_out is not None
              else (~replay.inspiration()).astype(float))[None, :]
-    return simulate_closed_loop(model, ctl, target, u_out, replay.dt, actuator=act)
+    sd = sensor_noise_std(replay) if noise_std is None else float(noise_std)
+    return simulate_closed_loop(model, ctl, target, u_out, replay.dt, actuator=act, noise_std=sd,
+                                rng=np.random.default_rng(seed))
 
 
 def predict(twin: Twin, replay) -> Prediction:
@@ -123,6 +144,6 @@ def predict(twin: Twin, replay) -> Prediction:
     res = free_run(twin, replay, actuators=act)
     if not res.stable[0]:
         raise TwinError(f"{Path(replay.path).name}: the twin's free run diverged")
-    return Prediction(file=replay.path, result=res, comparison=compare_breaths(replay, res.pressure[0],
-                                                                               score_from=start),
+    cmp = compare_breaths(replay, res.pressure[0], score_from=start, predicted_measured=res.measured[0])
+    return Prediction(file=replay.path, result=res, comparison=cmp,
                       score_from=start, cross_validated=cv)
