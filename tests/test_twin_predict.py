@@ -152,8 +152,8 @@ def test_free_run_rise_time_target_on_test_7(predictions):
     assert predictions[7].comparison["summary"]["rise_time_error_samples"] <= 2.0
 
 
-@pytest.mark.xfail(strict=True, reason="measured 4.9 samples on test 4 (target 2): the twin rises slower "
-                                       "than the recording (see docs/twin.md)")
+@pytest.mark.xfail(strict=True, reason="measured 4.4 samples on test 4 (target 2; 4.7 with the 7-test fold of "
+                                       "docs/twin.md): the twin rises slower than the recording")
 def test_free_run_rise_time_target_on_test_4(predictions):
     assert predictions[4].comparison["summary"]["rise_time_error_samples"] <= 2.0
 
@@ -162,3 +162,47 @@ def test_quiet_recordings_are_predicted_quiet(predictions):
     for p in predictions.values():
         s = p.comparison["summary"]
         assert abs(s["ring_crossings_predicted"] - s["ring_crossings_recorded"]) <= 3
+
+
+# --------------------------------------------------------------------------- ventctl twin predict
+def _run(capsys, *argv):
+    from ventctl.cli import main
+
+    with pytest.raises(SystemExit) as e:
+        main(list(argv))
+    out, err = capsys.readouterr()
+    return e.value.code, out, err
+
+
+def _one_line_exit_2(code, out, err, *needles):
+    assert code == 2 and out == "" and err.count("\n") == 1 and "Traceback" not in err, err
+    for n in needles:
+        assert n in err, (n, err)
+
+
+def test_predict_bad_inputs_exit_2_with_one_line(respiraworks, tmp_path, capsys):
+    f = str(respiraworks / CONTROL / "covent_pc_7.dat")
+    _one_line_exit_2(*_run(capsys, "twin", "predict", str(tmp_path / "none.yaml"), f), "none.yaml")
+    (tmp_path / "bad.yaml").write_text("name: not a twin\n")
+    _one_line_exit_2(*_run(capsys, "twin", "predict", str(tmp_path / "bad.yaml"), f), "not a ventctl twin")
+
+
+def test_predict_json_contract_and_unknown_recording(held_out_twin, respiraworks, tmp_path, capsys):
+    import json
+
+    from ventctl.twin.model import write_twin
+
+    twin, _ = held_out_twin
+    path = write_twin(twin, tmp_path / "twin.yaml")
+    _one_line_exit_2(*_run(capsys, "twin", "predict", str(path), str(respiraworks / CONTROL / "covent_pc_1.dat")),
+                     "no lung for")
+    _one_line_exit_2(*_run(capsys, "twin", "predict", str(path), str(tmp_path / "nope.dat")), "nope.dat")
+    code, out, err = _run(capsys, "twin", "predict", str(path), str(respiraworks / CONTROL / "covent_pc_7.dat"),
+                          "--json")
+    assert code == 0, err
+    d = json.loads(out)
+    keys = {"overshoot", "rise_time", "ring_crossings", "plateau_ptp", "peep_error"}
+    assert d["breaths"] and all(set(b["recorded"]) == keys == set(b["predicted"]) for b in d["breaths"])
+    assert {"pressure_mae", "overshoot_error_pts", "rise_time_error_s", "ring_crossings_recorded",
+            "ring_crossings_predicted"} <= set(d["summary"])
+    assert d["summary"]["pressure_mae"] <= 1.5
