@@ -50,6 +50,9 @@ def test_the_plant_protocol_gives_the_valves_flows():
     d = act.for_driver()
     assert (d.inhale.delay_steps, d.exhale.delay_steps) == (1, 1)
     assert act.for_driver(5).inhale.delay_steps == 0
+    s0 = act.for_driver(5).init(3)                           # no delay line: the command acts at once
+    qv, _, _ = act.for_driver(5).inputs(s0, np.full(3, 100.0), np.full(3, 0.05), np.full(3, 5.0))
+    assert np.all(qv > INHALE.flow(0.0, 5.0))
 
 
 def test_the_recorded_controller_regulates_pip_and_peep_through_the_driver():

@@ -213,11 +213,13 @@ class VentilatorActuators:
 
     def init(self, n: int, u_in0=0.0, u_ex0=1.0) -> ActuatorState:
         """State of ``n`` loops at rest at commands ``u_in0``, ``u_ex0`` (0-1; scalars or shape (n,))."""
-        def f(x, d=0):
-            x = np.broadcast_to(np.asarray(x, float), (n,))
-            return np.repeat(x[:, None], d, axis=1) if d else x.copy()
+        def f(x):
+            return np.broadcast_to(np.asarray(x, float), (n,)).copy()
+
+        def line(x, d):  # (n, d) delay line, (n, 0) without delay
+            return np.repeat(f(x)[:, None], d, axis=1)
         return ActuatorState(f(u_in0), f(u_ex0), f(u_in0), f(u_ex0),
-                             f(u_in0, self.inhale.delay_steps), f(u_ex0, self.exhale.delay_steps))
+                             line(u_in0, self.inhale.delay_steps), line(u_ex0, self.exhale.delay_steps))
 
     def _advance(self, v: _Valve, u, play, lagged, line):
         h = v.hysteresis / 2
