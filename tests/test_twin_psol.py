@@ -1,0 +1,55 @@
+"""The PSOL (oxygen) ventilator of UFlow-Performance as a twin: commands reconstructed from the
+recorded error, the PSOL identified from command -> flow on the other tests, and the ringing of
+test 7 (R50/C10) predicted by the closed-loop free run while test 1 stays quiet (real data)."""
+
+import numpy as np
+import pytest
+
+from ventctl.twin.actuators import ValveData, fit_valve
+from ventctl.twin.compare import compare_breaths
+from ventctl.twin.predict import free_run, score_start
+
+UFLOW = "2020-07-31-UFlow-Performance"
+CONTROL = "2020-07-01-Control-Tests-AIR"
+PREDICTED = (1, 7)
+#: the issue's tolerance on the ring crossings per breath
+CROSSINGS_TOLERANCE = 3
+
+
+@pytest.fixture(scope="module")
+def runs(respiraworks):
+    from ventctl.io import read_replay
+    from ventctl.twin.psol import psol_twin
+
+    air = [ValveData.from_replay(read_replay(respiraworks / CONTROL / f"covent_pc_{n}.dat")) for n in (1, 4, 7)]
+    exhale = fit_valve("exhale", air, delays=(2,), hysteresis=False, with_stderr=False).valve
+    reps = {n: read_replay(respiraworks / UFLOW / f"covent_pc_{n}.dat") for n in range(1, 9)}
+    others = [reps[n] for n in reps if n not in PREDICTED]   # the PSOL never sees tests 1 and 7
+    out = {}
+    for n in PREDICTED:
+        tw = psol_twin(reps[n], others, exhale)
+        res = free_run(None, reps[n], actuators=tw.actuators, lung=tw.lung.model, controller=tw.controller)
+        out[n] = (tw, compare_breaths(reps[n], res.pressure[0], score_from=score_start(reps[n], tw.lung.breaths_fitted),
+                                      predicted_measured=res.measured[0]))
+    return out
+
+
+def test_the_psol_is_a_choked_valve(runs):
+    tw, _ = runs[7]
+    psol = tw.actuators.inhale
+    # fed from the oxygen regulator: the flow hardly depends on the circuit pressure
+    assert psol.flow(1.0, 40.0) / psol.flow(1.0, 5.0) > 0.9
+    assert np.all(np.diff(psol.g(np.linspace(0.05, 1, 20))) >= 0)
+
+
+def test_ringing_test_is_predicted_to_ring(runs):
+    s = runs[7][1]["summary"]
+    assert s["ring_crossings_recorded"] >= 10
+    assert abs(s["ring_crossings_predicted"] - s["ring_crossings_recorded"]) <= CROSSINGS_TOLERANCE
+    ptp = [b["predicted"]["plateau_ptp"] for b in runs[7][1]["breaths"]]
+    assert np.mean(ptp) > 15.0   # a ring, not noise
+
+
+def test_quiet_test_is_predicted_quiet(runs):
+    s = runs[1][1]["summary"]
+    assert s["ring_crossings_recorded"] <= 1 and s["ring_crossings_predicted"] <= 1
