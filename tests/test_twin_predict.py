@@ -209,3 +209,15 @@ def test_predict_json_contract_and_unknown_recording(held_out_twin, respiraworks
     assert {"pressure_mae", "overshoot_error_pts", "rise_time_error_s", "ring_crossings_recorded",
             "ring_crossings_predicted"} <= set(d["summary"])
     assert d["summary"]["pressure_mae"] <= 1.5
+
+
+def test_redesigned_gains_on_the_air_twins(held_out_twin):
+    from test_twin_psol import REDESIGN
+
+    from ventctl.twin.redesign import Case, predicted_metrics
+
+    twin, reps = held_out_twin
+    for n, r in reps.items():
+        e = twin.lung(r.path)
+        m = predicted_metrics(Case(str(n), r, e.model, twin.actuators, e.controller(r.dt)), *REDESIGN)[0]
+        assert m["overshoot"] <= 10.0 and m["ring_crossings"] <= 1, (n, m)

@@ -53,3 +53,24 @@ def test_ringing_test_is_predicted_to_ring(runs):
 def test_quiet_test_is_predicted_quiet(runs):
     s = runs[1][1]["summary"]
     assert s["ring_crossings_recorded"] <= 1 and s["ring_crossings_predicted"] <= 1
+
+
+#: the re-tuned RespiraWorks PI gains (1/kPa, 1/(kPa s)) that ventctl.twin.redesign.retune picks on the
+#: twins of the eight Control-Tests and UFlow tests 1 and 7 (docs/twin.md, section 7)
+REDESIGN = (0.2, 19.0)
+
+
+@pytest.mark.parametrize("test", [pytest.param(1, marks=pytest.mark.xfail(
+    strict=True, reason="overshoot 10.9 % on this test's twin (exhale valve from 3 air tests, PSOL from 6 UFlow "
+                        "tests), 9.6 % on the docs' twin: the 10 % target is met there with no margin")), 7])
+def test_redesigned_gains_remove_the_ringing_with_overshoot_within_10_percent(runs, respiraworks, test):
+    from ventctl.io import read_replay
+    from ventctl.twin.redesign import Case, predicted_metrics
+
+    tw, _ = runs[test]
+    r = read_replay(respiraworks / UFLOW / f"covent_pc_{test}.dat")
+    case = Case(f"uflow{test}", r, tw.lung.model, tw.actuators, tw.controller, tw.lung.breaths_fitted)
+    recorded_gains, new = predicted_metrics(case, [tw.controller.kp, REDESIGN[0]], [tw.controller.ki, REDESIGN[1]])
+    assert new["ring_crossings"] <= 1 and new["overshoot"] <= 10.0
+    if test == 7:  # the recorded gains ring on the same twin (noise-free here)
+        assert recorded_gains["ring_crossings"] >= 10

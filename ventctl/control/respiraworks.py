@@ -101,8 +101,8 @@ class RespiraWorksPI:
     ----------
     ki : float or ndarray
         Integral gain, 1/(kPa·s) (shape (n,) for a batch); see :func:`scheduled_ki`.
-    kp : float
-        Proportional gain, 1/kPa.
+    kp : float or ndarray
+        Proportional gain, 1/kPa (shape (n,) for a batch).
     dt : float
         Loop period, s.
     mapping : ValveMapping
@@ -110,7 +110,7 @@ class RespiraWorksPI:
     """
 
     ki: float | np.ndarray
-    kp: float = KP_PER_KPA
+    kp: float | np.ndarray = KP_PER_KPA
     dt: float = LOOP_PERIOD_S
     mapping: ValveMapping = BLOWER_MAPPING
 
@@ -121,8 +121,8 @@ class RespiraWorksPI:
     commands_exhale = True
 
     def __post_init__(self):
-        g = np.asarray(self.ki, float)
-        if not (np.all(np.isfinite(g)) and np.all(g >= 0) and np.isfinite(self.kp) and self.kp >= 0):
+        g, k = np.asarray(self.ki, float), np.asarray(self.kp, float)
+        if not (np.all(np.isfinite(g)) and np.all(g >= 0) and np.all(np.isfinite(k)) and np.all(k >= 0)):
             raise ControllerSettingsError(f"RespiraWorks PI gains must be finite and >= 0, got kp={self.kp!r}, "
                                           f"ki={self.ki!r}")
         if not (self.dt > 0):
