@@ -93,13 +93,14 @@ def sensor_noise_std(replay) -> float:
     return float(MAD_TO_SD * np.median(np.abs(d2 - np.median(d2))) / np.sqrt(6.0))
 
 
-def free_run(twin: Twin, replay, *, actuators=None, lung=None, controller=None, noise_std=None,
-             seed: int = NOISE_SEED) -> ClosedLoopResult:
+def free_run(twin: Twin | None, replay, *, actuators=None, lung=None, controller=None, noise_std=None,
+             seed: int = NOISE_SEED, n_batch: int = 1) -> ClosedLoopResult:
     """Closed-loop free run of the twin over a recording's set point (module docstring).
 
     Parameters
     ----------
-    twin : Twin
+    twin : Twin or None
+        None when ``actuators``, ``lung`` and ``controller`` are all given.
     replay : Replay
         Gives the set point, its phases and the sample period only.
     actuators : VentilatorActuators, optional
@@ -114,15 +115,18 @@ def free_run(twin: Twin, replay, *, actuators=None, lung=None, controller=None, 
         0 for none). ``result.measured`` is the sensor reading, ``result.pressure`` the noise-free one.
     seed : int
         Seed of the noise.
+    n_batch : int
+        Loops run side by side on the same set point (e.g. a controller with gain arrays (n_batch,)).
     """
     check_replay(replay)
     entry = twin.lung(replay.path) if lung is None or controller is None else None
     act = (actuators if actuators is not None else twin.actuators_for(replay.path)[0]).for_driver()
     ctl = controller if controller is not None else entry.controller(dt=replay.dt)
     model = lung if lung is not None else entry.model
-    target = np.asarray(replay.target, float)[None, :]
-    u_out = (np.asarray(replay.u_out, float) if replay.u_out is not None
-             else (~replay.inspiration()).astype(float))[None, :]
+    def batch(x):
+        return np.repeat(np.asarray(x, float)[None, :], n_batch, axis=0)
+    target = batch(replay.target)
+    u_out = batch(replay.u_out if replay.u_out is not None else ~replay.inspiration())
     sd = sensor_noise_std(replay) if noise_std is None else float(noise_std)
     return simulate_closed_loop(model, ctl, target, u_out, replay.dt, actuator=act, noise_std=sd,
                                 rng=np.random.default_rng(seed))

@@ -2,8 +2,8 @@
 mapping, integrator through expiration), other fixed gains, chosen by the twin's closed-loop free runs.
 
 Every candidate (kp, ki) of a grid runs as one batch per recording through ventctl's closed-loop
-driver (:func:`ventctl.sim.closed_loop.simulate_closed_loop`, as the free run), each on that
-recording's lung and valves, noise-free; a candidate
+driver (:func:`ventctl.twin.predict.free_run`), each on that recording's lung and valves,
+noise-free; a candidate
 is admissible when on every recording its mean overshoot is at most ``max_overshoot_pct`` and its
 mean ring crossings per breath at most ``max_crossings``; among those, the one with the smallest mean
 10-90 % rise time wins.
@@ -17,7 +17,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from ventctl.metrics import replay_metrics
-from ventctl.twin.predict import score_start
+from ventctl.twin.predict import free_run, score_start
 
 #: gains tried, 1/kPa and 1/(kPa·s) (the firmware's kp 0.04 and ki 10, 20 among them)
 KP_GRID = (0.04, 0.1, 0.2, 0.25, 0.3)
@@ -46,7 +46,8 @@ def predicted_metrics(case: Case, kp, ki) -> dict:
     kp, ki = np.atleast_1d(np.asarray(kp, float)), np.atleast_1d(np.asarray(ki, float))
     ctl = replace(case.controller, kp=kp, ki=ki)
     r = case.replay
-    res = _batch_run(case, ctl, len(kp))
+    res = free_run(None, r, actuators=case.actuators, lung=case.lung, controller=ctl, noise_std=0.0,
+                   n_batch=len(kp))
     start = score_start(r, case.breaths_fitted)
     out = []
     for j in range(len(kp)):
@@ -58,15 +59,6 @@ def predicted_metrics(case: Case, kp, ki) -> dict:
         out.append({k: float(np.nanmean(np.asarray(m.values[k], float)[keep]))
                     for k in ("overshoot", "rise_time", "ring_crossings", "ring_ptp")})
     return out
-
-
-def _batch_run(case: Case, ctl, n: int):
-    from ventctl.sim.closed_loop import simulate_closed_loop
-
-    r = case.replay
-    target = np.repeat(np.asarray(r.target, float)[None, :], n, axis=0)
-    u_out = np.repeat((~r.inspiration()).astype(float)[None, :], n, axis=0)
-    return simulate_closed_loop(case.lung, ctl, target, u_out, r.dt, actuator=case.actuators.for_driver())
 
 
 def retune(cases: list, kp_grid=KP_GRID, ki_grid=KI_GRID, *, max_overshoot_pct: float = MAX_OVERSHOOT_PCT,
