@@ -21,6 +21,7 @@ import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numpy as np
 import yaml
 
 from ventctl.control.respiraworks import (BLOWER_MAPPING, KI_MAX, KI_MIN, KI_OFFSET_CMH2O, KP_PER_KPA,
@@ -36,6 +37,10 @@ from ventctl.replay import Replay
 TWIN_FORMAT = 1
 #: breaths of each recording the lung is identified from (the rest are for scoring)
 LUNG_BREATHS_DEFAULT = 3
+#: a fitted leak must draw the measured end-expiratory flow within this, L/s
+LEAK_FLOW_TOLERANCE_LPS = 0.05
+#: the part of each expiration whose mean flow is the end-expiratory flow
+END_EXPIRATION_FRACTION = 0.2
 #: the firmware the controller was checked against
 FIRMWARE = ("RespiraWorks/Ventilator 8c17f209 (2020-07-01), controller/lib/core/controller.cpp "
             "Controller::Run, controller/lib/pid/pid.cpp PID::Compute")
@@ -82,13 +87,24 @@ class LungEntry:
 @dataclass(frozen=True)
 class Twin:
     """Lungs, actuators, controller (module docstring). ``identification`` and ``reconstruction`` are
-    the evidence (plain data) written beside the model."""
+    the evidence (plain data) written beside the model; ``folds`` maps a recording's file to the
+    valves of the leave-one-test-out fold that held it out."""
 
     lungs: list
     actuators: VentilatorActuators
     mapping: ValveMapping = BLOWER_MAPPING
     identification: dict = field(default_factory=dict)
     reconstruction: list = field(default_factory=list)
+    folds: dict = field(default_factory=dict)
+
+    def actuators_for(self, file) -> tuple[VentilatorActuators, bool]:
+        """``(valves, cross_validated)`` to predict recording ``file``: the fold fitted without it when
+        the twin has one (matched by path, else base name), else the valves fitted on all (False)."""
+        name = Path(str(file)).name
+        for k, act in self.folds.items():
+            if str(file) == k or Path(k).name == name:
+                return act, True
+        return self.actuators, False
 
     def lung(self, file_or_test) -> LungEntry:
         """The lung of a recording, by file name (or its base name) or CoVent test number."""
@@ -110,7 +126,8 @@ class Twin:
                                        "exhale_open": self.mapping.exhale_open,
                                        "exhale_slope": self.mapping.exhale_slope},
                            "reconstruction": self.reconstruction},
-            "actuators": {**self.actuators.to_dict(), "identification": self.identification},
+            "actuators": {**self.actuators.to_dict(), "identification": self.identification,
+                          "folds": [{"held_out": k, **a.to_dict()} for k, a in self.folds.items()]},
             "lungs": [{"file": e.file, "labels": e.labels, "model": e.model.name,
                        "params": {k: float(v) for k, v in e.model.params.items()}, "mae_cmh2o": e.mae,
                        "breaths_fitted": e.breaths_fitted, "diagnosis": e.diagnosis,
@@ -130,25 +147,59 @@ def head(replay: Replay, n_breaths: int) -> Replay:
     return replay.with_(extra_columns={k: v[:stop] for k, v in replay.extra_columns.items()}, **cut)
 
 
+def end_expiratory_flow(replay) -> float:
+    """Mean net flow over the last ``END_EXPIRATION_FRACTION`` of every expiration, L/s: what a leak
+    would draw at PEEP (zero for a sealed circuit)."""
+    exp = ~replay.inspiration()
+    q = replay.flow_or_derived()
+    vals = []
+    for b in replay.complete_breaths():
+        idx = np.arange(b.start, b.stop)[exp[b.start:b.stop]]
+        if len(idx) >= 5:
+            vals.append(q[idx[-max(2, int(len(idx) * END_EXPIRATION_FRACTION)):]])
+    return float(np.mean(np.concatenate(vals))) if vals else float("nan")
+
+
+def _contradicted_leak(model: LungModel, peep: float, q_end: float) -> str | None:
+    """Why a fitted leak is not what the recording shows (its flow at PEEP differs from the measured
+    end-expiratory flow by more than ``LEAK_FLOW_TOLERANCE_LPS``), else None (also for a model
+    without a leak)."""
+    q_leak = float(model.rest_flow(peep))
+    if q_leak != 0.0 and np.isfinite(q_end) and abs(q_leak - q_end) > LEAK_FLOW_TOLERANCE_LPS:
+        return (f"its flow at PEEP {q_leak:.3f} L/s is not the measured end-expiratory flow {q_end:.3f} L/s "
+                f"(tolerance {LEAK_FLOW_TOLERANCE_LPS} L/s)")
+    return None
+
+
 def identify_lung(replay: Replay, lung_breaths: int = LUNG_BREATHS_DEFAULT) -> LungEntry:
-    """Diagnose and fit the lung of one recording on its first ``lung_breaths`` breaths."""
+    """Diagnose and fit the lung of one recording on its first ``lung_breaths`` breaths.
+
+    The lung is the first of diagnose's earning candidates (in its ranking) whose fit has no warning
+    and, for a leak, whose leak flow at PEEP is the measured end-expiratory flow; else the baseline.
+    (A leak the circuit does not have can still lower a flow-driven fit's error by absorbing a
+    nonlinear resistance; in closed loop it would then steal the flow that makes the rise.)"""
     from ventctl.identify.diagnose import diagnose
 
     part = head(replay, lung_breaths)
     d = diagnose("single_compartment", part)
-    best = d.best
-    note = d.summary()
-    res = d.baseline
-    if best is not None and best.fit is not None:
-        if best.fit.warnings:  # e.g. a parameter on its bound: the effect is not adopted
-            note += f" Not adopted: {'; '.join(best.fit.warnings)}"
-        else:
-            res = best.fit
     pip, peep = replay_settings(replay)
+    q_end = end_expiratory_flow(part)
+    res, notes = d.baseline, [d.summary()]
+    for c in d.candidates:
+        if not c.earns or c.fit is None:
+            continue
+        why = "; ".join(c.fit.warnings) if c.fit.warnings else _contradicted_leak(c.fit.model, peep, q_end)
+        if why:
+            notes.append(f"Not adopted: {c.effect} ({why}).")
+            continue
+        res = c.fit
+        if c.effect != d.recommended:
+            notes.append(f"Adopted instead: {c.effect}.")
+        break
     m = replay.meta
     labels = {"R": m.R, "C": m.C, "PIP": m.PIP, "PEEP": m.PEEP, "covent_test": m.extra.get("covent_test")}
     return LungEntry(file=replay.path, model=res.model, labels=labels, mae=float(res.mae),
-                     breaths_fitted=min(lung_breaths, len(replay.complete_breaths())), diagnosis=note,
+                     breaths_fitted=min(lung_breaths, len(replay.complete_breaths())), diagnosis=" ".join(notes),
                      pip=pip, peep=peep)
 
 
@@ -203,7 +254,8 @@ def fit_twin(replays, *, lung_breaths: int = LUNG_BREATHS_DEFAULT, cross_validat
         say(f"lung of {Path(r.path).name} identified")
     ident_d = ident.to_dict()
     ident_d.pop("model")
-    return Twin(lungs=lungs, actuators=ident.actuators, identification=ident_d, reconstruction=recs)
+    return Twin(lungs=lungs, actuators=ident.actuators, identification=ident_d, reconstruction=recs,
+                folds=ident.folds)
 
 
 def check_output_path(path) -> Path:
@@ -263,9 +315,10 @@ def load_twin(path) -> Twin:
                            mae=float(e["mae_cmh2o"]), breaths_fitted=int(e["breaths_fitted"]),
                            diagnosis=str(e["diagnosis"]), pip=float(e["pip_cmh2o"]), peep=float(e["peep_cmh2o"]))
                  for e in d["lungs"]]
+        folds = {str(f["held_out"]): VentilatorActuators.from_dict(f) for f in d["actuators"].get("folds") or []}
     except VentctlError as e:
         raise TwinError(f"{p}: {e}") from None
     except (KeyError, TypeError, ValueError) as e:
         raise TwinError(f"{p}: missing or invalid field {e}") from None
     return Twin(lungs=lungs, actuators=act, mapping=mapping, identification=d["actuators"].get("identification", {}),
-                reconstruction=d["controller"].get("reconstruction", []))
+                reconstruction=d["controller"].get("reconstruction", []), folds=folds)
