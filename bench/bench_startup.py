@@ -32,7 +32,7 @@ _CLI = "from ventctl.cli import main; main()"
 
 def contenders() -> dict[str, list[str]]:
     """Name -> argv of each timed process (a name with 'exit 2' is a refused bad input)."""
-    replay = str(ROOT / "data" / "quicklung_R20_C20.csv")
+    replay = str(ROOT / "data" / "synthetic" / "synth_R20_C20.csv")
     return {
         "ventctl --help": [sys.executable, "-c", _CLI, "--help"],
         "ventctl info FILE": [sys.executable, "-c", _CLI, "info", replay],

@@ -30,7 +30,7 @@ dt: 0.03
 lung:
   model: single_compartment
   add: [rohrer_resistance, circuit_compliance]
-  fit_from: bundled/quicklung_R20_C20.csv
+  fit_from: bundled/synthetic/synth_R20_C20.csv
 valve: {type: tanh}
 operating_points: [35, 40, 45]
 target: {peep: 5, pip: [15, 25, 35], ti: 1.0, rr: 20, breaths: 2}

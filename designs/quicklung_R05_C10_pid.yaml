@@ -6,14 +6,14 @@ dt: 0.03
 lung:
   model: single_compartment
   add: [rohrer_resistance, circuit_compliance]
-  fit_from: bundled/quicklung_R05_C10.csv
+  fit_from: bundled/synthetic/synth_R05_C10.csv
 operating_points: [35, 40, 45]
 target: {peep: 5, pip: [15, 25, 35], ti: 1.0, rr: 20, breaths: 2}
 controller:
   type: pid
   tuning: {method: simc, operating_point: 40}
   feedforward: true
-data: [bundled/quicklung_R05_C10.csv]
+data: [bundled/synthetic/synth_R05_C10.csv]
 requirements:
   max_overshoot_pct: 25
   min_phase_margin_deg: 30

@@ -7,14 +7,14 @@ dt: 0.03
 lung:
   model: single_compartment
   add: [circuit_compliance, rohrer_resistance]
-  fit_from: bundled/quicklung_R50_C20.csv
+  fit_from: bundled/synthetic/synth_R50_C20.csv
 operating_points: [35, 40, 45]
 target: {peep: 5, pip: [15, 25, 35], ti: 1.0, rr: 20, breaths: 2}
 controller:
   type: pid
   tuning: {method: search, operating_point: 40}
   feedforward: true
-data: [bundled/quicklung_R50_C20.csv]
+data: [bundled/synthetic/synth_R50_C20.csv]
 requirements:
   max_open_loop_mae: 0.5
   max_l1_loss: 5.0

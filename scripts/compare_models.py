@@ -1,6 +1,6 @@
 """Fit several lung models to one recording and overlay them on the measured pressure.
 
-    python scripts/compare_models.py data/quicklung_R50_C20.csv single_compartment \
+    python scripts/compare_models.py data/synthetic/synth_R50_C20.csv single_compartment \
         single_compartment+circuit_compliance+rohrer_resistance --out models.png
 """
 

@@ -29,7 +29,7 @@ name: quick
 lung: {model: single_compartment, params: {R: 20, C: 20, P0: 5}}
 target: {peep: 5, pip: [25], breaths: 1}
 controller: {type: pid, tuning: {method: simc, operating_point: 40}, feedforward: true}
-data: [bundled/quicklung_R20_C20.csv]
+data: [bundled/synthetic/synth_R20_C20.csv]
 requirements: {max_rise_time_s: 0.5}
 """
 

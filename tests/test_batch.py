@@ -150,7 +150,7 @@ def test_every_bad_file_becomes_one_error_record_with_the_readers_message(client
 
 
 def test_results_do_not_depend_on_the_number_of_workers(client, tmp_path, kaggle_file):
-    tasks = diagnosis_tasks([kaggle_file, BUNDLED / "quicklung_R20_C20.csv"], analysis="fit", kaggle_breaths=5)
+    tasks = diagnosis_tasks([kaggle_file, BUNDLED / "synthetic" / "synth_R20_C20.csv"], analysis="fit", kaggle_breaths=5)
     assert len(tasks) >= 10
     run(tasks, tmp_path / "two.jsonl", client, kind="fit")
     with connect(workers=1) as one:
@@ -284,7 +284,7 @@ def _one_line_exit_2(argv, capsys, what):
 def test_cli_bad_arguments_exit_2_with_one_line(tmp_path, capsys):
     exists = tmp_path / "r.jsonl"
     exists.write_text("")
-    f = str(BUNDLED / "quicklung_R20_C20.csv")
+    f = str(BUNDLED / "synthetic" / "synth_R20_C20.csv")
     _one_line_exit_2(["batch", "diagnose", f, "--out", str(exists)], capsys, "pass --resume")
     _one_line_exit_2(["batch", "diagnose", f, "--out", str(tmp_path)], capsys, "is a directory")
     _one_line_exit_2(["batch", "diagnose", f, "--out", str(tmp_path / "no" / "r.jsonl")], capsys, "does not exist")

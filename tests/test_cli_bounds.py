@@ -15,7 +15,7 @@ from ventctl.cli import main
 
 ROOT = Path(__file__).resolve().parent.parent
 SPEC = str(ROOT / "designs" / "default.yaml")
-REPLAY = str(ROOT / "data" / "quicklung_R20_C20.csv")
+REPLAY = str(ROOT / "data" / "synthetic" / "synth_R20_C20.csv")
 
 
 def _refused(argv, cwd, monkeypatch, capsys, needle):

@@ -46,7 +46,7 @@ def test_help_lists_every_command_and_imports_none():
 
 
 def test_info_imports_no_heavy_library():
-    code, heavy, cmds = _imports("info", str(ROOT / "data" / "quicklung_R20_C20.csv"))
+    code, heavy, cmds = _imports("info", str(ROOT / "data" / "synthetic" / "synth_R20_C20.csv"))
     assert code == 0
     assert not heavy & {"control", "casadi", "matplotlib", "scipy", "osqp"}, heavy
     assert cmds == {"ventctl.cli.info"}
@@ -83,7 +83,7 @@ def test_every_registered_command_is_in_the_registry():
     ["bode", "designs/default.yaml", "--out", "nonexist/sub/b.png"],
     ["step", "designs/default.yaml", "--out", "/proc/x/s.png"],
     ["synth", "--R", "20", "--C", "20", "--out", "/proc/x.csv"],
-    ["diagnose", "data/quicklung_R20_C20.csv", "--report", "/proc/x"],
+    ["diagnose", "data/synthetic/synth_R20_C20.csv", "--report", "/proc/x"],
 ], ids=lambda a: " ".join(a[:1] + a[-2:]))
 def test_bad_options_are_refused_before_any_heavy_library_loads(argv):
     code, heavy, _ = _imports(*argv)

@@ -119,7 +119,7 @@ def test_a_breath_without_the_metric_fails_its_requirement(tmp_path, quick_spec_
     """Issue 15: with pip [15, 25, 1e9] the 1e9 breath never reaches 90 % of its step (no rise time);
     the requirement FAILs naming that breath, instead of passing on the others."""
     spec = tmp_path / "huge_pip.yaml"
-    spec.write_text(quick_spec_text.replace("pip: [25]", "pip: [15, 25, 1e9]").replace("data: [bundled/quicklung_R20_C20.csv]\n", ""))
+    spec.write_text(quick_spec_text.replace("pip: [25]", "pip: [15, 25, 1e9]").replace("data: [bundled/synthetic/synth_R20_C20.csv]\n", ""))
     ev = evaluate(spec)
     (r,) = [r for r in ev.requirements if r.name == "max_rise_time_s"]
     assert not r.passed and r.value is None
@@ -146,7 +146,7 @@ def test_every_requirement_names_what_decided_it(tmp_path, quick_spec_text):
         u = rows[name].operating_point
         assert u in [op.u_in for op in ev.operating_points]
         assert rows[name].value == min(getattr(op.margins, attr) for op in ev.operating_points)
-    assert rows["max_open_loop_mae"].replay == "quicklung_R20_C20.csv"
+    assert rows["max_open_loop_mae"].replay == "synth_R20_C20.csv"
     d = ev.to_dict()["requirements"][0]
     assert {"name", "limit", "value", "unit", "passed", "breath", "pip", "operating_point"} <= set(d)
 

@@ -23,10 +23,26 @@ def test_bundled_set_is_reproduced_byte_for_byte_and_small(tmp_path):
     assert sum((BUNDLED_DATA / n).stat().st_size for n in names) < 2_000_000
 
 
-def test_bundled_files_do_not_name_their_effects():
-    text = (BUNDLED_DATA / bundled_configs()[4][0]).read_text()
-    for e in BUNDLED_EFFECTS + ("Ct", "K2"):
-        assert e not in text
+def test_bundled_synthetic_files_say_synthetic_and_list_their_planted_effects():
+    """Nobody can take them for recordings: own folder, synth_ names, a SYNTHETIC header naming the effects."""
+    for name, cfg in bundled_configs():
+        assert name.startswith("synthetic/synth_R") and "quicklung" not in name
+        r = read_replay(BUNDLED_DATA / name)
+        assert r.meta.source.startswith("SYNTHETIC")
+        assert r.meta.extra["synthetic"] == "true"
+        planted = r.meta.extra["planted_effects"]
+        assert [e for e in BUNDLED_EFFECTS if e in planted] == list(BUNDLED_EFFECTS)
+    assert not list(BUNDLED_DATA.glob("quicklung_*.csv"))
+
+
+def test_bundled_synthetic_and_real_data_sit_in_separate_folders():
+    """A spec's `bundled/synthetic/` never reads a real recording, `bundled/respiraworks/` never a synthetic one."""
+    from ventctl.io import read_replays
+    synth = read_replays(BUNDLED_DATA / "synthetic")
+    real = read_replays(BUNDLED_DATA / "respiraworks")
+    assert len(synth) == 9 and all(r.meta.extra.get("synthetic") == "true" for r in synth)
+    assert len(real) == 3 and all(r.format == "respiraworks" and not r.meta.source.startswith("SYNTHETIC")
+                                  for r in real)
 
 
 def test_bundled_replays_carry_an_orifice_and_tubing_compliance():

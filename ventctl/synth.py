@@ -42,7 +42,7 @@ PRESSURE_DECIMALS = 3
 FLOW_DECIMALS = 4
 #: circuit compliance of a QuickLung's tubing in the bundled set, mL/cmH2O
 BUNDLED_CT = 1.0
-#: effects every bundled replay carries (what a real QuickLung shows; not written in the files)
+#: effects planted in every bundled synthetic replay (what a real QuickLung shows; listed in each file's header)
 BUNDLED_EFFECTS = ("rohrer_resistance", "circuit_compliance")
 #: decimals the recorded valve command is rounded to (0.001 %)
 COMMAND_DECIMALS = 3
@@ -175,7 +175,8 @@ def synthesize(cfg: SynthConfig, lung=None) -> Replay:
     flow_noise = rng.normal(0.0, cfg.flow_noise, size=res.flow.shape)
     total = nb * n
     meta = ReplayMeta(dt=cfg.dt, R=cfg.R, C=cfg.C, PEEP=cfg.peep, PIP=float(np.mean(cfg.pip_range)),
-                      source=f"ventctl synth R={cfg.R:g} C={cfg.C:g} seed={cfg.seed}")
+                      source=f"SYNTHETIC: ventctl synth R={cfg.R:g} C={cfg.C:g} seed={cfg.seed}, not a recording",
+                      extra={"synthetic": "true", "planted_effects": planted_effects_text(cfg)})
     return Replay(
         time=np.round(np.arange(total) * cfg.dt, 9),
         pressure=np.round(res.measured, PRESSURE_DECIMALS).ravel(),
@@ -194,17 +195,32 @@ def synthesize(cfg: SynthConfig, lung=None) -> Replay:
     )
 
 
-def bundled_configs() -> list[tuple[str, SynthConfig]]:
-    """The bundled data set: the 9 QuickLung settings, one seeded recording each (file name, config).
+def planted_effects_text(cfg: SynthConfig) -> str:
+    """The effects planted in a synthetic recording, as written in its header (``# planted_effects:``),
+    e.g. ``rohrer_resistance, circuit_compliance (Ct=1 mL/cmH2O)``; ``none`` without effects."""
+    if not cfg.effects:
+        return "none"
+    params = ", ".join(f"{k}={v:g}" for k, v in sorted(cfg.effect_params.items()))
+    return ", ".join(cfg.effects) + (f" ({params}, user units)" if params else "")
 
-    Each reference lung carries what a real QuickLung shows: an orifice resistor
+
+#: folder of the bundled synthetic set, relative to the bundled data directory
+BUNDLED_SYNTHETIC_DIR = "synthetic"
+
+
+def bundled_configs() -> list[tuple[str, SynthConfig]]:
+    """The bundled SYNTHETIC data set: the 9 QuickLung settings, one seeded synthetic replay each
+    (file name relative to the bundled data directory, config).
+
+    Each reference lung has two planted effects, what a real QuickLung shows: an orifice resistor
     (``rohrer_resistance``, K1/K2 split of the labelled R) and tubing compliance
-    (``circuit_compliance``, ``BUNDLED_CT``). The files carry only the labels R and C.
+    (``circuit_compliance``, ``BUNDLED_CT``). The file header says SYNTHETIC and lists them; no
+    identification or diagnosis reads the header.
     """
     out = []
     for i, R in enumerate(QUICKLUNG_R):
         for j, C in enumerate(QUICKLUNG_C):
-            out.append((f"quicklung_R{R:02.0f}_C{C:02.0f}.csv",
+            out.append((f"{BUNDLED_SYNTHETIC_DIR}/synth_R{R:02.0f}_C{C:02.0f}.csv",
                         SynthConfig(R=R, C=C, seed=100 + 3 * i + j, effects=BUNDLED_EFFECTS,
                                     effect_params={"Ct": BUNDLED_CT})))
     return out

@@ -29,7 +29,7 @@ from ventctl.synth import SynthConfig, bundled_configs, synthesize
               help="Effect parameter in user units (repeatable), e.g. K2=30, Ct=2 (mL/cmH2O), delay=0.05.")
 @click.option("--out", type=click.Path(dir_okay=False), callback=writable_file("--out"), help="Output canonical CSV file.")
 @click.option("--bundled", type=click.Path(file_okay=False), callback=writable_dir("--bundled"),
-              help="Instead: regenerate the bundled set (9 QuickLung settings) into this directory.")
+              help="Instead: regenerate the bundled SYNTHETIC set (9 QuickLung settings, DIR/synthetic/synth_R*_C*.csv) into this directory.")
 def synth(R, C, peep, dt, breaths, seed, no_flow, effects, params, out, bundled) -> None:
     """Synthesise a replay: a lung (R, C) plus optional hidden effects, under per-breath random PI
     control with command excitation and sensor noise, written as a canonical ventctl CSV."""
@@ -37,6 +37,7 @@ def synth(R, C, peep, dt, breaths, seed, no_flow, effects, params, out, bundled)
         d = Path(bundled)
         d.mkdir(parents=True, exist_ok=True)
         for name, cfg in bundled_configs():
+            (d / name).parent.mkdir(parents=True, exist_ok=True)
             write_replay(synthesize(cfg), d / name)
             click.echo(f"wrote {d / name}")
         return
