@@ -29,8 +29,8 @@ description: >
 dt: 0.03
 lung:
   model: single_compartment
-  add: [rohrer_resistance, circuit_compliance]
-  fit_from: bundled/synthetic/synth_R20_C20.csv
+  add: [rohrer_resistance]
+  fit_from: bundled/respiraworks/2020-06-21-RunForRecord2-AIR/covent_pc_4.dat
 valve: {type: tanh}
 operating_points: [35, 40, 45]
 target: {peep: 5, pip: [15, 25, 35], ti: 1.0, rr: 20, breaths: 2}
@@ -38,7 +38,7 @@ controller:
   type: pid
   gains: {kp: 0.466, ki: 5.03}
   feedforward: true
-data: [bundled/]
+data: [bundled/respiraworks/, bundled/synthetic/]
 requirements:
   max_overshoot_pct: 25
   max_l1_loss: 4.0

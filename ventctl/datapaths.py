@@ -1,8 +1,10 @@
 """Where real measurement data live.
 
 Search order: an explicit directory (``--data-dir``), the ``VENTCTL_DATA`` environment variable, then
-``../shared/data`` relative to the project root or to the current directory. Data are never copied
-into the repository; ``ventctl data fetch`` downloads them.
+``../shared/data`` relative to the project root or to the current directory. The full real data set
+is never copied into the repository (``ventctl data fetch`` downloads it); three real RespiraWorks
+recordings are bundled under ``data/respiraworks/`` (Apache-2.0, with LICENSE and NOTICE) beside the
+SYNTHETIC set under ``data/synthetic/`` (``ventctl synth --bundled data``).
 """
 
 from __future__ import annotations
@@ -16,8 +18,29 @@ from ventctl.errors import DataNotFoundError
 DATA_ENV = "VENTCTL_DATA"
 #: project root (the directory holding ``pyproject.toml`` in a source checkout)
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
-#: data bundled with the repository (synthetic replays made by ``ventctl synth``)
+#: data bundled with the repository (a spec's ``bundled/`` prefix)
 BUNDLED_DATA = PROJECT_ROOT / "data"
+#: the bundled SYNTHETIC replays (``ventctl synth --bundled data``; planted effects in their headers)
+BUNDLED_SYNTHETIC = BUNDLED_DATA / "synthetic"
+#: the bundled REAL recordings: unmodified RespiraWorks files, Apache-2.0 (LICENSE and NOTICE there)
+BUNDLED_REAL = BUNDLED_DATA / "respiraworks"
+#: attribution of the RespiraWorks recordings (source repository, licence), as the reports print it
+RESPIRAWORKS_ATTRIBUTION = ("RespiraWorks/Ventilator (github.com/RespiraWorks/Ventilator, commit 718bce0), "
+                            "Apache License 2.0")
+
+
+def provenance(replay) -> str:
+    """Where a replay comes from, for reports: ``"real"``, ``"SYNTHETIC"`` or ``""`` (unknown), with the
+    source: a real RespiraWorks recording names the upstream repository and licence, a synthetic one
+    its generator and planted effects (its header's ``synthetic`` / ``planted_effects`` keys)."""
+    extra = getattr(replay.meta, "extra", {}) or {}
+    if str(extra.get("synthetic", "")).lower() == "true" or replay.meta.source.upper().startswith("SYNTHETIC"):
+        planted = extra.get("planted_effects")
+        return "SYNTHETIC (" + replay.meta.source.removeprefix("SYNTHETIC: ") + (
+            f"; planted effects: {planted})" if planted else ")")
+    if replay.format == "respiraworks":
+        return f"real recording: {RESPIRAWORKS_ATTRIBUTION}"
+    return ""
 
 
 def _candidates(explicit: str | os.PathLike | None):
