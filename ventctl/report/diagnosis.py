@@ -56,8 +56,16 @@ def plot_overlay(replay, fits: list, path: Path) -> Path:
     return _save(fig, path)
 
 
-def plot_residual_views(views, path: Path) -> Path:
-    """The residual views of one fit in one figure (3 x 3 panels)."""
+def plot_residual_views(views, path: Path, floor: float | None = None) -> Path:
+    """The residual views of one fit in one figure (3 x 3 panels), saved to ``path``."""
+    return _save(residual_views_figure(views, floor), path)
+
+
+def residual_views_figure(views, floor: float | None = None):
+    """The residual views of one fit (3 x 3 panels). ``floor``: the noise floor of the data, cmH2O (the
+    diagnosis's :attr:`~ventctl.identify.diagnose.Diagnosis.noise_floor`, the one value every output
+    shows); default: the floor estimated from this fit's own residual."""
+    floor = views.noise_floor if floor is None else floor
     fig, ax = plt.subplots(3, 3, figsize=(13, 10))
     a = ax[0, 0]
     a.fill_between(views.phase_t, views.phase_mean - views.phase_std, views.phase_mean + views.phase_std, alpha=0.3)
@@ -73,8 +81,8 @@ def plot_residual_views(views, path: Path) -> Path:
         a.set_title(f"residual vs {name.split(',')[0]}")
     a = ax[1, 2]
     a.bar(np.arange(len(views.breath_mae)), views.breath_mae)
-    a.axhline(views.noise_floor, color="r", ls="--", label="noise floor")
-    a.set_title("per-breath MAE")
+    a.axhline(floor, color="r", ls="--", label=f"noise floor {floor:.3f} cmH2O")
+    a.set_title("per-breath MAE (cmH2O)")
     a.set_xlabel("breath")
     a.legend(fontsize=8)
     a = ax[2, 0]
@@ -87,13 +95,13 @@ def plot_residual_views(views, path: Path) -> Path:
     a.set_title("cross-correlation residual(t) · flow(t - lag)")
     a.set_xlabel("lag, s")
     ax[2, 2].axis("off")
-    ax[2, 2].text(0.0, 0.5, f"{views.model}\nMAE {views.mae:.3f} cmH2O\nnoise floor {views.noise_floor:.3f} cmH2O",
+    ax[2, 2].text(0.0, 0.5, f"{views.model}\nMAE {views.mae:.3f} cmH2O\nnoise floor of the data {floor:.3f} cmH2O",
                   fontsize=11, va="center")
     for a in ax.flat[:8]:
         a.axhline(0, color="k", lw=0.4)
     fig.suptitle(f"residual views: {views.model} (cmH2O)")
     fig.tight_layout()
-    return _save(fig, path)
+    return fig
 
 
 def plot_candidates(diagnosis, path: Path) -> Path:
@@ -103,7 +111,7 @@ def plot_candidates(diagnosis, path: Path) -> Path:
     colors = ["tab:green" if c.earns else ("tab:gray" if c.plausible else "tab:red") for c in cands]
     ax.bar([c.effect for c in cands], [c.mae for c in cands], color=colors)
     ax.axhline(diagnosis.baseline.mae, color="k", label=f"baseline {diagnosis.baseline.model.name}")
-    ax.axhline(diagnosis.noise_floor, color="r", ls="--", label="noise floor")
+    ax.axhline(diagnosis.noise_floor, color="r", ls="--", label=f"noise floor {diagnosis.noise_floor:.3f} cmH2O")
     ax.set_ylabel("MAE, cmH2O")
     ax.set_title(f"candidates (green: earns its parameters; red: implausible) - recommended: {diagnosis.recommended}")
     ax.tick_params(axis="x", rotation=30)
@@ -131,7 +139,8 @@ def write_report(directory, replay, diagnosis, adoptions=()) -> Path:
     fits = [before] + ([after] if after is not None and after is not before else [])
     figs = [plot_overlay(replay, fits, d / "overlay.png"), plot_candidates(diagnosis, d / "candidates.png")]
     for f in fits:
-        figs.append(plot_residual_views(residual_views(replay, f), d / f"residuals_{f.model.name.replace('+', '_')}.png"))
+        figs.append(plot_residual_views(residual_views(replay, f), d / f"residuals_{f.model.name.replace('+', '_')}.png",
+                                        floor=diagnosis.noise_floor))
     err_rows = [[f.model.name, f"{f.mae:.3f}", f"{f.rmse:.3f}", f"{f.mae_inspiration:.3f}", f"{f.bic:.1f}",
                  ", ".join(f"{k}={v:.4g}" for k, v in f.params.items())] for f in fits]
     cand_rows = [[c.effect, "-" if c.fit is None else f"{c.mae:.3f}",
