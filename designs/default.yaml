@@ -1,8 +1,21 @@
 # The bundled default design: what `ventctl evaluate` runs with no argument.
-# The lung is identified from a bundled QuickLung R20/C20 recording as a single compartment plus the
-# two effects the diagnosis finds in it (an orifice resistor: rohrer_resistance; tubing compliance:
-# circuit_compliance); the PI runs behind the valve's inverse, and every bundled replay gets the
-# open-loop test with the same model structure.
+# The lung is identified from a REAL recording bundled with ventctl: RespiraWorks ventilator on an
+# IngMar QuickLung, CoVent test 4 (labelled R20 / C20, PIP 35 / PEEP 10 cmH2O, dt 0.01 s, flow
+# measured; data/respiraworks/, Apache-2.0, source and commit in data/respiraworks/NOTICE). On it
+# `ventctl diagnose` recommends one effect, the orifice resistor rohrer_resistance (MAE 0.710 -> 0.662
+# cmH2O, noise floor 0.227 cmH2O); with it added (`--add rohrer_resistance`) no further effect earns its
+# parameters (circuit_compliance makes the MAE worse), so the model is single_compartment +
+# rohrer_resistance: C 20.1 mL/cmH2O, K1 11.7 cmH2O/(L/s), K2 3.75 cmH2O/(L/s)^2.
+# The PI runs behind the valve's inverse. The open-loop test runs on the three real bundled recordings
+# and, in a separately labelled table, on the nine SYNTHETIC replays of data/synthetic/ (ventctl synth
+# output with two planted effects; the design's one-effect model does not recover the planted
+# circuit compliance there).
+#
+# NOTE (issue 15): the controller paragraph below was written for the lung identified from the
+# synthetic synth_R20_C20.csv. On the real lung the same gains give R_eff 14.4 / 17.0 / 20.3
+# cmH2O/(L/s) and PM 66 / 74 / 83 deg at u_in 35 / 40 / 45 %, and the closed loop overshoots 25.8 %
+# (PIP 15) with a 10-90 % rise of 0.27 s: `ventctl evaluate` FAILs max_overshoot_pct, max_rise_time_s,
+# max_l1_loss and max_open_loop_mae (see README) until the controller is re-tuned on this lung.
 #
 # Re-tuned for the corrected linearisation (issue 11): the plant is linearised at its own quasi-static
 # rise, so the Rohrer resistance is K1 + 2 K2 |Q_aw| at each operating point (R_eff 22 / 37 / 55
