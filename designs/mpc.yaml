@@ -1,4 +1,5 @@
-# Linear MPC on OSQP for the QuickLung R20 / C20 recording: the MPC decides the valve flow over a
+# Linear MPC on OSQP for the SYNTHETIC QuickLung R20 / C20 replay (data/synthetic/; its lung fit
+# recovers the planted effects): the MPC decides the valve flow over a
 # 30-sample horizon (it knows the target breath ahead), the valve's inverse maps flow to u_in, and a
 # Kalman disturbance estimate keeps the plateau offset-free.
 name: QuickLung R20 C20 - MPC (OSQP)

@@ -1,5 +1,6 @@
 # QuickLung R5 / C20: identify the lung (single compartment + orifice resistance + tubing
-# compliance) from its bundled recording, tune a PI by SIMC on the lung-plus-valve plant linearised
+# compliance) from its bundled SYNTHETIC replay (data/synthetic/, ventctl synth output with both
+# effects planted: the fit recovers the planted effects, it is no real lung), tune a PI by SIMC on the lung-plus-valve plant linearised
 # at u_in = 40 %, detuned until the whole linearised plant has PM >= 45 deg, behind the valve's inverse.
 name: QuickLung R5 C20 - SIMC PI with valve feed-forward
 dt: 0.03

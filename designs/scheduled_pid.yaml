@@ -1,5 +1,6 @@
 # Gain-scheduled PI: one SIMC design per operating point of the tanh valve (its gain changes > 100x
-# over u_in), interpolated on the previous command. Lung identified from the bundled R20/C20 recording.
+# over u_in), interpolated on the previous command. Lung identified from the
+# bundled SYNTHETIC R20/C20 replay (data/synthetic/; the fit recovers the planted effects).
 name: QuickLung R20 C20 - gain-scheduled SIMC PI on u_in
 dt: 0.03
 lung:

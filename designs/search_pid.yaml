@@ -1,5 +1,7 @@
 # Search tuning: the thesis-style P, I grid over [0, 10] x [0, 10], then a scipy optimiser on
 # L1 + overshoot + ringing + effort with a robustness (Ms) constraint from the linearisation.
+# Lung identified from the bundled SYNTHETIC R50/C10 replay (data/synthetic/; it recovers the planted
+# effects).
 name: QuickLung R50 C10 - PI by search (grid, then optimiser)
 dt: 0.03
 lung:

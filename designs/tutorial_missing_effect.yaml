@@ -1,6 +1,7 @@
-# The missing-effect tutorial (docs/tutorial.md): a QuickLung R50/C20 recording whose resistor is an
-# orifice and whose tubing holds gas. The single compartment fails on it; the diagnosis finds the tubing
-# compliance, then the orifice; with both added, the model predicts the recording's own closed loop
+# The missing-effect tutorial (docs/tutorial.md): a SYNTHETIC QuickLung-like R50/C20 replay (ventctl
+# synth output, data/synthetic/) with two planted effects: its resistor is an orifice and its tubing
+# holds gas. The single compartment fails on it; the diagnosis recovers the planted effects (the tubing
+# compliance, then the orifice); with both added, the model predicts the replay's own closed loop
 # breath by breath, and the PI is tuned by search on that model.
 name: tutorial - QuickLung R50 C20 with its missing effects added
 dt: 0.03
