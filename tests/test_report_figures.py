@@ -138,3 +138,19 @@ def test_diagnosis_figures_show_the_noise_floor_of_the_diagnosis(tmp_path, monke
     from ventctl.identify.residuals import residual_views
     own = residual_views(replay, d.baseline).noise_floor
     assert round(own, 3) != round(d.noise_floor, 3), "the test needs a baseline whose own floor differs"
+
+
+def test_the_overshoot_of_the_verdict_is_the_worst_breath_of_the_closed_loop_table(rohrer_eval):
+    """One overshoot (ventctl.metrics): the table's per-PIP mean and the verdict's worst breath differ
+    only by the aggregation, and the table shows both (`step` 31.90 % vs `evaluate` 32.21 % was the mean
+    of two breaths against the worse one)."""
+    html = build_report(rohrer_eval).render()
+    assert "overshoot % (mean)" in html and "overshoot % (worst breath)" in html
+    req = next(r for r in rohrer_eval.requirements if r.name == "max_overshoot_pct")
+    per = [b["overshoot"] for b in rohrer_eval.closed_loop.per_breath]
+    assert req.value == pytest.approx(max(per))
+    by_pip = {}
+    for b in rohrer_eval.closed_loop.per_breath:
+        by_pip.setdefault(b["target_pip"], []).append(b["overshoot"])
+    for p, s in rohrer_eval.closed_loop.by_pip.items():
+        assert s["overshoot"] == pytest.approx(np.mean(by_pip[float(p)]))

@@ -35,8 +35,13 @@ def step(spec, out) -> None:
 
     fig, closed = step_figure(load_design(spec))
     write_atomic(out, png_bytes(fig))
+    worst = {}
+    for b in closed.per_breath:  # the requirements take the worst breath, the lines below the mean
+        if b["overshoot"] is not None:
+            worst[b["target_pip"]] = max(worst.get(b["target_pip"], b["overshoot"]), b["overshoot"])
     for p, s in closed.by_pip.items():  # one line per PIP level
         click.echo(f"PIP {num(p, 'cmH2O')}: rise {num(s['rise_time'], 's')}, overshoot {num(s['overshoot'], '%')}, "
                    f"plateau error {num(s['sse'], 'cmH2O', signed=True)}, "
-                   f"settling (5 %) {num(s['settling_5'], 's', none='not within the plateau')}")
+                   f"settling (5 %) {num(s['settling_5'], 's', none='not within the plateau')} "
+                   f"(means over the breaths; worst-breath overshoot {num(worst.get(float(p)), '%')})")
     click.echo(f"wrote {out}")
