@@ -54,7 +54,9 @@ def fig_open_loop(design, replay):
     if replay.target is not None:
         a1.plot(t, replay.target[sl], color="C2", lw=0.8, ls="--", label="target")
     a1.set_ylabel("pressure (cmH2O)")
-    a1.set_title(f"Open-loop test: {Path(replay.path).name} - model {lung.name}, MAE {sim.mae:.3f} cmH2O")
+    kind = provenance(replay).split(":")[0].split(" (")[0]
+    a1.set_title(f"Open-loop test: {Path(replay.path).name}{f' ({kind})' if kind else ''} - model {lung.name}, "
+                 f"MAE {sim.mae:.3f} cmH2O", fontsize=10)
     a1.legend(loc="upper right", fontsize=8)
     a2.plot(t, replay.pressure[sl] - sim.pressure[sl], color="C3", lw=0.9)
     a2.axhline(0, color="0.5", lw=0.6)
