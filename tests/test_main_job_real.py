@@ -60,7 +60,8 @@ def test_evaluate_identifies_the_lung_of_the_real_recording_without_shared_data(
 def test_open_loop_runs_on_the_real_recordings_and_separately_on_the_synthetic_set(default_run):
     _, res, html = default_run
     names = [r["name"] for r in res["open_loop"]]
-    assert sum(n.endswith(".dat") for n in names) == 3
+    # the two flow-carrying real recordings (the Control-Tests one has another actuator: the twin's)
+    assert sum(n.endswith(".dat") for n in names) == 2
     assert sorted(n for n in names if n.endswith(".csv")) == sorted(
         f"synth_R{r:02d}_C{c:02d}.csv" for r in (5, 20, 50) for c in (10, 20, 50))
     real_at, synth_at = html.index("<h2>Real recordings</h2>"), html.index("<h2>SYNTHETIC replays")
