@@ -99,3 +99,42 @@ def test_closed_loop_prediction_with_the_true_and_the_fitted_plant(R, C):
     assert np.all(np.abs(fitted.overshoot - meas.overshoot) < 3.0)
     assert np.all(np.abs(fitted.rise_time - meas.rise_time) <= 2 * DT)
     assert np.all(np.abs(fitted.ring_crossings - meas.ring_crossings) <= 1)
+
+
+def _independent_ms(R, C, u, pips, kp, ki):
+    """Ms of the PI loop on the whole plant linearised at u (python-control margins, not loop_ms)."""
+    from ventctl.control import tuning
+    from ventctl.physics.plant import Plant
+    from ventctl.physics.valve import TanhValve
+
+    plant = Plant(SingleCompartment(R, C, P0=5.0), TanhValve(), peep=5.0)
+    lp = tuning.LinearPlant.from_plant(plant, u, 5.0 + 0.5 * (np.mean(pips) - 5.0), 0.03)
+    m = tuning.margins(tuning.loop(kp, ki, 0.0, lp))
+    return m.ms if m.stable else np.inf
+
+
+@pytest.mark.parametrize("R,C", [(50.0, 10.0), (5.0, 10.0), (20.0, 20.0)])
+def test_search_meets_its_constraint_at_every_operating_point(R, C):
+    """Settings where the grid's L1-best corner (loop unstable at the design point) used to be returned
+    with constraints_met False: the optimiser must return gains with Ms <= 2 at every operating point,
+    checked independently on python-control's margins of the whole linearised plant."""
+    pips, ops = (15.0, 25.0, 35.0), (35.0, 40.0, 45.0)
+    sc = Scenario(R=R, C=C, pips=pips)
+    o = optimise(sc, u0=40.0, operating_points=ops, maxiter=5, popsize=6, polish_iter=25)
+    assert o.constraints_met and o.feasible
+    assert set(o.operating_points) == set(ops)
+    ms = [_independent_ms(R, C, u, pips, o.best["kp"], o.best["ki"]) for u in ops]
+    assert max(ms) <= 2.0 * (1 + 5e-3)
+    assert o.worst_ms == pytest.approx(max(ms), rel=5e-3)
+    assert o.best["l1"] <= o.grid_best["l1"] + 1e-12     # no worse than the constrained grid
+
+
+def test_search_reports_infeasible_instead_of_a_silently_violating_design():
+    """Ms >= 1 for every strictly proper loop (Bode's sensitivity integral): Ms <= 0.9 cannot be met."""
+    sc = Scenario(R=20.0, C=20.0, pips=(25.0,))
+    o = optimise(sc, u0=40.0, operating_points=(35.0, 45.0), max_ms=0.9, maxiter=3, popsize=5, polish_iter=10)
+    assert not o.constraints_met and not o.feasible
+    s = o.summary()
+    assert s["status"] == "infeasible" and s["max_ms"] == 0.9
+    assert np.isfinite(o.worst_ms) and o.worst_ms > 1.0
+    assert o.worst_operating_point in (35.0, 40.0, 45.0)

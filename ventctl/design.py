@@ -368,11 +368,12 @@ def _pid(ctx: _Context):
         sc = search.Scenario(R=lp.R, C=lp.C, peep=spec.target.peep, pips=tuple(spec.target.pip),
                              ti=spec.target.ti, rr=spec.target.rr, dt=spec.dt, lung=ctx.lung,
                              ff_gain=lp.g if c.feedforward else None)
-        grid = search.grid_search(sc, valve=ctx.valve, u0=ctx.u0)
-        res = grid if method == "grid" else search.optimise(sc, grid=grid, valve=ctx.valve, u0=ctx.u0)
+        # the robustness constraint is checked at every operating point of the design
+        grid = search.grid_search(sc, valve=ctx.valve, u0=ctx.u0, operating_points=spec.operating_points)
+        res = grid if method == "grid" else search.optimise(sc, grid=grid, valve=ctx.valve, u0=ctx.u0,
+                                                            operating_points=spec.operating_points)
         gains = {"kp": res.best["kp"], "ki": res.best["ki"], "kd": res.best.get("kd", 0.0)}
-        details["search"] = {"evaluations": res.evaluations, "constraints_met": res.constraints_met,
-                             "best": res.best, "grid_best": res.grid_best}
+        details["search"] = res.summary()
     else:
         raise SpecError(f"{spec.path}: controller.tuning.method {method!r} needs controller.type mpc")
     info = ControllerInfo("pid", method, ctx.u0, lp.R, lp.C, gains, c.feedforward, c.bias, c.setpoint_weight,

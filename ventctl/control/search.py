@@ -17,8 +17,16 @@ them), scored per breath by :mod:`ventctl.metrics` and averaged per candidate.
   linearised at ``u0``: linearly stable and ``Ms <= max_ms`` (default 2, which guarantees a gain
   margin >= 2 and a phase margin >= 29 deg; evaluated vectorised by :func:`loop_ms`; violations are
   penalised)
-  and to ``L1 <= l1_cap`` (default: the grid's best L1), so the result is never worse in L1 than
-  the grid, and better in the combined cost. The grid's best is always a feasible start.
+  and to ``L1 <= l1_cap`` (default: the best L1 of the grid's candidates that meet the robustness
+  constraint), so the result is never worse in L1 than the constrained grid, and better in the
+  combined cost.
+
+The robustness constraint is checked on the whole plant linearised at **every** operating point of
+the design (``operating_points``; behind the valve inverse with that point's loop-gain factor
+:func:`~ventctl.control.tuning.feedforward_scale`), not only at the design point. When no candidate
+meets it, the result says so: ``constraints_met`` is False, ``feasible`` is False and ``worst_ms`` /
+``worst_operating_point`` give the least-violating candidate's figure; the gains are then the
+least-violating candidate's, never a silently violating optimum.
 """
 
 from __future__ import annotations
@@ -28,7 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ventctl.control.pid import PID
-from ventctl.control.tuning import U0_DEFAULT_PCT, LinearPlant, analyse, pi_loop_ms
+from ventctl.control.tuning import U0_DEFAULT_PCT, LinearPlant, feedforward_scale, loop, margins, pi_loop_ms
 from ventctl.lazy import lazy_module
 from ventctl.metrics import closed_loop_metrics
 from ventctl.physics.lung import SingleCompartment
@@ -180,9 +188,16 @@ class SearchResult:
     evaluations : int
         Candidates simulated.
     constraints_met : bool
-        The best's linearised loop is stable with ``Ms <= max_ms`` (False e.g. when only the grid's
-        best reaches the L1 cap and its loop linearised at u0 is unstable: the nonlinear loop is then
-        held stable by valve saturation, not by margins).
+        The best's loop is stable with ``Ms <= max_ms`` on the whole plant linearised at every
+        operating point checked (``operating_points``).
+    worst_ms : float
+        The best's largest sensitivity peak over those operating points (inf: a loop is unstable).
+    worst_operating_point : float or None
+        The valve command (%) where that peak is.
+    operating_points : tuple of float
+        The operating points the constraint was checked at, %.
+    max_ms : float
+        The constraint's limit.
     """
 
     method: str
@@ -193,34 +208,88 @@ class SearchResult:
     margins: dict = field(default_factory=dict)
     evaluations: int = 0
     constraints_met: bool = True
+    worst_ms: float = float("nan")
+    worst_operating_point: float | None = None
+    operating_points: tuple = ()
+    max_ms: float = MAX_MS
+
+    @property
+    def feasible(self) -> bool:
+        """A candidate meeting the robustness constraint was found (the same as ``constraints_met``)."""
+        return self.constraints_met
+
+    def summary(self) -> dict:
+        """JSON-ready: evaluations, feasibility, worst Ms and where, the checked operating points."""
+        return {"evaluations": self.evaluations, "constraints_met": self.constraints_met,
+                "status": "feasible" if self.constraints_met else "infeasible",
+                "max_ms": self.max_ms, "worst_ms": self.worst_ms,
+                "worst_operating_point_u_in": self.worst_operating_point,
+                "operating_points_checked": list(self.operating_points), "best": self.best,
+                "grid_best": self.grid_best}
 
 
-def grid_search(sc: Scenario, kp_values=None, ki_values=None, valve=None, u0: float | None = None) -> SearchResult:
-    """The thesis-style grid (default 21 x 21 over [0, 10] x [0, 10], D = 0), one batch."""
+def grid_search(sc: Scenario, kp_values=None, ki_values=None, valve=None, u0: float | None = None,
+                operating_points=None, max_ms: float = MAX_MS) -> SearchResult:
+    """The thesis-style grid (default 21 x 21 over [0, 10] x [0, 10], D = 0), one batch.
+
+    Best = the lowest L1 among the stable candidates that meet the robustness constraint at every
+    operating point (``operating_points``, default ``(u0,)``); when none does, the lowest L1 overall,
+    with ``constraints_met=False``.
+    """
     kp_values = np.linspace(0.0, GRID_MAX, GRID_POINTS) if kp_values is None else np.asarray(kp_values, float)
     ki_values = np.linspace(0.0, GRID_MAX, GRID_POINTS) if ki_values is None else np.asarray(ki_values, float)
     KP, KI = np.meshgrid(kp_values, ki_values, indexing="ij")
     s = evaluate(sc, KP.ravel(), KI.ravel(), valve=valve)
-    i = int(np.argmin(s.l1))
-    best = s.row(i)
-    plant = _plant(sc, u0, valve)
-    met = bool(_margin_penalty(plant, [best["kp"]], [best["ki"]], MAX_MS)[0] == 0.0)
-    return SearchResult(method="grid", best=best, cost=best["l1"], scores=s, margins=_margins(best, plant),
-                        evaluations=len(s.l1), constraints_met=met)
+    plants = _plants(sc, u0, operating_points, valve)
+    ms, _ = worst_ms(plants, s.kp, s.ki, sc.ff_gain)
+    ok = np.isfinite(s.l1) & (ms <= max_ms)
+    i = int(np.argmin(np.where(ok, s.l1, np.inf))) if ok.any() else int(np.argmin(s.l1))
+    return _result("grid", s.row(i), s.l1[i], plants, sc, max_ms, scores=s, evaluations=len(s.l1))
 
 
-def _plant(sc: Scenario, u0, valve) -> LinearPlant:
-    """The scenario's whole plant linearised at ``u0`` on the rise half-way to the mean PIP."""
+def _plants(sc: Scenario, u0, operating_points, valve) -> list:
+    """The scenario's whole plant linearised at the design point ``u0`` first, then at every other
+    operating point (on the rise half-way to the mean PIP); points without a linearisation (closed or
+    saturated valve) are left out."""
+    from ventctl.errors import VentctlError
     from ventctl.physics.plant import Plant
 
     lung = sc.lung if sc.lung is not None else SingleCompartment(sc.R, sc.C, P0=sc.peep)
+    plant = Plant(lung, valve or TanhValve(), peep=sc.peep)
     p_mid = sc.peep + 0.5 * (float(np.mean(sc.pips)) - sc.peep)
-    return LinearPlant.from_plant(Plant(lung, valve), U0_DEFAULT_PCT if u0 is None else u0, p_mid, sc.dt)
+    u_design = U0_DEFAULT_PCT if u0 is None else float(u0)
+    pts = [u_design] + [float(u) for u in (operating_points or ()) if float(u) != u_design]
+    out = []
+    for u in pts:
+        try:
+            out.append(LinearPlant.from_plant(plant, u, p_mid, sc.dt))
+        except VentctlError:
+            if u == u_design:
+                raise
+    return out
 
 
-def _margins(best: dict, plant: LinearPlant) -> dict:
-    m, _ = analyse(best["kp"], best["ki"], best.get("kd", 0.0), plant)
-    return m.to_dict()
+def worst_ms(plants: list, kp, ki, ff_gain: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Vectorised over candidates: the largest sensitivity peak over the linearised plants (inf where a
+    loop is unstable or a gain negative) and the index of the plant where it is. Behind the valve
+    inverse (``ff_gain``, (L/s)/%), each plant's loop carries its factor ``ff_gain / g(u0)``."""
+    kp, ki = np.atleast_1d(np.asarray(kp, float)), np.atleast_1d(np.asarray(ki, float))
+    rows = []
+    for lp in plants:
+        stable, ms = pi_loop_ms(lp, kp, ki, MS_FREQ_POINTS, feedforward_scale(lp, ff_gain))
+        rows.append(np.where(stable & (kp >= 0) & (ki >= 0), ms, np.inf))
+    M = np.vstack(rows)
+    return M.max(axis=0), M.argmax(axis=0)
+
+
+def _result(method, best, J, plants, sc, max_ms, **kw) -> SearchResult:
+    ms, j = worst_ms(plants, [best["kp"]], [best["ki"]], sc.ff_gain)
+    lp = plants[int(j[0])]
+    m = margins(loop(best["kp"], best["ki"], best.get("kd", 0.0), lp, scale=feedforward_scale(lp, sc.ff_gain)))
+    met = bool(np.isfinite(best["l1"]) and ms[0] <= max_ms)
+    return SearchResult(method=method, best=best, cost=float(J), margins=m.to_dict(), constraints_met=met,
+                        worst_ms=float(ms[0]), worst_operating_point=float(lp.op.u0),
+                        operating_points=tuple(float(p.op.u0) for p in plants), max_ms=max_ms, **kw)
 
 
 def cost(s: Scores, margin_pen: np.ndarray | None = None, l1_cap: float = np.inf) -> np.ndarray:
@@ -239,25 +308,26 @@ def loop_ms(plant: LinearPlant, kp, ki, n_freq: int = MS_FREQ_POINTS) -> tuple[n
     return pi_loop_ms(plant, kp, ki, n_freq)
 
 
-def _margin_penalty(plant: LinearPlant, kp, ki, max_ms: float) -> np.ndarray:
-    stable, ms = loop_ms(plant, kp, ki)
-    bad = ~stable | (np.asarray(kp) < 0) | (np.asarray(ki) < 0)
-    return np.where(bad, UNSTABLE_COST, W_MS * np.maximum(ms - max_ms, 0.0))
+def _margin_penalty(plants: list, kp, ki, max_ms: float, ff_gain: float | None = None) -> np.ndarray:
+    ms, _ = worst_ms(plants, kp, ki, ff_gain)
+    return np.where(np.isfinite(ms), W_MS * np.maximum(ms - max_ms, 0.0), UNSTABLE_COST)
 
 
 def optimise(sc: Scenario, grid: SearchResult | None = None, valve=None, u0: float | None = None,
              max_ms: float = MAX_MS, l1_cap: float | None = None,
              bounds=((0.0, KP_MAX), (0.0, KI_MAX)), maxiter: int = 15, popsize: int = 12,
-             seed: int = 0, polish_iter: int = 60) -> SearchResult:
-    """Minimise the combined cost over (kp, ki) with margin constraints; see the module docstring.
+             seed: int = 0, polish_iter: int = 60, operating_points=None) -> SearchResult:
+    """Minimise the combined cost over (kp, ki) subject to the robustness constraint at every operating
+    point; see the module docstring.
 
-    ``grid`` (default: run :func:`grid_search`) provides the L1 cap and a feasible start: the result's
-    L1 never exceeds the grid's best L1 (it is returned unchanged if nothing better is found).
-    Margins of the loop linearised at ``u0`` are only a penalty: the nonlinear loop decides.
+    ``grid`` (default: run :func:`grid_search` with the same operating points) provides the start and
+    the L1 cap: when its best meets the constraint, the result's L1 never exceeds it. The returned best
+    is the lowest-cost candidate that meets the constraint; when none does, the least-violating one,
+    with ``constraints_met=False`` (infeasible) and its worst Ms.
     """
-    grid = grid or grid_search(sc, valve=valve, u0=u0)
-    cap = grid.best["l1"] if l1_cap is None else l1_cap
-    plant = _plant(sc, u0, valve)
+    grid = grid or grid_search(sc, valve=valve, u0=u0, operating_points=operating_points, max_ms=max_ms)
+    cap = (grid.best["l1"] if grid.constraints_met else np.inf) if l1_cap is None else l1_cap
+    plants = _plants(sc, u0, operating_points, valve)
     n_eval = [0]
 
     def batch_cost(X):
@@ -265,7 +335,7 @@ def optimise(sc: Scenario, grid: SearchResult | None = None, valve=None, u0: flo
         kp, ki = X[:, 0], X[:, 1]
         s = evaluate(sc, kp, ki, valve=valve)
         n_eval[0] += len(kp)
-        return cost(s, _margin_penalty(plant, kp, ki, max_ms), cap)
+        return cost(s, _margin_penalty(plants, kp, ki, max_ms, sc.ff_gain), cap)
 
     x_grid = np.array([grid.best["kp"], grid.best["ki"]])
     de = optimize.differential_evolution(lambda X: batch_cost(X.T), bounds, vectorized=True, updating="deferred",
@@ -275,12 +345,12 @@ def optimise(sc: Scenario, grid: SearchResult | None = None, valve=None, u0: flo
                            bounds=bounds, options={"xatol": 1e-3, "fatol": 1e-4, "maxiter": polish_iter})
     cands = np.array([x_grid, de.x, nm.x])
     s = evaluate(sc, cands[:, 0], cands[:, 1], valve=valve)
-    J = cost(s, _margin_penalty(plant, cands[:, 0], cands[:, 1], max_ms), cap)
-    ok = s.l1 <= cap + 1e-12
-    J = np.where(ok, J, np.inf)
-    i = int(np.argmin(J))
-    best = s.row(i)
-    pen = _margin_penalty(plant, cands[i:i + 1, 0], cands[i:i + 1, 1], max_ms)[0]
-    return SearchResult(method="search", best=best, cost=float(J[i]), grid_best=grid.best,
-                        margins=_margins(best, plant), evaluations=n_eval[0] + grid.evaluations + 3,
-                        constraints_met=bool(pen == 0.0))
+    ms, _ = worst_ms(plants, cands[:, 0], cands[:, 1], sc.ff_gain)
+    J = cost(s, None, cap)
+    feasible = np.isfinite(s.l1) & (ms <= max_ms) & (s.l1 <= cap + 1e-12)
+    if feasible.any():
+        i = int(np.argmin(np.where(feasible, J, np.inf)))
+    else:   # infeasible: the least-violating stable candidate (its worst Ms is reported)
+        i = int(np.argmin(np.where(np.isfinite(s.l1), ms, np.inf)))
+    return _result("search", s.row(i), J[i], plants, sc, max_ms, grid_best=grid.best,
+                   evaluations=n_eval[0] + grid.evaluations + 3)
