@@ -48,6 +48,26 @@ BREATH_REQUIREMENTS = {
 }
 
 
+#: lungs of the robustness population of every evaluation (the nominal lung included)
+POPULATION_SIZE = 24
+#: seed of the population sample (the population is part of the deterministic result)
+POPULATION_SEED = 15
+#: resistance and compliance range of the population's other lungs, cmH2O/(L/s) and mL/cmH2O
+POPULATION_R_RANGE = (5.0, 50.0)
+POPULATION_C_RANGE = (10.0, 50.0)
+#: relative mismatch of the design lung's resistance and compliance in the population
+POPULATION_MISMATCH = 0.30
+#: test leak of the population's leaky lungs, L/min at LEAK_REF_PRESSURE_CMH2O
+LEAK_L_PER_MIN = 6.0
+#: pressure the test leak is specified at, cmH2O
+LEAK_REF_PRESSURE_CMH2O = 20.0
+#: metrics of the population section: key, unit, description
+POPULATION_METRICS = (("overshoot", "%", "overshoot, worst breath"),
+                      ("rise_time", "s", "10-90 % rise, worst breath"),
+                      ("plateau_error", "cmH2O", "plateau error (pressure - PIP), largest |.| over breaths"),
+                      ("l1", "cmH2O*s", "L1 loss, mean over breaths"))
+
+
 # ---------------------------------------------------------------------------------- results
 @dataclass(frozen=True)
 class OpenLoopRow:
@@ -196,6 +216,100 @@ class Comparison:
 
 
 @dataclass(frozen=True)
+class PopulationLung:
+    """One lung of the robustness population and the design's closed loop on it.
+
+    Attributes
+    ----------
+    kind : str
+        ``"nominal"`` (the design's own lung), ``"mismatch"`` (its resistance and compliance scaled by
+        ``r_factor``, ``c_factor``) or ``"range"`` (a single compartment of R, C from the population
+        range).
+    R, C : float
+        Resistance cmH2O/(L/s) (for a Rohrer lung: its K1) and compliance mL/cmH2O.
+    r_factor, c_factor : float
+        Scale of the design lung's resistance and compliance parameters (1 for ``range`` lungs).
+    leak : float
+        Leak conductance G, L/s/cmH2O (0: no leak).
+    stable : bool
+        Every breath stayed finite and bounded.
+    overshoot, rise_time, plateau_error, l1 : float or None
+        Worst-breath overshoot %, worst-breath 10-90 % rise s (None: some breath never reached 90 %
+        of its step), plateau error cmH2O (mean pressure minus PIP over the plateau tail, the breath of
+        largest magnitude), mean L1 cmH2O s.
+    """
+
+    kind: str
+    R: float
+    C: float
+    r_factor: float
+    c_factor: float
+    leak: float
+    stable: bool
+    overshoot: float | None
+    rise_time: float | None
+    plateau_error: float | None
+    l1: float | None
+
+
+@dataclass(frozen=True)
+class Population:
+    """The design's closed loop over a seeded, bounded lung population (noise-free).
+
+    Attributes
+    ----------
+    lungs : list of PopulationLung
+        ``lungs[0]`` is the design's own lung.
+    seed : int
+    """
+
+    lungs: list
+    seed: int
+
+    def distribution(self, key: str) -> dict:
+        """Median, p90 and worst of one metric over the lungs (worst: largest; for the plateau error
+        median and p90 of its magnitude and the worst signed, of largest magnitude), with the lung index of the worst and how many lungs lack the metric
+        (unstable or never reaching 90 %: they count as failing, the worst is then None)."""
+        vals = np.array([np.nan if getattr(m, key) is None else getattr(m, key) for m in self.lungs], float)
+        missing = int(np.sum(~np.isfinite(vals)))
+        mag = np.abs(vals) if key == "plateau_error" else vals
+        ok = np.isfinite(vals)
+        if not ok.any():
+            return {"median": None, "p90": None, "worst": None, "worst_lung": None, "missing": missing}
+        i = int(np.nanargmax(mag))
+        return {"median": float(np.median(mag[ok])), "p90": float(np.percentile(mag[ok], 90)),
+                "worst": None if missing else float(vals[i]), "worst_lung": None if missing else i,
+                "missing": missing}
+
+    @property
+    def all_stable(self) -> bool:
+        return all(m.stable for m in self.lungs)
+
+    def table(self) -> list[dict]:
+        """One row per metric (what the report renders): metric, unit, description, median, p90, worst,
+        the worst lung's R, C and leak, missing count; last row the stable count."""
+        rows = []
+        for key, unit, desc in POPULATION_METRICS:
+            d = self.distribution(key)
+            w = self.lungs[d["worst_lung"]] if d["worst_lung"] is not None else None
+            rows.append({"metric": key, "unit": unit, "description": desc, **d,
+                         "worst_R": w.R if w else None, "worst_C": w.C if w else None,
+                         "worst_leak": w.leak if w else None})
+        rows.append({"metric": "stable", "unit": "lungs", "description": "stable closed loops",
+                     "median": None, "p90": None, "worst": sum(m.stable for m in self.lungs),
+                     "worst_lung": None, "missing": sum(not m.stable for m in self.lungs)})
+        return rows
+
+    def to_dict(self) -> dict:
+        return jsonable({"n_lungs": len(self.lungs), "seed": self.seed, "all_stable": self.all_stable,
+                         "ranges": {"R": list(POPULATION_R_RANGE), "C": list(POPULATION_C_RANGE),
+                                    "mismatch": POPULATION_MISMATCH,
+                                    "leak_l_per_min_at_20_cmh2o": LEAK_L_PER_MIN},
+                         "distribution": {k: self.distribution(k) for k, _, _ in POPULATION_METRICS},
+                         "lungs": [asdict(m) for m in self.lungs]})
+
+
+@dataclass(frozen=True)
 class Evaluation:
     """Everything ``ventctl evaluate`` found, in typed sections. ``to_dict()`` gives the JSON (stable
     keys).
@@ -218,6 +332,7 @@ class Evaluation:
     comparison: list
     requirements: list
     replays: list = field(default_factory=list, repr=False)
+    population: Population | None = None
 
     @property
     def spec(self) -> DesignSpec:
@@ -260,6 +375,7 @@ class Evaluation:
             "closed_loop": self.closed_loop.to_dict(),
             "comparison": [c.to_dict() for c in self.comparison],
             "requirements": [asdict(r) for r in self.requirements],
+            "population": self.population.to_dict() if self.population is not None else None,
             "passed": self.passed,
         })
 
@@ -399,6 +515,76 @@ def closed_loop_section(design: Design, noise_std: float = SIM_NOISE_CMH2O, seed
                       res, mb)
 
 
+_RESISTANCES = ("R", "K1", "K2")     # resistance parameters scaled by a mismatch
+_COMPLIANCES = ("C",)
+
+
+def population_lungs(design: Design, n: int = POPULATION_SIZE, seed: int = POPULATION_SEED) -> list[tuple]:
+    """The seeded population: ``(kind, LungModel, r_factor, c_factor, leak)`` for ``n`` lungs.
+
+    Lung 0 is the design's own lung. The others alternate between the design lung with its resistance
+    (R, or K1 and K2) and compliance scaled by independent factors in 1 -/+ :data:`POPULATION_MISMATCH`,
+    and single compartments with R, C drawn log-uniformly from :data:`POPULATION_R_RANGE`,
+    :data:`POPULATION_C_RANGE`; every other pair also gets the test leak (:data:`LEAK_L_PER_MIN` at
+    :data:`LEAK_REF_PRESSURE_CMH2O`).
+    """
+    from ventctl.physics.lung import SingleCompartment
+
+    if n < 1:
+        raise ValueError("a population needs at least the nominal lung")
+    rng = np.random.default_rng(seed)
+    g_leak = LEAK_L_PER_MIN / 60.0 / LEAK_REF_PRESSURE_CMH2O
+    nominal = design.lung
+    out = [("nominal", nominal, 1.0, 1.0, 0.0)]
+    for k in range(1, n):
+        leak = g_leak if (k - 1) // 2 % 2 == 1 else 0.0
+        if k % 2 == 1:
+            fr, fc = rng.uniform(1 - POPULATION_MISMATCH, 1 + POPULATION_MISMATCH, 2)
+            p = nominal.params
+            lung = nominal.with_params(**{x: p[x] * fr for x in _RESISTANCES if x in p},
+                                       **{x: p[x] * fc for x in _COMPLIANCES if x in p})
+            kind = "mismatch"
+        else:
+            lo, hi = np.log(POPULATION_R_RANGE), np.log(POPULATION_C_RANGE)
+            R, C = np.exp(rng.uniform(lo[0], lo[1])), np.exp(rng.uniform(hi[0], hi[1]))
+            lung, fr, fc, kind = SingleCompartment(float(R), float(C), P0=nominal.P0), 1.0, 1.0, "range"
+        if leak:
+            lung = (lung if "G" in lung.params else lung + "leak").with_params(G=leak)
+        out.append((kind, lung, float(fr), float(fc), leak))
+    return out
+
+
+def population_section(design: Design, n: int = POPULATION_SIZE, seed: int = POPULATION_SEED,
+                       lungs: list | None = None) -> Population:
+    """The design's controller, unchanged, on every lung of the population (``lungs``: explicit
+    ``(kind, LungModel, r_factor, c_factor, leak)`` rows, default :func:`population_lungs`), each lung's
+    target breaths one batch of the closed-loop driver, noise-free."""
+    spec = design.spec
+    rows = []
+    for kind, lung, fr, fc, leak in (lungs if lungs is not None else population_lungs(design, n, seed)):
+        res = simulate_closed_loop(lung, design.controller, design.targets.pressure, design.targets.u_out,
+                                   spec.dt, valve=design.valve, peep=spec.target.peep, r_exhale=spec.r_exhale)
+        rows.append(_population_row(kind, lung, fr, fc, leak, res))
+    return Population(rows, seed)
+
+
+def _population_row(kind, lung, fr, fc, leak, res) -> PopulationLung:
+    m = closed_loop_metrics(res)
+    stable = bool(res.stable.all())
+
+    def worst(x):
+        x = np.asarray(x, float)
+        return float(np.max(x)) if stable and np.all(np.isfinite(x)) else None
+
+    pe = -np.asarray(m.sse, float)
+    plateau = float(pe[np.argmax(np.abs(pe))]) if stable and np.all(np.isfinite(pe)) else None
+    l1 = np.asarray(m.l1, float)
+    p = lung.params
+    return PopulationLung(kind, float(p.get("R", p.get("K1", np.nan))), float(p.get("C", np.nan)), fr, fc, leak,
+                          stable, worst(m.overshoot), worst(m.rise_time), plateau,
+                          float(np.mean(l1)) if stable and np.all(np.isfinite(l1)) else None)
+
+
 # ---------------------------------------------------------------------------------- entry
 def evaluate(spec: DesignSpec | str | Path | None = None, progress=None) -> Evaluation:
     """Evaluate a design spec (default: ``designs/default.yaml``).
@@ -437,11 +623,14 @@ def evaluate(spec: DesignSpec | str | Path | None = None, progress=None) -> Eval
         comparison.append(Comparison(Path(r.path).name, {k: measured[k]["mean"] for k in COMPARED_METRICS},
                                      {k: closed.summary[k]["mean"] for k in COMPARED_METRICS}, recorded))
     reqs = check_requirements(spec, closed, design.operating_points, open_loop)
-    return Evaluation(design, open_loop, closed, comparison, reqs, replays)
+    tick("population")
+    population = population_section(design)
+    return Evaluation(design, open_loop, closed, comparison, reqs, replays, population)
 
 
 __all__ = ["BREATH_REQUIREMENTS", "COMPARED_METRICS", "ClosedLoop", "Comparison", "DEFAULT_SPEC", "Evaluation",
-           "OpenLoopRow", "Requirement", "SIM_NOISE_CMH2O", "SIM_SEED", "check_requirements", "closed_loop_section",
+           "OpenLoopRow", "POPULATION_SIZE", "Population", "PopulationLung", "Requirement", "population_lungs",
+           "population_section", "SIM_NOISE_CMH2O", "SIM_SEED", "check_requirements", "closed_loop_section",
            "evaluate", "open_loop_row", "recorded_loop_comparison"]
 
 
