@@ -1,9 +1,13 @@
-"""MPC vs grid-tuned PID on the 9 QuickLung settings: table (CSV + JSON) and figures.
+"""MPC vs PID on the 9 QuickLung settings, a fair comparison: table (CSV + JSON) and figures.
 
-Usage: ``python scripts/compare_mpc_pid.py [--out DIR] [--breaths N]``
+Usage: ``python scripts/compare_mpc_pid.py [--out DIR] [--breaths N] [--pid-tuning search|grid]``
 
-For the nominal plant (the MPC's model is the plant's lung) and for a mismatched plant (R x 1.3,
-C x 0.8 and a 6 L/min leak at 30 cmH2O that the MPC's model lacks), writes into DIR:
+Both controllers know the same lung model (the setting's nominal single compartment) and both run
+behind the valve's inverse characteristic; the PID is tuned by ventctl's optimiser
+(``ventctl.control.search.optimise``, Ms <= 2 at u_in 35 / 40 / 45 %); ``--pid-tuning grid`` gives the
+old thesis grid (no feed-forward, tuned on the simulated plant) for reference. For the nominal plant
+and for a mismatched plant (R x 1.3, C x 0.8 and a 6 L/min leak at 30 cmH2O that neither model has),
+writes into DIR:
 
 - ``mpc_vs_pid_<case>.png``: one panel per setting, the target and both pressure traces over the
   last three breaths (PIP 15, 25, 35 cmH2O), with the MPC's pressure limit (PIP + margin);
@@ -46,8 +50,9 @@ def figure(comp, title: str, path: Path) -> None:
             seg = slice(b * n, (b + 1) * n)
             limit[seg] += tg[seg].max() + 2.0
         ax.plot(t, tg, "k--", lw=1, label="target")
-        ax.plot(t, s.pid_result.pressure[0, sl], color="tab:orange", lw=1.2,
-                label=f"PID kp={s.pid.kp:g} ki={s.pid.ki:g} bias={s.pid.bias:g}")
+        gains = (f"kp={s.pid.kp:.3g} (L/s)/cmH2O ki={s.pid.ki:.3g} (L/s)/(cmH2O s), valve inverse"
+                 if s.pid.valve is not None else f"kp={s.pid.kp:g} ki={s.pid.ki:g} bias={s.pid.bias:g}")
+        ax.plot(t, s.pid_result.pressure[0, sl], color="tab:orange", lw=1.2, label=f"PID ({s.pid_tuning}) {gains}")
         ax.plot(t, s.mpc_result.pressure[0, sl], color="tab:blue", lw=1.4, label="MPC")
         ax.plot(t, limit, color="tab:red", lw=0.8, alpha=0.6, label="MPC pressure limit")
         r = s.row()
@@ -68,12 +73,14 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--out", default="compare_mpc_pid_out", help="output directory")
     ap.add_argument("--breaths", type=int, default=6, help="breaths per setting (PIP cycles 15, 25, 35)")
+    ap.add_argument("--pid-tuning", choices=("search", "grid"), default="search",
+                    help="search: ventctl's optimiser behind the valve inverse (default); grid: the thesis grid")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     pips = [(15.0, 25.0, 35.0)[i % 3] for i in range(max(args.breaths, SHOW_BREATHS))]
     for case, mismatch in CASES.items():
-        comp = compare_mpc_pid(pips=pips, mismatch=mismatch)
+        comp = compare_mpc_pid(pips=pips, mismatch=mismatch, pid_tuning=args.pid_tuning)
         rows = comp.table()
         with open(out / f"mpc_vs_pid_{case}.csv", "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=list(rows[0]))
@@ -82,8 +89,8 @@ def main(argv=None) -> int:
         (out / f"mpc_vs_pid_{case}.json").write_text(json.dumps(
             {"case": case, "mismatch": comp.mismatch, "dt": comp.dt, "mpc_wins_l1": comp.mpc_wins,
              "timing_ms": comp.timing(), "rows": rows}, indent=2, default=float) + "\n")
-        title = (f"MPC vs grid-tuned PID, {case} plant" + ("" if mismatch is None else
-                 " (plant R x1.3, C x0.8, leak 1/300 L/s/cmH2O; MPC model nominal)"))
+        title = (f"MPC vs {args.pid_tuning}-tuned PID, {case} plant" + ("" if mismatch is None else
+                 " (plant R x1.3, C x0.8, leak 1/300 L/s/cmH2O; both models nominal)"))
         figure(comp, title, out / f"mpc_vs_pid_{case}.png")
         print(f"\n{case}: MPC beats PID's L1 on {comp.mpc_wins}/9 settings")
         print(f"{'R':>4} {'C':>4} | {'L1 mpc':>7} {'pid':>6} | {'os% mpc':>7} {'pid':>5} | {'plat mpc':>8} {'pid':>5} | "

@@ -138,3 +138,22 @@ def test_search_reports_infeasible_instead_of_a_silently_violating_design():
     assert s["status"] == "infeasible" and s["max_ms"] == 0.9
     assert np.isfinite(o.worst_ms) and o.worst_ms > 1.0
     assert o.worst_operating_point in (35.0, 40.0, 45.0)
+
+
+def test_mpc_pid_comparison_is_fair():
+    """The comparison's PID is the project's optimiser's (Ms <= 2 at every operating point) behind the
+    same valve inverse as the MPC, tuned on the same model the MPC has (the nominal lung), so the
+    nominal and the mismatched plant get the same PID."""
+    from ventctl.control.compare import PID_OPERATING_POINTS_PCT, breath_train, compare_setting, tune_pid_search
+
+    tg, uo = breath_train((15.0, 25.0), 0.03)
+    a = compare_setting(20.0, 20.0, tg, uo, 0.03, mpc_kwargs={"solve_budget": 1e9})
+    b = compare_setting(20.0, 20.0, tg, uo, 0.03, mismatch={}, mpc_kwargs={"solve_budget": 1e9})
+    ra = a.row()
+    assert ra["pid_tuning"] == "search" and ra["pid_feedforward"] and ra["pid_constraints_met"]
+    assert ra["pid_worst_ms"] <= 2.0 + 1e-9
+    assert (b.pid.kp, b.pid.ki) == (a.pid.kp, a.pid.ki)
+    pid, res = tune_pid_search(SingleCompartment(20.0, 20.0), 0.03)
+    assert set(res.operating_points) == set(PID_OPERATING_POINTS_PCT)
+    assert pid.kp == pytest.approx(a.pid.kp) and pid.valve is not None
+    assert a.pid_result.stable.all() and b.pid_result.stable.all()

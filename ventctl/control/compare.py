@@ -3,21 +3,25 @@
 For every lung setting (the 9 QuickLung settings R in {5, 20, 50} cmH2O/(L/s) x C in {10, 20, 50}
 mL/cmH2O by default) both controllers run the same breath train (PIP 15, 25, 35 cmH2O, ...) on the same
 simulated plant (:func:`ventctl.sim.closed_loop.simulate_closed_loop`: linear lung + tanh valve +
-exhalation limb). The PID is tuned *on that plant* by a grid search over (kp, ki, bias) for the least
-L1 loss (the thesis's procedure, D = 0); the MPC is given a lung *model*, which is the plant's own lung
-(``mismatch=None``) or a deliberately wrong one (the plant then carries resistance and compliance
-errors and a leak the MPC's model lacks).
+exhalation limb). The comparison is fair: both controllers know the same lung *model* (the nominal
+SingleCompartment(R, C)), and both run behind the same feed-forward through the valve's inverse
+characteristic (the MPC decides a valve flow, the PID's output is a flow too). The PID is tuned by the
+project's own optimiser (:func:`tune_pid_search`: :func:`ventctl.control.search.optimise` on the
+nonlinear model plant, Ms <= 2 at every operating point); ``pid_tuning="grid"`` keeps the thesis-style
+grid over (kp, ki, bias) without feed-forward, tuned on the simulated plant itself
+(:func:`tune_pid_grid`), for reference. The plant is the model's own lung (``mismatch=None``) or a
+deliberately wrong one (resistance and compliance errors and a leak neither controller's model has).
 
-Until ``ventctl.metrics`` (issue 5) and ``ventctl.control.tuning`` land, the per-breath metrics and the
-PID grid search is done here (:func:`tune_pid_grid`); the step metrics come from :mod:`ventctl.metrics`,
-plus what a constrained controller adds (:func:`loop_metrics`: plateau error at the end of inspiration,
-control effort, pressure-limit excess, rate-limit violations).
+The step metrics come from :mod:`ventctl.metrics`, plus what a constrained controller adds
+(:func:`loop_metrics`: plateau error at the end of inspiration, control effort, pressure-limit excess,
+rate-limit violations).
 
 Units: pressure cmH2O, flow L/s, u_in %, time s, R cmH2O/(L/s), C mL/cmH2O.
 """
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 
@@ -53,6 +57,14 @@ PID_GRID_BIAS = (0.0, 30.0)
 MISMATCH_DEFAULT = {"R_factor": 1.3, "C_factor": 0.8, "G": 1.0 / 300.0}
 #: tolerance on the flow-rate limit when counting violations, L/s
 RATE_TOL_LPS = 1e-6
+#: design point (valve command, %) of the search-tuned PID and the operating points its Ms <= 2
+#: constraint is checked at
+PID_DESIGN_POINT_PCT = 40.0
+PID_OPERATING_POINTS_PCT = (35.0, 40.0, 45.0)
+#: PIP levels the search-tuned PID is scored on, cmH2O
+PID_SEARCH_PIPS = (15.0, 25.0, 35.0)
+#: optimiser budget of the search-tuned PID (differential-evolution iterations, population, polish)
+PID_SEARCH_BUDGET = {"maxiter": 8, "popsize": 8, "polish_iter": 30}
 
 
 def breath_train(pips, dt: float = DT_DEFAULT, peep: float = PEEP_CMH2O, ti: float = TI_S, rr: float = RR_PER_MIN,
@@ -147,6 +159,33 @@ def tune_pid_grid(plant, target: np.ndarray, u_out: np.ndarray, dt: float, *, va
     return PID(kp=float(KP[b]), ki=float(KI[b]), kd=0.0, dt=dt, bias=float(BI[b])), float(l1[b])
 
 
+def tune_pid_search(model, dt: float = DT_DEFAULT, *, valve=None, peep: float = PEEP_CMH2O, ti: float = TI_S,
+                    rr: float = RR_PER_MIN, pips=PID_SEARCH_PIPS, u0: float = PID_DESIGN_POINT_PCT,
+                    operating_points=PID_OPERATING_POINTS_PCT, **budget):
+    """PI (D = 0) behind the valve's inverse, tuned by the project's optimiser on the lung ``model``
+    (:func:`ventctl.control.search.optimise`: L1 + overshoot + ringing + effort, Ms <= 2 on the whole
+    plant at every operating point). Returns ``(pid, SearchResult)``; the PID's gains are in the flow
+    domain (command gains times the valve gain at ``u0``, (L/s)/%)."""
+    from ventctl.control import search, tuning
+
+    valve = valve or TanhValve()
+    g = float(valve.gain(u0))
+    sc = search.Scenario(R=float(model.params.get("R", np.nan)), C=float(model.params.get("C", np.nan)), peep=peep,
+                         pips=tuple(pips), ti=ti, rr=rr, dt=dt, lung=model, ff_gain=g)
+    res = search.optimise(sc, valve=valve, u0=u0, operating_points=operating_points,
+                          **{**PID_SEARCH_BUDGET, **budget})
+    pid = tuning.make_pid({"kp": res.best["kp"], "ki": res.best["ki"]}, dt, g, valve)
+    return pid, res
+
+
+@functools.lru_cache(maxsize=32)
+def _search_tuned(R: float, C: float, dt: float, rr: float, valve) -> tuple:
+    """:func:`tune_pid_search` on SingleCompartment(R, C), once per setting (the nominal and the
+    mismatched case share it: the PID, like the MPC, knows only the model)."""
+    pid, res = tune_pid_search(SingleCompartment(R, C), dt, valve=valve, rr=rr)
+    return pid, res.summary()
+
+
 @dataclass(frozen=True)
 class SettingComparison:
     """One lung setting: both controllers' runs and metrics.
@@ -177,10 +216,16 @@ class SettingComparison:
     pid_metrics: LoopMetrics
     mpc_stats: MPCStats
     mpc_wall_time: float
+    pid_tuning: str = "search"
+    pid_search: dict | None = None
 
     def row(self) -> dict:
-        """Means over the breaths (maxima for pressures and violations), both controllers."""
-        d = {"R": self.R, "C": self.C, "pid_kp": self.pid.kp, "pid_ki": self.pid.ki, "pid_bias": self.pid.bias}
+        """Means over the breaths (maxima for pressures and violations), both controllers. The PID's
+        gains: flow domain ((L/s)/cmH2O, (L/s)/(cmH2O s)) with feed-forward, else command domain."""
+        d = {"R": self.R, "C": self.C, "pid_tuning": self.pid_tuning, "pid_feedforward": self.pid.valve is not None,
+             "pid_kp": float(self.pid.kp), "pid_ki": float(self.pid.ki), "pid_bias": float(self.pid.bias)}
+        if self.pid_search is not None:
+            d |= {"pid_constraints_met": self.pid_search["constraints_met"], "pid_worst_ms": self.pid_search["worst_ms"]}
         for tag, m in (("mpc", self.mpc_metrics), ("pid", self.pid_metrics)):
             st = m.steps
             d |= {f"{tag}_l1": float(np.mean(st.l1)), f"{tag}_overshoot_pct": float(np.max(st.overshoot)),
@@ -248,12 +293,20 @@ def mismatched_plant(R: float, C: float, mismatch: dict | None):
 
 def compare_setting(R: float, C: float, target: np.ndarray, u_out: np.ndarray, dt: float = DT_DEFAULT, *,
                     mismatch: dict | None = None, mpc_kwargs: dict | None = None, pid: PID | None = None,
-                    valve=None, rr: float = RR_PER_MIN) -> SettingComparison:
-    """Run the tuned PID (or ``pid``) and the MPC (model: SingleCompartment(R, C)) on the plant of one setting."""
+                    valve=None, rr: float = RR_PER_MIN, pid_tuning: str = "search") -> SettingComparison:
+    """Run the tuned PID (or ``pid``) and the MPC (model: SingleCompartment(R, C)) on the plant of one
+    setting. ``pid_tuning``: ``"search"`` (the optimiser on the model, behind the valve inverse: the
+    same information and feed-forward as the MPC) or ``"grid"`` (the thesis grid on the plant itself,
+    no feed-forward)."""
     valve = valve or TanhValve()
     plant = mismatched_plant(R, C, mismatch)
-    if pid is None:
+    found, label = None, pid_tuning if pid is None else "given"
+    if pid is None and pid_tuning == "search":
+        pid, found = _search_tuned(float(R), float(C), float(dt), float(rr), valve)
+    elif pid is None and pid_tuning == "grid":
         pid, _ = tune_pid_grid(plant, target, u_out, dt, valve=valve)
+    elif pid is None:
+        raise ValueError(f"pid_tuning must be 'search' or 'grid', not {pid_tuning!r}")
     kw = dict(mpc_kwargs or {})
     mpc = PressureMPC(SingleCompartment(R, C), dt, target=target, u_out=u_out, valve=valve, **kw)
     t0 = time.perf_counter()
@@ -265,14 +318,18 @@ def compare_setting(R: float, C: float, target: np.ndarray, u_out: np.ndarray, d
     return SettingComparison(R=R, C=C, plant=plant, pid=pid, mpc_result=res_mpc, pid_result=res_pid,
                              mpc_metrics=loop_metrics(res_mpc, n_breath, margin=margin, rate_step=mpc.qp.rate_step, valve=valve),
                              pid_metrics=loop_metrics(res_pid, n_breath, margin=margin, rate_step=mpc.qp.rate_step, valve=valve),
-                             mpc_stats=mpc.stats(), mpc_wall_time=wall)
+                             mpc_stats=mpc.stats(), mpc_wall_time=wall,
+                             pid_tuning=label,
+                             pid_search=found)
 
 
 def compare_mpc_pid(settings=QUICKLUNG_SETTINGS, pips=PIPS_DEFAULT, dt: float = DT_DEFAULT, *,
                     mismatch: dict | None = None, mpc_kwargs: dict | None = None, peep: float = PEEP_CMH2O,
-                    ti: float = TI_S, rr: float = RR_PER_MIN, ramp: float = 0.0) -> Comparison:
-    """MPC vs tuned PID at every (R, C) of ``settings`` on the breath train ``pips`` (cmH2O)."""
+                    ti: float = TI_S, rr: float = RR_PER_MIN, ramp: float = 0.0, pid_tuning: str = "search") -> Comparison:
+    """MPC vs tuned PID (``pid_tuning``, see :func:`compare_setting`) at every (R, C) of ``settings`` on
+    the breath train ``pips`` (cmH2O)."""
     target, u_out = breath_train(pips, dt, peep, ti, rr, ramp)
-    out = [compare_setting(R, C, target, u_out, dt, mismatch=mismatch, mpc_kwargs=mpc_kwargs, rr=rr) for R, C in settings]
+    out = [compare_setting(R, C, target, u_out, dt, mismatch=mismatch, mpc_kwargs=mpc_kwargs, rr=rr,
+                           pid_tuning=pid_tuning) for R, C in settings]
     return Comparison(settings=out, dt=dt, mismatch=None if mismatch is None else {**MISMATCH_DEFAULT, **mismatch},
                       mpc_config=dict(mpc_kwargs or {}))
