@@ -94,3 +94,16 @@ def test_results_json_carries_the_population(design):
     pop = doc["population"]
     assert pop["n_lungs"] == len(ev.population.lungs) and pop["lungs"][0]["kind"] == "nominal"
     assert set(pop["distribution"]) == {"overshoot", "rise_time", "plateau_error", "l1"}
+
+
+def test_plateau_error_requirement_names_the_worst_breath(design, tmp_path):
+    """max_plateau_error_cmh2o: |plateau pressure - PIP| of the worst breath, which the row names."""
+    from ventctl.evaluation import check_requirements, closed_loop_section
+
+    spec = design.spec.model_copy(update={"requirements": design.spec.requirements.model_copy(
+        update={"max_plateau_error_cmh2o": 1e-6})})
+    closed = closed_loop_section(design)
+    r = next(x for x in check_requirements(spec, closed, design.operating_points, []) if x.name == "max_plateau_error_cmh2o")
+    errs = [abs(b["sse"]) for b in closed.per_breath]
+    assert r.value == pytest.approx(max(errs)) and r.breath == int(np.argmax(errs))
+    assert r.passed == (max(errs) <= 1e-6) and r.unit == "cmH2O"

@@ -465,6 +465,20 @@ def check_requirements(spec: DesignSpec, closed: ClosedLoop, ops: list, open_loo
         v = float(pb[i][key])
         out.append(Requirement(name, float(limit), v, unit, v <= limit, "worst breath", breath=i,
                                pip=pb[i]["target_pip"]))
+    if req.max_plateau_error_cmh2o is not None:
+        limit = float(req.max_plateau_error_cmh2o)
+        missing = [i for i, b in enumerate(pb) if b.get("sse") is None]
+        if missing or not pb:
+            i = missing[0] if missing else None
+            out.append(Requirement("max_plateau_error_cmh2o", limit, None, "cmH2O", False,
+                                   f"plateau error not measurable on {len(missing)} of {len(pb)} breaths",
+                                   breath=i, pip=pb[i]["target_pip"] if i is not None else None))
+        else:
+            i = int(np.argmax([abs(b["sse"]) for b in pb]))
+            pe = -float(pb[i]["sse"])    # pressure - PIP, cmH2O
+            out.append(Requirement("max_plateau_error_cmh2o", limit, abs(pe), "cmH2O", abs(pe) <= limit,
+                                   f"worst breath: plateau {'above' if pe > 0 else 'below'} target by {abs(pe):.2f} cmH2O",
+                                   breath=i, pip=pb[i]["target_pip"]))
     if req.max_l1_loss is not None:
         l1 = [b.get("l1") for b in pb]
         if not l1 or any(v is None for v in l1):

@@ -199,6 +199,8 @@ class RequirementsSpec(_Strict):
     min_phase_margin_deg: NonNegFloat | None = Field(None, description="Minimum phase margin, degrees.")
     min_gain_margin_db: NonNegFloat | None = Field(None, description="Minimum gain margin, dB.")
     max_l1_loss: NonNegFloat | None = Field(None, description="Maximum mean per-breath L1 loss, cmH2O s.")
+    max_plateau_error_cmh2o: NonNegFloat | None = Field(
+        None, description="Maximum |plateau pressure - PIP| of any breath (mean over the plateau tail), cmH2O.")
     max_open_loop_mae: NonNegFloat | None = Field(None, description="Maximum open-loop MAE of the model, cmH2O.")
 
 
