@@ -75,12 +75,16 @@ def main(argv=None) -> int:
     ap.add_argument("--breaths", type=int, default=6, help="breaths per setting (PIP cycles 15, 25, 35)")
     ap.add_argument("--pid-tuning", choices=("search", "grid"), default="search",
                     help="search: ventctl's optimiser behind the valve inverse (default); grid: the thesis grid")
+    ap.add_argument("--solve-budget", type=float, default=None,
+                    help="wall-clock budget of one MPC solve, s (default: none, deterministic results; with a budget "
+                         "a late solve falls back to the PID, so the figures depend on the machine's load)")
     args = ap.parse_args(argv)
+    mpc_kwargs = {"solve_budget": 1e9 if args.solve_budget is None else args.solve_budget}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     pips = [(15.0, 25.0, 35.0)[i % 3] for i in range(max(args.breaths, SHOW_BREATHS))]
     for case, mismatch in CASES.items():
-        comp = compare_mpc_pid(pips=pips, mismatch=mismatch, pid_tuning=args.pid_tuning)
+        comp = compare_mpc_pid(pips=pips, mismatch=mismatch, pid_tuning=args.pid_tuning, mpc_kwargs=mpc_kwargs)
         rows = comp.table()
         with open(out / f"mpc_vs_pid_{case}.csv", "w", newline="") as f:
             w = csv.DictWriter(f, fieldnames=list(rows[0]))
