@@ -1,7 +1,20 @@
 # QuickLung R50 / C10: identify the lung (single compartment + orifice resistance + tubing
-# compliance) from its bundled recording, tune a PI by SIMC on the lung-plus-valve plant linearised
-# at u_in = 40 %, detuned until the whole linearised plant has PM >= 45 deg, behind the valve's inverse.
-name: QuickLung R50 C10 - SIMC PI with valve feed-forward
+# compliance) from its bundled recording; a PI behind the valve's inverse (feed-forward), gains and
+# set-point weight b from a scan (kp 0.05-2 %/cmH2O x ki 0.5-40 %/(cmH2O s) x b in (0.5, 1), 128
+# candidates, one batch of the closed-loop driver on the identified nonlinear lung, PIP 15/25/35 cmH2O)
+# for the candidate closest to the clinical targets of issue 15 among those with PM >= 45 deg at every
+# operating point (u_in 35 / 40 / 45 %). Measured in the scan (noise-free): overshoot 14.1 %,
+# rise 0.491 s, plateau error +0.32, +0.36, +0.26 cmH2O, lowest PM 60 deg.
+# Targets NOT met (the requirements below stay at the targets and FAIL):
+#   overshoot <= 10 %: 14.1 % (worst PIP)
+#   10-90 % rise <= 0.15 s: 0.491 s
+# Limiting cause:
+#   rise: PM >= 45 deg at u_in 45 % (R_eff 79 cmH2O/(L/s) there, one-sample loop delay) caps the
+#     PI's loop gain
+#   overshoot / plateau: the exhalation valve is shut during inspiration and the inspiratory valve
+#     cannot remove gas, so the volume delivered past C (PIP - PEEP) during the rise stays as
+#     overshoot and plateau overfill
+name: QuickLung R50 C10 - PI behind the valve inverse, PM >= 45 deg at every operating point
 dt: 0.03
 lung:
   model: single_compartment
@@ -11,10 +24,13 @@ operating_points: [35, 40, 45]
 target: {peep: 5, pip: [15, 25, 35], ti: 1.0, rr: 20, breaths: 2}
 controller:
   type: pid
-  tuning: {method: simc, operating_point: 40}
+  gains: {kp: 0.243, ki: 0.5}
   feedforward: true
+  setpoint_weight: 1
 data: [bundled/quicklung_R50_C10.csv]
 requirements:
-  max_overshoot_pct: 25
-  min_phase_margin_deg: 30
+  max_overshoot_pct: 10
+  max_plateau_error_cmh2o: 1.0
+  max_rise_time_s: 0.15
+  min_phase_margin_deg: 45
   max_open_loop_mae: 1.0
