@@ -11,8 +11,7 @@
 #   10-90 % rise <= 0.15 s: 0.542 s
 # Limiting cause:
 #   rise: PM >= 45 deg at u_in 45 % (R_eff 9 cmH2O/(L/s) there, one-sample loop delay) caps the PI's
-#     loop gain; also actuator saturation: at the valve's 1.72 L/s the 10-90 % rise of a 30 cmH2O
-#     step needs >= 0.18 s
+#     loop gain
 #   overshoot / plateau: the exhalation valve is shut during inspiration and the inspiratory valve
 #     cannot remove gas, so the volume delivered past C (PIP - PEEP) during the rise stays as
 #     overshoot and plateau overfill
