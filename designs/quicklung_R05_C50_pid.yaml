@@ -21,7 +21,7 @@ lung:
   model: single_compartment
   add: [rohrer_resistance, circuit_compliance]
   fit_from: bundled/quicklung_R05_C50.csv
-operating_points: [35, 40, 45]
+operating_points: [40, 35, 45]   # the first is the design point: the gains are times the valve gain there
 target: {peep: 5, pip: [15, 25, 35], ti: 1.0, rr: 20, breaths: 2}
 controller:
   type: pid
