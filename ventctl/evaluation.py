@@ -7,6 +7,7 @@ Pipeline (one way)::
          ─▶ open-loop test on the data ─▶ closed-loop simulation on the target breaths ─▶ metrics
          ─▶ predicted vs measured ─▶ requirements (PASS/FAIL, each naming the breath or operating
             point that decided it)
+         ─▶ robustness: the same controller over a seeded lung population (worst case, distribution)
 
 The result is an :class:`Evaluation` of typed sections (``to_dict()`` is results.json). Nothing here
 prints or writes: :mod:`ventctl.report.evaluation` renders the result, the CLI prints it.
