@@ -6,8 +6,8 @@
 # cmH2O, noise floor 0.227 cmH2O); with it added (`--add rohrer_resistance`) no further effect earns its
 # parameters (circuit_compliance makes the MAE worse), so the model is single_compartment +
 # rohrer_resistance: C 20.1 mL/cmH2O, K1 11.7 cmH2O/(L/s), K2 3.75 cmH2O/(L/s)^2.
-# The PI runs behind the valve's inverse. The open-loop test runs on the three real bundled recordings
-# and, in a separately labelled table, on the nine SYNTHETIC replays of data/synthetic/ (ventctl synth
+# The PI runs behind the valve's inverse. The open-loop test runs on the two flow-carrying real bundled
+# recordings and, in a separately labelled table, on the nine SYNTHETIC replays of data/synthetic/ (ventctl synth
 # output with two planted effects; the design's one-effect model does not recover the planted
 # circuit compliance there).
 #
@@ -50,6 +50,7 @@ data: [bundled/respiraworks/2020-06-21-RunForRecord2-AIR/, bundled/respiraworks/
 requirements:
   max_overshoot_pct: 10
   max_rise_time_s: 0.15
+  max_plateau_error_cmh2o: 1.0
   max_l1_loss: 4.0
   min_phase_margin_deg: 45
   max_open_loop_mae: 5.0

@@ -14,7 +14,7 @@ from ventctl.cli.fmt import gains_text, num, params_text
 from ventctl.cli.options import writable_dir
 
 #: stages of an evaluation, for the progress bar
-STAGES = ("data", "lung", "open-loop test", "closed loop", "metrics")
+STAGES = ("data", "lung", "open-loop test", "closed loop", "metrics", "population")
 
 
 def _num(x, fmt=".3g") -> str:

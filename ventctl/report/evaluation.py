@@ -17,6 +17,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ventctl.datapaths import BUNDLED_DATA, provenance  # noqa: E402
+from ventctl.report.population import add_population_section
 from ventctl.report.html import Report, write_atomic  # noqa: E402
 from ventctl.sim.openloop import simulate_command_driven, simulate_flow_driven  # noqa: E402
 
@@ -188,6 +189,7 @@ def build_report(ev) -> Report:
                   classes=[[None, None, None, None, "pass" if r.passed else "fail", None] for r in ev.requirements])
     else:
         rep.text("The spec states no requirements.")
+    add_population_section(rep, ev.population)
     rep.heading("Lung model")
     rep.text(lung_source_text(ev))
     units = {p.name: p.unit for p in design.lung.parameters()}
