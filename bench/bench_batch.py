@@ -60,7 +60,7 @@ def _files(quick: bool) -> tuple[list[Path], str]:
     rw = respiraworks_dir()
     if rw is not None and not quick:
         return sorted(rw.rglob("*.dat"))[:N_RECORDINGS], "RespiraWorks"
-    return sorted(BUNDLED_DATA.glob("*.csv"))[: 2 if quick else N_RECORDINGS], "bundled synthetic"
+    return sorted((BUNDLED_DATA / "synthetic").glob("*.csv"))[: 2 if quick else N_RECORDINGS], "bundled synthetic"
 
 
 def _job(tasks, client, tmp: Path, kind: str) -> tuple[float, list[dict]]:

@@ -186,7 +186,7 @@ def test_interrupted_job_resumes_without_redoing_or_losing_items(client, tmp_pat
 
 
 def test_a_worker_killed_mid_task_loses_nothing(tmp_path):
-    files = sorted(BUNDLED.glob("*.csv"))[:6]
+    files = sorted((BUNDLED / "synthetic").glob("*.csv"))[:6]
     tasks = diagnosis_tasks(files)  # the full diagnosis: seconds per file, so a worker is busy when killed
     out = tmp_path / "r.jsonl"
     killed = {}

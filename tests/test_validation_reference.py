@@ -35,7 +35,7 @@ RECOVERY_MISSES = {
     "sensor_delay delay=0.005 R20C20 dt10": "delay -43.5 %",
     "sensor_delay delay=0.005 R20C20 dt33": "delay -84.9 %",
 }
-#: true model's MAE / noise floor
+#: true model's MAE / noise floor (inertance at dt 5 and 10 ms now reaches it: one flow-derivative convention)
 TRUE_FLOOR_MISSES = {
     "rohrer_resistance K2=15 R20C20 dt33": "1.25x",
     "nonlinear_elastance E2=60 R20C20 dt5": "2.31x",
@@ -44,8 +44,6 @@ TRUE_FLOOR_MISSES = {
     "viscoelastic R2=30 C2=15 R20C20 dt5": "2.32x",
     "viscoelastic R2=30 C2=15 R20C20 dt10": "2.44x",
     "viscoelastic R2=30 C2=15 R20C20 dt33": "1.60x",
-    "inertance I=0.03 R10C20 dt5": "1.13x",
-    "inertance I=0.03 R10C20 dt10": "1.20x",
     "inertance I=0.03 R10C20 dt33": "1.84x",
     "circuit_compliance Ct=3 R50C10 dt5": "3.02x",
     "circuit_compliance Ct=3 R50C10 dt10": "4.16x",

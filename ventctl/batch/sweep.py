@@ -188,9 +188,11 @@ def evaluate_point(raw: dict, spec_path: str, point: dict) -> dict:
     """Evaluate one design point (in a worker): the verdict, requirements, controller and closed-loop
     means of :func:`ventctl.evaluate.evaluate`, and with mismatch factors the same controller on the
     mismatched plant."""
-    from ventctl.evaluate import SIM_NOISE_CMH2O, SIM_SEED, build_controller, build_targets, evaluate
+    from dataclasses import replace
+
+    from ventctl.design import simulate
+    from ventctl.evaluation import SIM_NOISE_CMH2O, SIM_SEED, evaluate
     from ventctl.metrics import closed_loop_metrics
-    from ventctl.sim.closed_loop import simulate_closed_loop
 
     spec, mismatch = point_spec(raw, spec_path, point)
     ev = evaluate(spec)
@@ -203,17 +205,14 @@ def evaluate_point(raw: dict, spec_path: str, point: dict) -> dict:
            "closed_loop": {"stable": d["closed_loop"]["stable"], "max_pressure": d["closed_loop"]["max_pressure"],
                            "mean": _means(d["closed_loop"]["summary"])}}
     if mismatch:
-        lung, valve = ev.artefacts["lung"], ev.artefacts["valve"]
+        lung = ev.design.lung
         unknown = sorted(set(mismatch) - set(lung.params))
         if unknown:
             raise SpecError(f"mismatch.{unknown[0]}: the design lung {lung.name} has no parameter {unknown[0]} "
                             f"(it has {', '.join(lung.params)})")
         plant = lung.with_params(**{k: lung.params[k] * f for k, f in mismatch.items()})
-        target, u_out, _ = build_targets(spec)
-        controller, _ = build_controller(spec, lung, valve, target, u_out)
-        res = simulate_closed_loop(plant, controller, target, u_out, spec.dt, valve=valve, peep=spec.target.peep,
-                                   r_exhale=spec.r_exhale, noise_std=SIM_NOISE_CMH2O,
-                                   rng=np.random.default_rng(SIM_SEED))
+        # the designed controller, unchanged, on the mismatched plant (the design's one closed-loop driver)
+        res = simulate(replace(ev.design, lung=plant), noise_std=SIM_NOISE_CMH2O, seed=SIM_SEED)
         out["mismatch"] = {"factors": mismatch, "plant_params": dict(plant.params),
                            "stable": bool(res.stable.all()), "max_pressure": float(np.nanmax(res.pressure)),
                            "mean": _means(closed_loop_metrics(res).summary())}
