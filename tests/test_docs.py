@@ -70,6 +70,11 @@ def test_documented_python_runs(doc, workdir, monkeypatch):
         exec(compile(block, str(doc), "exec"), {})
 
 
+def _usage_neutral(text: str) -> str:
+    # click >= 8.5 writes a group's usage as "[COMMAND]", older releases as "COMMAND": not a content change
+    return text.replace("[COMMAND]", "COMMAND")
+
+
 def test_cli_reference_is_generated():
-    assert (ROOT / "docs" / "cli.md").read_text() == cli_reference_markdown(), \
+    assert _usage_neutral((ROOT / "docs" / "cli.md").read_text()) == _usage_neutral(cli_reference_markdown()), \
         "docs/cli.md is stale: run 'python -m ventctl.cli.reference > docs/cli.md'"
