@@ -45,26 +45,13 @@ def plot_actuators(act, data: list, path, held_out: int = 0) -> Path:
     u = np.concatenate([d.u_in for d in data])
     p = np.concatenate([d.pressure for d in data])
     q = np.concatenate([d.q_in for d in data])
-    sc = ax[0, 0].scatter(u, q, c=p, s=2, cmap="viridis", alpha=0.4, rasterized=True)
-    ug = np.linspace(0.05, 1.0, 100)
-    for pp in (5, 20, 35):
-        ax[0, 0].plot(ug, act.inhale.flow(ug, pp), lw=2, label=f"model at P = {pp} cmH2O")
-    ax[0, 0].set(xlabel="inhale command (0-1)", ylabel="inhale flow (L/s)",
-                 title=f"inhale pinch valve: supply {act.inhale.supply_cmh2o:.1f} cmH2O, "
-                       f"lag {act.inhale.tau_s * 1e3:.0f} ms + {act.inhale.delay_steps} samples")
-    ax[0, 0].legend(loc="upper left", fontsize=8)
-    fig.colorbar(sc, ax=ax[0, 0], label="pressure (cmH2O)")
-    u = np.concatenate([d.u_ex for d in data])
-    q = np.concatenate([d.q_ex for d in data])
-    sc = ax[0, 1].scatter(u, q, c=p, s=2, cmap="viridis", alpha=0.4, rasterized=True)
-    ug = np.linspace(0.05, 0.6, 100)
-    for pp in (5, 20, 35):
-        ax[0, 1].plot(ug, act.exhale.flow(ug, pp), lw=2, label=f"model at P = {pp} cmH2O")
-    ax[0, 1].set(xlabel="exhale command (0-1)", ylabel="exhale flow (L/s)",
-                 title=f"exhale pinch valve: q ∝ P^{act.exhale.exponent:.2f}, lag {act.exhale.tau_s * 1e3:.0f} ms "
-                       f"+ {act.exhale.delay_steps} samples")
-    ax[0, 1].legend(loc="upper left", fontsize=8)
-    fig.colorbar(sc, ax=ax[0, 1], label="pressure (cmH2O)")
+    _valve_panel(fig, ax[0, 0], u, q, p, act.inhale, 1.0, "inhale",
+                 f"inhale pinch valve: supply {act.inhale.supply_cmh2o:.1f} cmH2O, "
+                 f"lag {act.inhale.tau_s * 1e3:.0f} ms + {act.inhale.delay_steps} samples")
+    _valve_panel(fig, ax[0, 1], np.concatenate([d.u_ex for d in data]), np.concatenate([d.q_ex for d in data]), p,
+                 act.exhale, 0.6, "exhale",
+                 f"exhale pinch valve: q ∝ P^{act.exhale.exponent:.2f}, lag {act.exhale.tau_s * 1e3:.0f} ms "
+                 f"+ {act.exhale.delay_steps} samples")
     d = data[held_out]
     rest = data[:held_out] + data[held_out + 1:]
     n = min(len(d.pressure), int(round(TRACE_S / d.dt)))
@@ -157,3 +144,14 @@ def plot_free_run(replays: list, predictions: list, path) -> Path:
         ax[j // cols, j % cols].axis("off")
     fig.tight_layout()
     return _save(fig, path)
+
+
+def _valve_panel(fig, ax, u, q, p, valve, u_max: float, side: str, title: str) -> None:
+    """Measured command (0-1) vs flow (L/s), coloured by pressure (cmH2O), with the valve model at three pressures."""
+    sc = ax.scatter(u, q, c=p, s=2, cmap="viridis", alpha=0.4, rasterized=True)
+    ug = np.linspace(0.05, u_max, 100)
+    for pp in (5, 20, 35):
+        ax.plot(ug, valve.flow(ug, pp), lw=2, label=f"model at P = {pp} cmH2O")
+    ax.set(xlabel=f"{side} command (0-1)", ylabel=f"{side} flow (L/s)", title=title)
+    ax.legend(loc="upper left", fontsize=8)
+    fig.colorbar(sc, ax=ax, label="pressure (cmH2O)")
