@@ -23,10 +23,11 @@ import numpy as np
 
 from ventctl.datapaths import PROJECT_ROOT
 from ventctl.design import Design, build_design, simulate
+from ventctl.feasibility import limiting_causes
 from ventctl.identify.fit import fit, fit_single_compartment
 from ventctl.io import read_replays
 from ventctl.jsonsafe import jsonable
-from ventctl.metrics import closed_loop_metrics, replay_metrics
+from ventctl.metrics import closed_loop_metrics, plateau_error, replay_metrics
 from ventctl.replay import Replay
 from ventctl.sim.closed_loop import simulate_closed_loop
 from ventctl.sim.openloop import batch_breaths, simulate_command_driven, simulate_flow_driven
@@ -138,6 +139,9 @@ class Requirement:
         Valve command u_in (%) of the operating point that decided it, if one did.
     replay : str or None
         The replay that decided it (open-loop requirements).
+    cause : str
+        For a failed closed-loop requirement: why the plant or the controller family cannot meet it
+        (:func:`ventctl.feasibility.limiting_causes`: the actuator's bound, the PI frontier); else "".
     """
 
     name: str
@@ -150,6 +154,7 @@ class Requirement:
     pip: float | None = None
     operating_point: float | None = None
     replay: str | None = None
+    cause: str = ""
 
     @property
     def where(self) -> str:
@@ -476,7 +481,7 @@ def check_requirements(spec: DesignSpec, closed: ClosedLoop, ops: list, open_loo
                                    breath=i, pip=pb[i]["target_pip"] if i is not None else None))
         else:
             i = int(np.argmax([abs(b["sse"]) for b in pb]))
-            pe = -float(pb[i]["sse"])    # pressure - PIP, cmH2O
+            pe = plateau_error(pb[i]["sse"])    # pressure - PIP, cmH2O
             out.append(Requirement("max_plateau_error_cmh2o", limit, abs(pe), "cmH2O", abs(pe) <= limit,
                                    f"worst breath: plateau {'above' if pe > 0 else 'below'} target by {abs(pe):.2f} cmH2O",
                                    breath=i, pip=pb[i]["target_pip"]))
@@ -638,6 +643,9 @@ def evaluate(spec: DesignSpec | str | Path | None = None, progress=None) -> Eval
         comparison.append(Comparison(Path(r.path).name, {k: measured[k]["mean"] for k in COMPARED_METRICS},
                                      {k: closed.summary[k]["mean"] for k in COMPARED_METRICS}, recorded))
     reqs = check_requirements(spec, closed, design.operating_points, open_loop)
+    tick("limiting causes")
+    causes = limiting_causes(design, reqs)
+    reqs = [replace(r, cause=causes.get(r.name, "")) for r in reqs]
     tick("population")
     population = population_section(design)
     return Evaluation(design, open_loop, closed, comparison, reqs, replays, population)

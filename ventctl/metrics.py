@@ -337,6 +337,12 @@ def breath_metrics(pressure, target, inspiration, dt: float, valid=None, peep=No
 
 
 # ----------------------------------------------------------------------------- sources
+def plateau_error(sse):
+    """The plateau error as users read it: pressure minus PIP (cmH2O, positive above the target), i.e.
+    ``-sse``; None (not measurable) stays None. Every table and CLI line prints this one."""
+    return None if sse is None else -float(sse)
+
+
 def closed_loop_metrics(result) -> MetricsBatch:
     """Metrics of every row of a :class:`~ventctl.sim.closed_loop.ClosedLoopResult` (one breath per
     row, onset at column 0; the noise-free pressure is scored). Diverged loops get NaN metrics,

@@ -6,6 +6,7 @@ import click
 
 from ventctl.cli.app import cli
 from ventctl.cli.fmt import num
+from ventctl.metrics import plateau_error
 from ventctl.cli.options import writable_file
 from ventctl.report.html import png_bytes, write_atomic
 
@@ -41,7 +42,7 @@ def step(spec, out) -> None:
             worst[b["target_pip"]] = max(worst.get(b["target_pip"], b["overshoot"]), b["overshoot"])
     for p, s in closed.by_pip.items():  # one line per PIP level
         click.echo(f"PIP {num(p, 'cmH2O')}: rise {num(s['rise_time'], 's')}, overshoot {num(s['overshoot'], '%')}, "
-                   f"plateau error {num(s['sse'], 'cmH2O', signed=True)}, "
+                   f"plateau error (p - PIP) {num(plateau_error(s['sse']), 'cmH2O', signed=True)}, "
                    f"settling (5 %) {num(s['settling_5'], 's', none='not within the plateau')} "
                    f"(means over the breaths; worst-breath overshoot {num(worst.get(float(p)), '%')})")
     click.echo(f"wrote {out}")

@@ -11,10 +11,11 @@ from rich.table import Table
 
 from ventctl.cli.app import cli
 from ventctl.cli.fmt import gains_text, num, params_text
+from ventctl.metrics import plateau_error
 from ventctl.cli.options import writable_dir
 
 #: stages of an evaluation, for the progress bar
-STAGES = ("data", "lung", "open-loop test", "closed loop", "metrics", "population")
+STAGES = ("data", "lung", "open-loop test", "closed loop", "metrics", "limiting causes", "population")
 
 
 def _num(x, fmt=".3g") -> str:
@@ -48,10 +49,10 @@ def print_evaluation(ev, console: Console, out_dir) -> None:
     for row in margins_table(ev.design):
         console.print(format_margins_row(row))
     t = Table(title="closed loop, predicted (per PIP level)", title_justify="left")
-    for name in ("PIP cmH2O", "rise s", "overshoot %", "settling 5 % s", "plateau err cmH2O", "ringing", "L1 cmH2O s"):
+    for name in ("PIP cmH2O", "rise s", "overshoot %", "settling 5 % s", "plateau err (p - PIP) cmH2O", "ringing", "L1 cmH2O s"):
         t.add_column(name, justify="right")
     for p, s in ev.closed_loop.by_pip.items():
-        t.add_row(p, _num(s["rise_time"]), _num(s["overshoot"]), _num(s["settling_5"]), _num(s["sse"]),
+        t.add_row(p, _num(s["rise_time"]), _num(s["overshoot"]), _num(s["settling_5"]), _num(plateau_error(s["sse"])),
                   _num(s["ring_crossings"]), _num(s["l1"]))
     console.print(t)
     for c in ev.comparison:
@@ -62,6 +63,8 @@ def print_evaluation(ev, console: Console, out_dir) -> None:
     for r in ev.requirements:
         verdict = "[green]PASS[/green]" if r.passed else "[red]FAIL[/red]"
         console.print(f"{verdict} {r.name}: {num(r.value, r.unit, none='missing')} (limit {num(r.limit, r.unit)}; {r.where})")
+        if r.cause:
+            console.print(f"     limiting cause: {r.cause}")
     console.print(f"report: {out_dir}/report.html")
 
 

@@ -17,6 +17,7 @@ import numpy as np
 from ventctl import limits
 from ventctl.cli.app import cli
 from ventctl.cli.fmt import gains_text, num
+from ventctl.metrics import plateau_error
 from ventctl.cli.options import Bounded
 from ventctl.physics.valve import TANH_U_MID_PCT as U0_DEFAULT_PCT  # the tuning default (control.tuning), without its imports
 from ventctl.defaults import DT_S, PEEP_CMH2O
@@ -142,7 +143,7 @@ def _print(doc: dict) -> None:
     mt = doc["metrics"]
     click.echo(f"nonlinear closed loop: {'stable' if mt['stable'] else 'UNSTABLE'}, L1 {num(mt['l1'], 'cmH2O s')}, "
                f"overshoot {num(mt['overshoot'], '%')}, rise {num(mt['rise_time'], 's', none='- (no breath reaches 90 %)')}, "
-               f"plateau error {num(mt['sse'], 'cmH2O', signed=True)}, ringing {num(mt['ring_crossings'], 'crossings', 2)}")
+               f"plateau error (p - PIP) {num(plateau_error(mt['sse']), 'cmH2O', signed=True)}, ringing {num(mt['ring_crossings'], 'crossings', 2)}")
 
 
 @cli.command("tune")

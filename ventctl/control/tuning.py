@@ -547,14 +547,8 @@ def margins(L: control.TransferFunction) -> Margins:
                    max_pole_radius=rmax)
 
 
-def pi_loop_ms(plant: LinearPlant, kp, ki, n_freq: int = 400, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """Vectorised over PI candidates: (stable, Ms) of :func:`loop` with kd = 0 on ``plant``.
-
-    With the sampled plant ``P(z) = N(z)/D(z)`` the loop is ``(kp (z-1) + ki dt) N / (z (z-1) D)``;
-    stability from the roots of the closed-loop characteristic polynomial
-    ``z (z-1) D + (kp (z-1) + ki dt) scale N`` (one companion matrix per candidate); ``Ms`` the peak of
-    ``|1/(1+L)|`` on a log frequency grid up to the Nyquist frequency.
-    """
+def _pi_loop_response(plant: LinearPlant, kp, ki, n_freq: int, scale: float):
+    """Stability and frequency response of the PI loops of :func:`pi_loop_ms` (one row per candidate)."""
     kp = np.atleast_1d(np.asarray(kp, float))
     ki = np.atleast_1d(np.asarray(ki, float))
     dt = plant.dt
@@ -574,8 +568,34 @@ def pi_loop_ms(plant: LinearPlant, kp, ki, n_freq: int = 400, scale: float = 1.0
     z = np.exp(1j * w * dt)
     Pz = np.polyval(N, z) / np.polyval(D, z)
     L = (kp[:, None] + ki[:, None] * dt / (z[None, :] - 1)) / z[None, :] * Pz[None, :]
-    ms = np.max(np.abs(1.0 / (1.0 + L)), axis=1)
-    return stable, ms
+    return stable, w, L
+
+
+def pi_loop_ms(plant: LinearPlant, kp, ki, n_freq: int = 400, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Vectorised over PI candidates: (stable, Ms) of :func:`loop` with kd = 0 on ``plant``.
+
+    With the sampled plant ``P(z) = N(z)/D(z)`` the loop is ``(kp (z-1) + ki dt) N / (z (z-1) D)``;
+    stability from the roots of the closed-loop characteristic polynomial
+    ``z (z-1) D + (kp (z-1) + ki dt) scale N`` (one companion matrix per candidate); ``Ms`` the peak of
+    ``|1/(1+L)|`` on a log frequency grid up to the Nyquist frequency.
+    """
+    stable, _, L = _pi_loop_response(plant, kp, ki, n_freq, scale)
+    return stable, np.max(np.abs(1.0 / (1.0 + L)), axis=1)
+
+
+def pi_loop_pm(plant: LinearPlant, kp, ki, n_freq: int = 4000, scale: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Vectorised over PI candidates: (stable, phase margin in deg) of :func:`loop` with kd = 0.
+
+    The phase margin is the smallest angular distance of ``L`` from -1 where ``|L|`` crosses 1 on the
+    frequency grid of :func:`pi_loop_ms` (inf without a crossover): a screening figure, equal to
+    :func:`margins` to the grid's resolution (check the chosen candidate with :func:`margins`).
+    """
+    stable, _, L = _pi_loop_response(plant, kp, ki, n_freq, scale)
+    mag = np.abs(L)
+    cross = (mag[:, :-1] - 1.0) * (mag[:, 1:] - 1.0) <= 0.0
+    dist = 180.0 - np.abs(np.angle(L[:, :-1], deg=True))
+    pm = np.where(cross, dist, np.inf).min(axis=1)
+    return stable, pm
 
 
 def setpoint_tf(kp: float, ki: float, kd: float, plant: LinearPlant, b: float = 1.0, tf: float | None = None):

@@ -17,6 +17,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ventctl.datapaths import BUNDLED_DATA, provenance  # noqa: E402
+from ventctl.metrics import plateau_error  # noqa: E402
 from ventctl.report.population import add_population_section
 from ventctl.report.html import Report, write_atomic  # noqa: E402
 from ventctl.sim.openloop import simulate_command_driven, simulate_flow_driven  # noqa: E402
@@ -187,6 +188,12 @@ def build_report(ev) -> Report:
         rep.table(["requirement", "limit", "value", "unit", "result", "decided by"],
                   [[r.name, r.limit, r.value, r.unit, "PASS" if r.passed else "FAIL", r.where] for r in ev.requirements],
                   classes=[[None, None, None, None, "pass" if r.passed else "fail", None] for r in ev.requirements])
+        causes = [r for r in ev.requirements if r.cause]
+        if causes:
+            rep.text("Limiting cause of each failed closed-loop requirement (computed on the design's plant: the "
+                     "breath with the valve fully open bounds every controller; the PI frontier scans PI gains "
+                     "around the design's):")
+            rep.table(["requirement", "limiting cause"], [[r.name, r.cause] for r in causes])
     else:
         rep.text("The spec states no requirements.")
     add_population_section(rep, ev.population)
@@ -239,8 +246,8 @@ def build_report(ev) -> Report:
         if b.get("overshoot") is not None:
             worst[b["target_pip"]] = max(worst.get(b["target_pip"], -np.inf), b["overshoot"])
     rep.table(["PIP cmH2O", "rise 10-90 % s", "t90 s", "overshoot % (mean)", "overshoot % (worst breath)",
-               "settling 5 % s", "plateau error cmH2O", "ringing crossings", "L1 cmH2O s"],
-              [[p, s["rise_time"], s["t90"], s["overshoot"], worst.get(float(p)), s["settling_5"], s["sse"],
+               "settling 5 % s", "plateau error (p - PIP) cmH2O", "ringing crossings", "L1 cmH2O s"],
+              [[p, s["rise_time"], s["t90"], s["overshoot"], worst.get(float(p)), s["settling_5"], plateau_error(s["sse"]),
                 s["ring_crossings"], s["l1"]] for p, s in ev.closed_loop.by_pip.items()])
     rep.figure("closed_loop.png", fig_closed_loop(design, ev.closed_loop), "Simulated breaths on the identified plant.")
     if ev.comparison:
