@@ -8,13 +8,8 @@ without Dask), on a 1-worker and on a 2-worker embedded ``LocalCluster``, interl
 written). Scaling = 1-worker time / 2-worker time. Dask's overhead per task = (1-worker time - loop
 time) / tasks, and the round trip of a no-op task through :func:`ventctl.batch.run`.
 
-Workload 2, the Kaggle format at scale: a SYNTHETIC Kaggle-shaped file of :data:`KAGGLE_BREATHS`
-breaths (the real one is not available here), indexed by the client (a streaming scan), then fitted
-(``--analysis fit``, the single compartment per 100-breath part of one (R, C) setting) on 2 fresh
-workers: an evenly spread sample of the parts (the whole file takes ~15 CPU-minutes here; its time is
-extrapolated from the sample's breaths/s) and the largest possible item, one whole (R, C) setting
-(~8,300 breaths). Peak memory per worker is the worker process's peak resident set
-(``getrusage``), which includes Python, numpy, CasADi and Dask themselves.
+The Kaggle format at scale is :mod:`bench.bench_kaggle` (``python -m bench --only batch`` runs this
+module alone).
 """
 
 from __future__ import annotations
@@ -25,25 +20,20 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench.common import Result, peak_memory_mb
+from bench.common import Result
 from ventctl.batch import connect, diagnosis_tasks, read_records, run_task
 from ventctl.batch import run as run_batch
-from ventctl.batch.items import Task, kaggle_index
+from ventctl.batch.items import Task
 from ventctl.datapaths import BUNDLED_DATA, respiraworks_dir
-from ventctl.synth_kaggle import write_kaggle_synthetic
 
 #: timed repetitions of each configuration (interleaved)
 REPEATS = 3
 #: real recordings diagnosed per repetition (a subset of the 32: the run must stay within minutes)
 N_RECORDINGS = 6
-#: breaths of the synthetic Kaggle file (the real training file has 75,450)
-KAGGLE_BREATHS = 75_000
-#: Kaggle parts fitted in the sample (evenly spread over the file)
-KAGGLE_SAMPLE_PARTS = 40
 #: no-op tasks timed for the per-task round trip
 NOOP_TASKS = 200
-#: memory target per worker, MB, and the 2-worker scaling target
-TARGET_MEM_MB, TARGET_SCALING = 1000.0, 1.6
+#: 2-worker scaling target
+TARGET_SCALING = 1.6
 
 
 def _noop() -> dict:
@@ -130,49 +120,7 @@ def _recordings(quick: bool, tmp: Path) -> list[Result]:
     return out
 
 
-def _kaggle(quick: bool, tmp: Path) -> list[Result]:
-    n_breaths = 300 if quick else KAGGLE_BREATHS
-    path = tmp / "synthetic_kaggle.csv"
-    t0 = time.perf_counter()
-    write_kaggle_synthetic(path, n_breaths, seed=16)
-    gen_s = time.perf_counter() - t0
-    size_mb = path.stat().st_size / 1e6
-    t0 = time.perf_counter()
-    kaggle_index(str(path))
-    index_s = time.perf_counter() - t0  # timed without tracemalloc, which slows the line loop ~30x
-    index_mem = peak_memory_mb(lambda: kaggle_index(str(path)))
-    parts = diagnosis_tasks([path], analysis="fit")
-    step = max(1, len(parts) // (4 if quick else KAGGLE_SAMPLE_PARTS))
-    sample = parts[::step]
-    whole = max(diagnosis_tasks([path], analysis="fit", kaggle_breaths=0), key=lambda t: len(t.args[3]))
-    load = [os.getloadavg()[0]]
-    with connect(workers=2) as two:
-        base_rss = max(two.run(_peak_rss_mb).values())
-        wall, recs = _job(sample, two, tmp, "fit")
-        sample_breaths = sum(r["result"]["recording"]["breaths"] for r in recs)
-        wall_whole, recs_whole = _job([whole], two, tmp, "fit")
-        peak = two.run(_peak_rss_mb)
-    load.append(os.getloadavg()[0])
-    rate = sample_breaths / wall
-    worst = max(peak.values())
-    extra = {"file_breaths": n_breaths, "file_mb": size_mb, "generate_s": gen_s, "parts": len(parts),
-             "sample_parts": len(sample), "sample_breaths": sample_breaths, "sample_wall_s": wall,
-             "whole_setting_breaths": recs_whole[0]["result"]["recording"]["breaths"],
-             "whole_setting_wall_s": wall_whole, "peak_rss_mb_per_worker": sorted(peak.values()),
-             "worker_rss_mb_before_job": base_rss, "extrapolated_whole_file_s_2_workers": n_breaths / rate,
-             "load_average_1min": load, "synthetic": True}
-    return [
-        Result(f"Kaggle-shaped synthetic file, {n_breaths} breaths: peak memory per worker", worst, "MB",
-               target=f"< {TARGET_MEM_MB:g}", met=None if quick else bool(worst < TARGET_MEM_MB), peak_mem_mb=worst,
-               extra=extra),
-        Result(f"Kaggle-shaped synthetic file: fit throughput, 2 workers (sample of {len(sample)} parts)", rate,
-               "breaths/s", extra=extra),
-        Result(f"Kaggle-shaped synthetic file, {n_breaths} breaths: client index scan", index_s, "s",
-               peak_mem_mb=index_mem, extra={"file_mb": size_mb}),
-    ]
-
-
 def run(quick: bool = False) -> list[Result]:
     with tempfile.TemporaryDirectory(prefix="ventctl-bench-batch-") as d:
         tmp = Path(d)
-        return _recordings(quick, tmp) + _kaggle(quick, tmp)
+        return _recordings(quick, tmp)

@@ -27,6 +27,7 @@ from ventctl.batch.sweep import evaluate_point, load_over, population, point_spe
 from ventctl.cli import main
 from ventctl.errors import SpecError, VentctlError
 from ventctl.io import kaggle, read_replay
+from ventctl.limits import KAGGLE_ITEM_BREATHS
 from ventctl.synth_kaggle import LABEL, write_kaggle_synthetic
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -74,8 +75,8 @@ def test_kaggle_parts_read_from_byte_ranges_equal_the_whole_file_reader(kaggle_f
     assert index is not None and len(index.breath_id) == 45
     whole = kaggle.split_settings(read_replay(kaggle_file))
     by_setting = {(w.meta.R, w.meta.C): w for w in whole}
-    items = kaggle_items(str(kaggle_file), index, 0)
-    assert len(items) == len(whole)  # one item per (R, C) setting
+    items = kaggle_items(str(kaggle_file), index, KAGGLE_ITEM_BREATHS.hi)
+    assert len(items) == len(whole)  # the largest item: one per (R, C) setting of this small file
     covered = []
     for _, part, src in items:
         r = read_kaggle_part(str(kaggle_file), index.header, index.header_line, index.offset[part],
@@ -294,6 +295,9 @@ def test_cli_bad_arguments_exit_2_with_one_line(tmp_path, capsys):
                      capsys, "warp")
     _one_line_exit_2(["batch", "diagnose", f, "--out", str(tmp_path / "a.jsonl"), "--scheduler", "tcp://127.0.0.1:9"],
                      capsys, "cannot connect")
+    for n in ("0", "2001"):   # an item that large would not fit one worker's memory budget
+        _one_line_exit_2(["batch", "diagnose", f, "--kaggle-breaths", n, "--out", str(tmp_path / "a.jsonl")],
+                         capsys, "2 breaths to 2000 breaths")
     assert not (tmp_path / "a.jsonl").exists()
 
 

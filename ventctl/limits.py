@@ -66,6 +66,11 @@ class Bound:
         return value
 
 
+#: breaths of one item of a Kaggle file in ``ventctl batch diagnose``: a fit needs two; a part of 8,400
+#: breaths (one whole (R, C) setting of the 75,000-breath file) peaked at 1.7 GB of one worker, a
+#: part of 2,000 stays near 0.65 GB (0.16 MB per breath above the worker's 0.33 GB)
+KAGGLE_ITEM_BREATHS = Bound(2, 2000, "breaths", "one item stays under 1 GB of one worker", integer=True)
+
 #: control / sample period, s: 1 kHz is the fastest ventilator pressure loop; 0.1 s still puts
 #: ten samples in a 1 s inspiration (coarser cannot resolve a 0.15 s rise)
 DT = Bound(1e-3, 0.1, "s", "1 kHz to 10 Hz control period")

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ventctl import limits
 from ventctl.errors import InputFileError, VentctlError
 from ventctl.io import REPLAY_SUFFIXES, kaggle, read_replay
 from ventctl.jsonsafe import jsonable
@@ -249,7 +250,7 @@ def kaggle_index(path: str | os.PathLike) -> KaggleIndex | None:
 def kaggle_items(path: str, index: KaggleIndex, breaths_per_item: int = KAGGLE_BREATHS_PER_ITEM):
     """Items of a Kaggle file: its breaths grouped by (R, C) setting (order of first appearance), in
     parts of at most ``breaths_per_item`` breaths in file order, of equal sizes within one (a fit needs
-    two breaths: no part of one breath is left over); 0: one item per setting.
+    two breaths: no part of one breath is left over).
 
     Returns a list of ``(key, breath positions in the index, source dict)``.
     """
@@ -259,7 +260,7 @@ def kaggle_items(path: str, index: KaggleIndex, breaths_per_item: int = KAGGLE_B
     for i in sorted(first):
         R, C = float(index.R[i]), float(index.C[i])
         pos = np.flatnonzero((index.R == R) & (index.C == C))
-        n_parts = -(-len(pos) // breaths_per_item) if breaths_per_item else 1
+        n_parts = -(-len(pos) // breaths_per_item)
         for k, part in enumerate(np.array_split(pos, n_parts)):  # sizes differ by one at most
             ids = index.breath_id[part]
             key = f"{path}::R{R:g}_C{C:g}::{k:05d}"
@@ -328,15 +329,14 @@ def diagnosis_tasks(paths, *, analysis: str = "diagnose", model: str = "single_c
     Raises
     ------
     VentctlError
-        Paths that name no file, an unknown analysis or model chain, a negative ``kaggle_breaths``
-        (all caught here, before any work starts).
+        Paths that name no file, an unknown analysis or model chain, ``kaggle_breaths`` outside
+        :data:`ventctl.limits.KAGGLE_ITEM_BREATHS` (all caught here, before any work starts).
     """
     from ventctl.physics.lung import LungModel
 
     if analysis not in ANALYSES:
         raise VentctlError(f"analysis {analysis!r} is not one of {', '.join(ANALYSES)}")
-    if kaggle_breaths < 0:
-        raise VentctlError(f"--kaggle-breaths {kaggle_breaths}: must be >= 0 (0: one item per (R, C) setting)")
+    limits.KAGGLE_ITEM_BREATHS.check(kaggle_breaths, "--kaggle-breaths")
     model = LungModel.from_chain(model).name
     tasks = []
     for f in expand_paths(paths):

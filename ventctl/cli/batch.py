@@ -12,8 +12,10 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
+from ventctl import limits
 from ventctl.batch.items import KAGGLE_BREATHS_PER_ITEM
 from ventctl.cli.app import cli
+from ventctl.cli.options import Bounded
 
 #: error records listed in the summary (the rest are counted)
 SHOWN_ERRORS = 10
@@ -108,8 +110,9 @@ def batch() -> None:
               help="diagnose: the missing-effect diagnosis of every item; fit: only the model's fit (fast).")
 @click.option("--model", default="single_compartment", show_default=True,
               help="Model chain to diagnose or fit, e.g. single_compartment+rohrer_resistance.")
-@click.option("--kaggle-breaths", type=int, default=KAGGLE_BREATHS_PER_ITEM, show_default=True,
-              help="Breaths of one (R, C) setting per item of a Kaggle file (0: one item per setting).")
+@click.option("--kaggle-breaths", type=Bounded(limits.KAGGLE_ITEM_BREATHS), default=KAGGLE_BREATHS_PER_ITEM,
+              show_default=True, help="Breaths of one (R, C) setting per item of a Kaggle file (larger items "
+              "need more memory per worker).")
 @cluster_options
 def diagnose_cmd(paths, analysis, model, kaggle_breaths, out, scheduler, workers, resume, show_progress) -> None:
     """Diagnose (or fit) every recording in PATHS (files, folders, glob patterns) on a Dask cluster.
