@@ -10,12 +10,9 @@
 #   overshoot <= 10 %: 18.1 % (worst PIP)
 #   plateau error within +-1 cmH2O: +1.11 cmH2O (plateau above target)
 #   10-90 % rise <= 0.15 s: 0.542 s
-# Limiting cause:
-#   rise: PM >= 45 deg at u_in 45 % (R_eff 9 cmH2O/(L/s) there, one-sample loop delay) caps the PI's
-#     loop gain
-#   overshoot / plateau: the exhalation valve is shut during inspiration and the inspiratory valve
-#     cannot remove gas, so the volume delivered past C (PIP - PEEP) during the rise stays as
-#     overshoot and plateau overfill
+# Limiting cause: computed by `ventctl evaluate` for every failed closed-loop requirement
+#   (ventctl.feasibility: the breath with the valve fully open, and a scan of 72 PIs around these
+#   gains with PM >= 45 deg at every operating point); see the report's limiting-cause table.
 name: QuickLung R5 C20 - PI behind the valve inverse, PM >= 45 deg at every operating point
 dt: 0.03
 lung:

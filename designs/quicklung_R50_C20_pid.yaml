@@ -9,12 +9,9 @@
 # Targets NOT met (the requirements below stay at the targets and FAIL):
 #   overshoot <= 10 %: 11.7 % (worst PIP)
 #   10-90 % rise <= 0.15 s: 0.458 s
-# Limiting cause:
-#   rise: PM >= 45 deg at u_in 45 % (R_eff 91 cmH2O/(L/s) there, one-sample loop delay) caps the
-#     PI's loop gain
-#   overshoot / plateau: the exhalation valve is shut during inspiration and the inspiratory valve
-#     cannot remove gas, so the volume delivered past C (PIP - PEEP) during the rise stays as
-#     overshoot and plateau overfill
+# Limiting cause: computed by `ventctl evaluate` for every failed closed-loop requirement
+#   (ventctl.feasibility: the breath with the valve fully open, and a scan of 72 PIs around these
+#   gains with PM >= 45 deg at every operating point); see the report's limiting-cause table.
 name: QuickLung R50 C20 - PI behind the valve inverse, PM >= 45 deg at every operating point
 dt: 0.03
 lung:

@@ -8,9 +8,9 @@
 # rise 0.530 s, plateau error -0.43, +0.19, +0.92 cmH2O, lowest PM 47 deg.
 # Targets NOT met (the requirements below stay at the targets and FAIL):
 #   10-90 % rise <= 0.15 s: 0.530 s
-# Limiting cause:
-#   rise: PM >= 45 deg at u_in 45 % (R_eff 99 cmH2O/(L/s) there, one-sample loop delay) caps the
-#     PI's loop gain
+# Limiting cause: computed by `ventctl evaluate` for every failed closed-loop requirement
+#   (ventctl.feasibility: the breath with the valve fully open, and a scan of 72 PIs around these
+#   gains with PM >= 45 deg at every operating point); see the report's limiting-cause table.
 name: QuickLung R50 C50 - PI behind the valve inverse, PM >= 45 deg at every operating point
 dt: 0.03
 lung:

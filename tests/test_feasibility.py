@@ -99,3 +99,17 @@ def test_a_controller_limited_cause_names_gains_that_do_meet_the_targets():
     assert np.nanmax(m.rise_time) <= limits["max_rise_time_s"] + 1e-9
     assert np.nanmax(m.overshoot) <= limits["max_overshoot_pct"] + 1e-9
     assert min(op.margins.phase_margin_deg for op in better.operating_points) >= limits["min_phase_margin_deg"] - 0.5
+
+
+def test_the_phase_margin_is_named_the_limit_only_when_faster_pis_exist_without_it():
+    from ventctl.feasibility import Frontier, _beyond_pm
+
+    limits = {"max_rise_time_s": 0.15, "max_overshoot_pct": 10.0}
+    # candidate 1 meets both targets but keeps only 30 deg; candidate 0 is robust and slow
+    fr = Frontier(np.array([0.1, 1.0]), np.array([1.0, 10.0]), np.array([1.0, 1.0]), np.array([60.0, 30.0]),
+                  {"overshoot": np.array([2.0, 8.0]), "rise_time": np.array([0.4, 0.1]), "sse": np.zeros(2)}, 45.0)
+    assert "phase-margin requirement is the limit" in _beyond_pm(fr, limits)
+    assert "PM 30 deg" in _beyond_pm(fr, limits)
+    slow = Frontier(fr.kp, fr.ki, fr.b, fr.min_pm_deg,
+                    {"overshoot": np.array([2.0, 30.0]), "rise_time": np.array([0.4, 0.1]), "sse": np.zeros(2)}, 45.0)
+    assert "the PI structure is the limit" in _beyond_pm(slow, limits)

@@ -137,9 +137,9 @@ class Frontier:
         """Candidates that keep the phase margin at every operating point."""
         return self.min_pm_deg >= self.pm_required
 
-    def meets(self, limits: dict) -> np.ndarray:
-        """Candidates meeting every ``limits`` (spec key -> limit) and the phase margin."""
-        ok = self.robust.copy()
+    def meets(self, limits: dict, robust: bool = True) -> np.ndarray:
+        """Candidates meeting every ``limits`` (spec key -> limit) and, with ``robust``, the phase margin."""
+        ok = self.robust.copy() if robust else np.ones(self.n, bool)
         for key, lim in limits.items():
             ok &= self.metrics[FRONTIER_METRICS[key]] <= lim
         return ok
@@ -250,8 +250,21 @@ def limiting_causes(design, requirements: list) -> dict:
                                                               " (none keeps the phase margin)"))
         else:
             causes[k] = (f"none of {scan} meets it together with {other_txt}: their best {label} is "
-                         f"{_fmt(v, unit)} ({fr.gains(i)}); the phase-margin requirement caps the PI's gain")
+                         f"{_fmt(v, unit)} ({fr.gains(i)})")
+        causes[k] += "; " + _beyond_pm(fr, limits)
     return causes
+
+
+def _beyond_pm(fr: Frontier, limits: dict) -> str:
+    """Whether the phase-margin requirement is what stops the scan: do PIs meeting every closed-loop
+    target exist when the margin is ignored?"""
+    loose = fr.meets(limits, robust=False) & np.isfinite(fr.min_pm_deg)
+    if loose.any():
+        i = int(np.flatnonzero(loose)[np.argmax(fr.min_pm_deg[loose])])
+        return (f"the phase-margin requirement is the limit: PIs of the scan that meet every closed-loop target "
+                f"keep at most PM {fr.min_pm_deg[i]:.0f} deg ({fr.gains(i)})")
+    return ("no PI of the scan meets every closed-loop target even without the phase-margin requirement: "
+            "the PI structure is the limit (the MPC, a feed-forward of the target, or a relaxed target)")
 
 
 def _s(t: float) -> str:
