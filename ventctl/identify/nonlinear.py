@@ -1,49 +1,131 @@
 """Output-error simulation of any lung model over a breath batch, with exact parameter Jacobians.
 
 The model's own CasADi RK4 step (:func:`ventctl.sim.rk4.rk4_step`: the shared sampled-data
-convention, the flow held over each sample) is accumulated over the steps of a breath
-(``Function.mapaccum``) and mapped over the breaths (``Function.map``); CasADi's algorithmic
-differentiation of that graph gives ``dP/dparams`` and ``dP/dx0`` in the same call. This is what the
+convention, the flow held over each sample) is the only simulator. For the Jacobians the step is
+augmented with its forward sensitivities (:func:`sample_step`): with ``θ = (p, x0)`` and
+``S = dx/dθ``, one sample period maps ``S`` to ``(∂x⁺/∂x) S + [∂x⁺/∂p, 0]`` and the pressure's
+derivative is ``(∂P/∂x) S + [∂P/∂p, 0]``, the partial derivatives taken by CasADi from the step itself
+(the chain rule of the discrete rollout: the same numbers as differentiating the whole rollout, at the
+cost of one augmented step per sample). The step is compiled to machine code once per structure and
+sample period (:func:`ventctl.sim.rk4.compiled`, cached on disk), accumulated over the steps of a
+breath (``Function.mapaccum``) and mapped over the breaths (``Function.map``). This is what the
 nonlinear stage of :func:`ventctl.identify.fit.fit` hands to ``scipy.optimize.least_squares``.
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
 
 import numpy as np
 
-from ventctl.sim.rk4 import MAP_THREADS, rk4_step
-from ventctl.sim.rk4 import rollout as simulate  # noqa: F401 (the fit's plain rollout)
 from ventctl.lazy import lazy_module
+from ventctl.sim.rk4 import compiled, rk4_step
 
 ca = lazy_module("casadi")
 
 
-@functools.lru_cache(maxsize=64)
-def rollout(base: str, effects: tuple, mode: str, dt: float, n_sub: int, nb: int, nt: int) -> ca.Function:
-    """CasADi function ``F(x0, *inputs, p, s) -> (y, dy/dp, dy/ds)`` of a (nb breaths x nt steps) batch
-    (without the Jacobians: :func:`ventctl.sim.rk4.rollout`, imported here as ``simulate``).
+def _unique_name(kind: str, *key) -> str:
+    """A C-safe function name unique to ``key`` (compiled libraries of different structures never share
+    a symbol name)."""
+    return f"ventctl_{kind}_{hashlib.sha256(repr(key).encode()).hexdigest()[:16]}"
 
-    ``x0`` (nx, nb) initial states; ``inputs`` each (1, nb*nt), breath-major (flow mode: ``Q``,
-    ``Qdot``; command modes: ``Q_valve``, ``g``, ``PEEP``, ``Qdot``); ``p`` the model's internal
-    parameter vector; ``s`` (nx) a shift added to the state of every breath (its Jacobian gives each
-    breath's sensitivity to its own initial state, since breaths are independent). ``y`` (1, nb*nt) is
-    the undelayed pressure, cmH2O.
+
+def _tangent(fn: ca.Function, k: int, nx: int, npar: int, held: bool = False, stacked: bool = False) -> ca.Function:
+    """Output ``k`` of ``fn(x, *u, p)`` and its derivative with respect to ``θ = (p, x0)``, as a function
+    ``(z, *u, p[, dq]) -> (o, do/dθ)`` of ``z = [x; vec(S)]``, ``S = dx/dθ`` (nx, np + nx): the chain
+    rule ``(∂o/∂x) S + [∂o/∂p, 0]`` (+ ``(∂o/∂u0) dq`` with ``held``: ``dq`` (1, np + nx) the derivative
+    of the first input, the held flow). ``stacked``: one output ``[o; vec(do/dθ)]`` (the next ``z``)."""
+    x, S, p = ca.SX.sym("x", nx), ca.SX.sym("S", nx, npar + nx), ca.SX.sym("p", npar)
+    u = [ca.SX.sym(fn.name_in(i), fn.sparsity_in(i)) for i in range(1, fn.n_in() - 1)]
+    dq = [ca.SX.sym("dq", 1, npar + nx)] if held else []
+    o = fn(x, *u, p)[k]
+    d = ca.mtimes(ca.jacobian(o, x), S) + ca.horzcat(ca.jacobian(o, p), ca.SX(o.numel(), nx))
+    if held:
+        d = d + ca.mtimes(ca.jacobian(o, u[0]), dq[0])
+    # common subexpressions merged (the sensitivities repeat the step's own terms): fewer operations, the same arithmetic
+    outs = [ca.cse(ca.vertcat(o, ca.vec(d)))] if stacked else [ca.cse(o), ca.cse(d)]
+    return ca.Function(f"{fn.name()}_d{k}", [ca.vertcat(x, ca.vec(S)), *u, p, *dq], outs)
+
+
+@functools.lru_cache(maxsize=256)
+def sample_step(base: str, effects: tuple, mode: str, dt: float, n_sub: int, sens: bool = True) -> ca.Function:
+    """One sample period of a structure, as :func:`ventctl.sim.rk4.rk4_step`, optionally with its
+    forward sensitivities: ``(z, *inputs, p) -> (z⁺, out)``.
+
+    Built from the model's own step: the output (and the held flow of the ``command`` mode) of
+    :func:`rk4_step` with no sub-step at the start of the period, then ``n_sub`` RK4 sub-steps of
+    ``dt/n_sub`` (:func:`rk4_step` with one sub-step, repeated by ``Function.fold``: the same
+    arithmetic as the unrolled step, and a graph whose size does not grow with ``n_sub``). A held-flow
+    mode integrates every sub-step at the flow held over the sample (measured, or solved at the sample
+    for ``command``), exactly as :func:`rk4_step` does.
+
+    Without ``sens``: ``z = x`` and ``out = P``. With ``sens``: ``z = [x; vec(S)]`` (column-major),
+    ``S = dx/dθ`` of shape (nx, np + nx) with ``θ = (p, x0)`` (start a breath from ``S = [0, I]``);
+    ``out = [P; dP/dθ]`` (1 + np + nx). ``P`` is the undelayed pressure at the start of the period
+    (cmH2O); inputs as :func:`rk4_step`.
     """
-    step = rk4_step(base, effects, mode, float(dt), int(n_sub))
-    nx = step.size1_in(0)
-    npar = step.size1_in(step.n_in() - 1)
-    sim = step.mapaccum(nt)
-    sim = sim.map(nb, "thread", MAP_THREADS) if nb > 1 else sim
-    n_inputs = step.n_in() - 2
-    X0 = ca.MX.sym("x0", nx, nb)
-    U = [ca.MX.sym(f"u{i}", 1, nb * nt) for i in range(n_inputs)]
-    P = ca.MX.sym("p", npar)
-    S = ca.MX.sym("s", nx)
-    _, y = sim(X0 + ca.repmat(S, 1, nb), *U, P)
-    yv = ca.reshape(y, nb * nt, 1)
-    return ca.Function("rollout", [X0, *U, P, S], [y, ca.jacobian(yv, P), ca.jacobian(yv, S)])
+    dt, n_sub = float(dt), int(n_sub)
+    head = rk4_step(base, effects, mode, dt, 0, with_flow=mode == "command")   # (x, *u, p) -> (x, P[, Q])
+    sub = rk4_step(base, effects, "command_continuous" if mode == "command_continuous" else "flow",
+                   dt / n_sub, 1)                                               # (x, *u_sub, p) -> (x⁺, .)
+    nx, npar = head.size1_in(0), head.size1_in(head.n_in() - 1)
+    u = [ca.MX.sym(head.name_in(i), head.sparsity_in(i)) for i in range(1, head.n_in() - 1)]
+    p = ca.MX.sym("p", npar)
+    nz = nx * (1 + npar + nx) if sens else nx
+    z = ca.MX.sym("z", nz)
+    if not sens:
+        y, q = head(z, *u, p)[1:3] if mode == "command" else (head(z, *u, p)[1], None)
+        sub_u = [q, u[-1]] if mode == "command" else u
+        si = sub.sx_in()
+        kernel = ca.Function("kernel", si, sub.call(si)[:1])
+        return ca.Function(_unique_name("step", base, effects, mode, dt, n_sub), [z, *u, p],
+                           [kernel.fold(n_sub)(z, *sub_u, p), y])
+    y, dy = _tangent(head, 1, nx, npar)(z, *u, p)
+    held = mode != "command_continuous"
+    if mode == "command":
+        q, dq = _tangent(head, 2, nx, npar)(z, *u, p)
+        sub_u, extra = [q, u[-1]], [dq]
+    else:
+        sub_u, extra = u, ([ca.MX(1, npar + nx)] if held else [])
+    kernel = _tangent(sub, 0, nx, npar, held=held, stacked=True)
+    return ca.Function(_unique_name("sens", base, effects, mode, dt, n_sub), [z, *u, p],
+                       [kernel.fold(n_sub)(z, *sub_u, p, *extra), ca.vertcat(y, dy.T)])
+
+
+@functools.lru_cache(maxsize=256)
+def _step(base: str, effects: tuple, mode: str, dt: float, n_sub: int, sens: bool) -> ca.Function:
+    """The compiled :func:`sample_step` of one structure, mode, period and sub-steps."""
+    return compiled(sample_step(base, effects, mode, float(dt), int(n_sub), bool(sens)))
+
+
+@functools.lru_cache(maxsize=128)
+def rollout(base: str, effects: tuple, mode: str, dt: float, n_sub: int, nb: int, nt: int,
+            sens: bool = True) -> ca.Function:
+    """CasADi function ``F(z0, *inputs, p) -> (z_end, out)`` of a (nb breaths x nt steps) batch: the
+    compiled :func:`sample_step` (with sensitivities when ``sens``; without, its state and output are
+    ``x`` and ``P``) accumulated over the steps and mapped over the breaths.
+
+    ``z0`` (nz, nb) initial (augmented) states; ``inputs`` each (1, nb*nt), breath-major (flow mode:
+    ``Q``, ``Qdot``; command modes: ``Q_valve``, ``g``, ``PEEP``, ``Qdot``); ``p`` the model's internal
+    parameter vector; ``out`` (nout, nb*nt).
+    """
+    acc = _step(base, effects, mode, float(dt), int(n_sub), bool(sens)).mapaccum(nt)
+    return acc.map(nb, "serial") if nb > 1 else acc
+
+
+def _args(x0: np.ndarray, inputs: list[np.ndarray]) -> list[np.ndarray]:
+    nb, nt = inputs[0].shape
+    return [np.ascontiguousarray(x0.T)] + [np.reshape(u, (1, nb * nt)) for u in inputs]
+
+
+def simulate(model, mode: str, dt: float, n_sub: int, x0: np.ndarray, inputs: list[np.ndarray]) -> np.ndarray:
+    """Undelayed pressure (nb, nt), cmH2O, of ``model`` over a padded batch (the compiled RK4 rollout;
+    the same convention as :func:`ventctl.sim.rk4.rollout`)."""
+    nb, nt = inputs[0].shape
+    F = rollout(model.base.name, model.effect_names, mode, float(dt), int(n_sub), nb, nt, sens=False)
+    _, y = F(*_args(np.asarray(x0, dtype=float), inputs), model.param_vector())
+    return np.asarray(y).reshape(nb, nt)
 
 
 def simulate_with_jacobian(model, mode: str, dt: float, n_sub: int, x0: np.ndarray, inputs: list[np.ndarray]):
@@ -66,9 +148,14 @@ def simulate_with_jacobian(model, mode: str, dt: float, n_sub: int, x0: np.ndarr
         Its derivative with respect to the breath's own initial state.
     """
     nb, nt = inputs[0].shape
-    F = rollout(model.base.name, model.effect_names, mode, float(dt), int(n_sub), nb, nt)
+    x0 = np.asarray(x0, dtype=float)
     nx = x0.shape[1]
-    args = [np.ascontiguousarray(x0.T)] + [np.reshape(u, (1, nb * nt)) for u in inputs]
-    y, jp, jx = F(*args, model.param_vector(), np.zeros(nx))
-    return (np.asarray(y).reshape(nb, nt), np.asarray(jp).reshape(nb, nt, -1),
-            np.asarray(jx).reshape(nb, nt, nx))
+    pv = model.param_vector()
+    npar = len(pv)
+    F = rollout(model.base.name, model.effect_names, mode, float(dt), int(n_sub), nb, nt)
+    s0 = np.hstack([np.zeros((nx, npar)), np.eye(nx)]).reshape(-1, order="F")
+    z0 = np.hstack([x0, np.broadcast_to(s0, (nb, s0.size))])
+    _, out = F(*_args(z0, inputs), pv)
+    out = np.asarray(out)                          # (1 + npar + nx, nb*nt)
+    d = out[1:].T.reshape(nb, nt, npar + nx)
+    return out[0].reshape(nb, nt), d[..., :npar], d[..., npar:]

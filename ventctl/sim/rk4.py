@@ -4,12 +4,22 @@
 sampled-data conventions of :mod:`ventctl.sim.plant`; :func:`rollout` accumulates it over the steps
 of a batch (``Function.mapaccum``) and maps it over the rows (``Function.map``): one CasADi call for
 a whole replay. The fit's Jacobian rollout (:mod:`ventctl.identify.nonlinear`) builds on the same step.
+
+:func:`compiled` turns such a CasADi function into C (CasADi's code generator), compiles it with the
+system C compiler and loads it back (``casadi.external``): the same expression graph, evaluated as
+machine code instead of by CasADi's virtual machine. The libraries are cached on disk, keyed by a hash
+of the generated source, so only the first use of a structure pays for the compiler.
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
 import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
 
 import numpy as np
 
@@ -23,6 +33,16 @@ MAP_THREADS = max(1, min(8, os.cpu_count() or 1))
 #: the step's modes: the flow at the sensor held (``flow``: measured; ``command``: solved from the
 #: valve flow and the exhalation limb at the sample), or the limb acting at every stage
 MODES = ("flow", "command", "command_continuous")
+#: environment variable: ``0`` turns compilation off (:func:`compiled` returns the CasADi VM function)
+COMPILE_ENV = "VENTCTL_COMPILE"
+#: environment variable: directory of the compiled-function cache (default ``$XDG_CACHE_HOME/ventctl/casadi``)
+COMPILE_CACHE_ENV = "VENTCTL_CASADI_CACHE"
+#: C compiler (``$CC`` or gcc) and its flags for :func:`compiled`
+COMPILER_FLAGS = ("-O2", "-shared", "-fPIC")
+#: generated sources larger than this (bytes) run on the CasADi VM: the compiler would cost more than it saves
+COMPILE_MAX_SOURCE = 400_000
+#: seconds the compiler may take before :func:`compiled` gives up (and the VM runs the function)
+COMPILE_TIMEOUT_S = 60.0
 
 
 def integrate(rhs, x, h: float, n_sub: int):
@@ -51,7 +71,8 @@ def rk4_step(base_name: str, effect_names: tuple, mode: str, dt: float, n_sub: i
     - ``mode="command_continuous"``: same inputs; the loop is solved at every RK4 stage (the limb acts
       continuously: exact, and stable for exhalation modes faster than the sample period).
 
-    ``P_k`` is the airway pressure at the start of the period (cmH2O, undelayed). With ``with_flow``
+    ``P_k`` is the airway pressure at the start of the period (cmH2O, undelayed). ``n_sub = 0`` leaves
+    the state where it is (the output and the held flow at the sample only). With ``with_flow``
     a third output ``Q_k`` is the net flow into the patient averaged over the period (L/s, what a flow
     sensor reports: the held flow itself, or in the continuous mode the RK4 quadrature of the flow).
     """
@@ -73,7 +94,7 @@ def rk4_step(base_name: str, effect_names: tuple, mode: str, dt: float, n_sub: i
     else:
         def rhs(xx):
             return eq.f(xx, qk, qd, pv), qk
-    xk, area = integrate(rhs, x, dt / n_sub, n_sub)
+    xk, area = integrate(rhs, x, dt / max(n_sub, 1), n_sub)
     outs = [xk, y] + ([area / dt if mode == "command_continuous" else qk] if with_flow else [])
     return ca.Function(f"{mode}_step", ins, outs)
 
@@ -96,3 +117,53 @@ def rollout(lung, mode: str, dt: float, n_sub: int, x0: np.ndarray, inputs: list
     args = [np.ascontiguousarray(np.asarray(x0, dtype=float).T)] + [np.reshape(u, (1, nb * nt)) for u in inputs]
     _, y = sim(*args, lung.param_vector())
     return np.asarray(y).reshape(nb, nt)
+
+
+def compile_cache_dir() -> Path:
+    """Directory of the compiled CasADi functions (``$VENTCTL_CASADI_CACHE``, else
+    ``$XDG_CACHE_HOME/ventctl/casadi``, else ``~/.cache/ventctl/casadi``)."""
+    env = os.environ.get(COMPILE_CACHE_ENV)
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "ventctl" / "casadi"
+
+
+@functools.lru_cache(maxsize=1)
+def _compiler() -> str | None:
+    return shutil.which(os.environ.get("CC", "gcc"))
+
+
+def compiled(fn: ca.Function) -> ca.Function:
+    """``fn`` compiled to machine code (CasADi code generation + the C compiler), or ``fn`` itself when
+    compilation is off (``VENTCTL_COMPILE=0``), no compiler is found, the source is too large
+    (``COMPILE_MAX_SOURCE``) or the compiler or the cache fails.
+
+    The shared library is cached in :func:`compile_cache_dir` under a hash of the generated source,
+    the CasADi version and the compiler flags; it is written under a temporary name and renamed, so
+    concurrent processes never load a half-written file. The function computes the same expressions
+    (the generated code evaluates the same graph; results agree to rounding).
+    """
+    cc = _compiler()
+    if os.environ.get(COMPILE_ENV, "1") == "0" or cc is None:
+        return fn
+    cg = ca.CodeGenerator(f"{fn.name()}.c")
+    cg.add(fn)
+    src = cg.dump()
+    if len(src) > COMPILE_MAX_SOURCE:
+        return fn
+    key = hashlib.sha256("\0".join([src, ca.__version__, cc, *COMPILER_FLAGS]).encode()).hexdigest()[:20]
+    folder = compile_cache_dir()
+    lib = folder / f"{fn.name()}_{key}.so"
+    try:
+        if not lib.exists():
+            folder.mkdir(parents=True, exist_ok=True)
+            with tempfile.TemporaryDirectory(dir=folder) as tmp:
+                c_file, tmp_lib = Path(tmp) / "f.c", Path(tmp) / "f.so"
+                c_file.write_text(src)
+                subprocess.run([cc, *COMPILER_FLAGS, "-o", str(tmp_lib), str(c_file)], check=True,
+                               capture_output=True, timeout=COMPILE_TIMEOUT_S)
+                os.replace(tmp_lib, lib)
+        return ca.external(fn.name(), str(lib))
+    except (OSError, subprocess.SubprocessError, RuntimeError):
+        return fn
