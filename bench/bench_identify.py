@@ -47,6 +47,9 @@ ROUNDS, REPEATS = 5, 5
 DIAGNOSE_PROCESS_TARGET_S = 1.0
 #: cases of the quick (smoke) run of the suite comparison
 QUICK_CASES = ("null R20C20 dt33", "rohrer_resistance K2=15 R20C20 dt33")
+#: the floor of a diagnose process: the interpreter and the libraries the diagnosis cannot do without
+#: (numpy, scipy's least squares and filters, CasADi, the CLI's click + rich)
+FLOOR_IMPORTS = "import numpy, scipy.optimize, scipy.signal, casadi, click, rich"
 ROOT = Path(__file__).resolve().parent.parent
 _CLI = "from ventctl.cli import main; main()"
 
@@ -112,7 +115,8 @@ def diagnose_processes(path: str, peers: list[str], rounds: int = ROUNDS) -> dic
     (after one warm-up each), and one ventctl run with an empty compile cache (``"cold"``)."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     argvs = {"ventctl": [sys.executable, "-c", _CLI, "diagnose", path, "--json"],
-             **{p: [sys.executable, "-m", "bench.diagnose_peers", p, path] for p in peers}}
+             **{p: [sys.executable, "-m", "bench.diagnose_peers", p, path] for p in peers},
+             "floor": [sys.executable, "-c", FLOOR_IMPORTS]}
     for argv in argvs.values():
         _process(argv, env)
     runs = {n: [] for n in argvs}
@@ -203,7 +207,8 @@ def diagnosis_results(quick: bool) -> list[Result]:
                 met=bool(v["median_s"] <= DIAGNOSE_PROCESS_TARGET_S and (b is None or v["median_s"] < b["median_s"])),
                 baseline=None if b is None else b["median_s"], baseline_name=f"{p} process (same library, same gate)",
                 ratio=None if b is None else b["median_s"] / v["median_s"], peak_mem_mb=v["peak_mb"],
-                extra={"ventctl": v, "peer": b, "load_average": load, **skip}))
+                extra={"ventctl": v, "peer": b, "floor": proc["floor"], "floor_imports": FLOOR_IMPORTS,
+                       "above_floor_s": v["median_s"] - proc["floor"]["median_s"], "load_average": load, **skip}))
         v, b = inproc["ventctl"], inproc.get(p)
         out.append(Result(
             f"diagnose 20 s @ 100 Hz in process vs {p}", v["median_s"], "s", target="faster than the peer",
