@@ -11,8 +11,9 @@ reported beside it).
 Diagnosis (issue 17): ``ventctl diagnose FILE --json`` as a fresh process <= 1 s and faster than both
 peers of :mod:`bench.diagnose_peers` (pysindy STLSQ, sysidentpy FROLS: the same term library and the
 same 5 % gate), each a fresh process too (``python -m bench.diagnose_peers PEER FILE``); the
-contenders run interleaved, ``ROUNDS`` rounds, min and median wall time, CPU time (user + system of
-the child) and peak resident memory (``os.wait4``), with the load average. The compiled CasADi steps
+contenders run interleaved, ``ROUNDS`` rounds, min and median wall time and CPU time (user + system of
+the child, ``os.wait4``), with the load average; peak resident memory from one more run of each
+through a small launcher. The compiled CasADi steps
 come from the on-disk cache (:func:`ventctl.sim.rk4.compiled`) after a warm-up; one run with an empty
 cache (every step compiled) is reported beside the warm figure. The same three in one process
 (imports paid once, median of ``REPEATS``); and on the independent reference suite
@@ -91,8 +92,21 @@ def thesis_mae(model, replay) -> float:
     return simulate_flow_driven(model, replay).mae
 
 
+#: runs a command and prints its peak resident memory (KB): ``ru_maxrss`` of a child forked from this
+#: benchmark would count the benchmark's own resident set at the fork, a small launcher's does not
+_PEAK = ("import resource, subprocess, sys; subprocess.run(sys.argv[1:], check=True, stdout=subprocess.DEVNULL); "
+         "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)")
+
+
+def _peak_mb(argv: list[str], env: dict) -> float:
+    """Peak resident memory of one run of ``argv``, MB (through a small launcher process)."""
+    out = subprocess.run([sys.executable, "-c", _PEAK, *argv], env=env, cwd=ROOT, check=True,
+                         capture_output=True, text=True).stdout
+    return float(out.split()[-1]) / 1024.0
+
+
 def _process(argv: list[str], env: dict) -> dict:
-    """Wall time, CPU time (user + system) s and peak resident memory MB of one process (exit 0)."""
+    """Wall time and CPU time (user + system) s of one process (exit 0)."""
     t0 = time.perf_counter()
     p = subprocess.Popen(argv, env=env, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     _, status, usage = os.wait4(p.pid, 0)
@@ -101,13 +115,13 @@ def _process(argv: list[str], env: dict) -> dict:
     p.stderr.close()
     if os.waitstatus_to_exitcode(status) != 0:
         raise RuntimeError(f"{' '.join(argv[-3:])}: exit {os.waitstatus_to_exitcode(status)}: {err[-500:]}")
-    return {"wall": wall, "cpu": usage.ru_utime + usage.ru_stime, "peak_mb": usage.ru_maxrss / 1024.0}
+    return {"wall": wall, "cpu": usage.ru_utime + usage.ru_stime}
 
 
 def _summary(runs: list[dict]) -> dict:
     walls = [r["wall"] for r in runs]
     return {"median_s": statistics.median(walls), "min_s": min(walls), "times_s": walls,
-            "cpu_median_s": statistics.median(r["cpu"] for r in runs), "peak_mb": max(r["peak_mb"] for r in runs)}
+            "cpu_median_s": statistics.median(r["cpu"] for r in runs)}
 
 
 def diagnose_processes(path: str, peers: list[str], rounds: int = ROUNDS) -> dict:
@@ -123,7 +137,7 @@ def diagnose_processes(path: str, peers: list[str], rounds: int = ROUNDS) -> dic
     for _ in range(rounds):
         for n, argv in argvs.items():
             runs[n].append(_process(argv, env))
-    out = {n: _summary(r) for n, r in runs.items()}
+    out = {n: {**_summary(r), "peak_mb": _peak_mb(argvs[n], env)} for n, r in runs.items()}
     with tempfile.TemporaryDirectory() as cache:
         from ventctl.sim.rk4 import COMPILE_CACHE_ENV
 
