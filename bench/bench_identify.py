@@ -13,9 +13,9 @@ peers of :mod:`bench.diagnose_peers` (pysindy STLSQ, sysidentpy FROLS: the same 
 same 5 % gate), each a fresh process too (``python -m bench.diagnose_peers PEER FILE``); the
 contenders run interleaved, ``ROUNDS`` rounds, min and median wall time and CPU time (user + system of
 the child, ``os.wait4``), with the load average; peak resident memory from one more run of each
-through a small launcher. The compiled CasADi steps
-come from the on-disk cache (:func:`ventctl.sim.rk4.compiled`) after a warm-up; one run with an empty
-cache (every step compiled) is reported beside the warm figure. The same three in one process
+through a small launcher. The compiled CasADi steps come from the on-disk cache
+(:func:`ventctl.sim.rk4.compiled`) after a warm-up; one run with an empty cache (every step compiled)
+is reported beside the warm figure. The same three in one process
 (imports paid once, median of ``REPEATS``); and on the independent reference suite
 (:mod:`ventctl.testing.suite`, 64 cases) the share of right first recommendations (``"none"`` on a
 null, else an effect :func:`~ventctl.identify.diagnose.same_answer` to a true one) and the time per
@@ -126,7 +126,8 @@ def _summary(runs: list[dict]) -> dict:
 
 def diagnose_processes(path: str, peers: list[str], rounds: int = ROUNDS) -> dict:
     """Interleaved process timings of ``ventctl diagnose FILE --json`` and of each peer on ``path``
-    (after one warm-up each), and one ventctl run with an empty compile cache (``"cold"``)."""
+    (after one warm-up each), the import floor, and one ventctl run with an empty compile cache
+(``out["ventctl"]["cold_compile"]``)."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     argvs = {"ventctl": [sys.executable, "-c", _CLI, "diagnose", path, "--json"],
              **{p: [sys.executable, "-m", "bench.diagnose_peers", p, path] for p in peers},

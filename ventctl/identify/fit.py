@@ -15,8 +15,9 @@ Two stages:
    parameters' physical bounds) on the simulation error unless every component's regression is exact
    (``exact_regression``) and the fit is flow-driven, started from stage 1 and each component's
    :meth:`Component.guess`. The simulation is the model's own CasADi RK4 over the breath batch, its
-   sub-steps chosen from the current parameters at every evaluation (:func:`substeps`); CasADi
-   differentiates it exactly (:mod:`ventctl.identify.nonlinear`).
+   sub-steps chosen from the current parameters at every evaluation (:func:`substeps`); the step's
+   forward sensitivities give the exact Jacobian, and the step runs compiled
+   (:mod:`ventctl.identify.nonlinear`).
 
 The fit names no effect: it loops over the model's components (:mod:`ventctl.physics.effects`).
 
