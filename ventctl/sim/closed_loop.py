@@ -7,7 +7,8 @@ computed from the measurement of the previous sample, ``p[t]`` is the airway pre
 with the flow of step t applied. Each loop rests at its own PEEP at the start, and its exhale path
 vents to that PEEP. A loop whose pressure leaves ``[-DIVERGENCE_LIMIT_CMH2O, DIVERGENCE_LIMIT_CMH2O]``
 (or is not finite) is marked unstable, its sample recorded as NaN, and its lung put back to rest at
-its PEEP -- on either backend.
+its PEEP -- on either backend. A :class:`~ventctl.control.pid.PID` on a linear lung behind the tanh
+valve runs the same loop compiled (:mod:`ventctl.sim.compiled`) when the batch is large.
 
 Controllers follow the batch-first protocol ``init(n) -> state`` and ``step(state, r, y, active) -> u``
 (``r``, ``y`` (n,) cmH2O, ``active`` (n,) bool = inspiration, ``u`` (n,) %), e.g.
@@ -29,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ventctl.sim.actuator import R_EXHALE_DEFAULT, ValveAndLimb
+from ventctl.sim.compiled import pid_closed_loop
 from ventctl.sim.delay import DelayLine
 from ventctl.sim.plant import SampledPlant
 
@@ -135,6 +137,10 @@ def simulate_closed_loop(lung, controller, target: np.ndarray, u_out: np.ndarray
     if actuator is None:
         actuator = ValveAndLimb(valve, r_exhale, peep_b)
     plant = SampledPlant(lung, dt, actuator, backend=backend)
+    if noise_std <= 0 and u_excitation is None:   # a PID on the exact plant: the compiled loop
+        out = pid_closed_loop(plant, controller, actuator, target, u_out, peep_b, DIVERGENCE_LIMIT_CMH2O)
+        if out is not None:
+            return ClosedLoopResult(target=target, dt=dt, **out)
     x = plant.rest_state(peep_b)
     ctrl_state = controller.init(nb)
     act_state = actuator.init(nb)

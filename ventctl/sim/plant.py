@@ -231,6 +231,16 @@ class SampledPlant:
             xn = x @ self._Ad.T + dq[:, None] * self._Bd
         return xn, p, Q
 
+    def exact_coefficients(self) -> dict:
+        """The exact held step's coefficients (what :mod:`ventctl.sim.compiled` runs): ``Ad`` (nx, nx),
+        ``Bd`` (nx,), ``C`` (nx,), ``D`` (cmH2O/(L/s)), ``p_open0`` (cmH2O), ``q_rest`` (L/s); states are
+        deviations from rest at P0, ``po = C x + p_open0``, ``x+ = Ad x + Bd (Q - q_rest)``."""
+        if self.backend != "exact" or self.exhalation != "held":
+            raise ModelError("exact_coefficients: only the exact backend in the held convention has them")
+        return {"Ad": np.ascontiguousarray(self._Ad, dtype=float), "Bd": np.ascontiguousarray(self._Bd, dtype=float),
+                "C": np.ascontiguousarray(self._C, dtype=float), "D": self._D, "p_open0": self._p_open0,
+                "q_rest": self._qr}
+
     # ------------------------------------------------------------------ RK4 backend
     def _step_function(self, n: int):
         f = self._mapped.get(n)
