@@ -10,8 +10,9 @@ import numpy as np
 
 @numba.njit(cache=True, error_model="numpy")
 def tanh_flow(u, k, u_mid, scale, q_max):
-    # TanhValve.flow: clip(scale (tanh(k (u - u_mid)) + 1), 0, q_max), NaN kept (as np.clip)
-    q = scale * (np.tanh(k * (u - u_mid)) + 1.0)
+    # TanhValve.flow: clip(scale (tanh(k (u - u_mid)) + 1), 0, q_max), NaN kept (as np.clip); evaluated
+    # as scale (tanh(a) + 1) = 2 scale / (1 + exp(-2 a)), the same curve (to a few ulp) for one exp
+    q = 2.0 * scale / (1.0 + np.exp(-2.0 * k * (u - u_mid)))
     if q < 0.0:
         return 0.0
     if q > q_max:
@@ -35,9 +36,10 @@ def tanh_inverse(q, k, u_mid, scale, q_max):
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def replay(starts, stops, u_in, q_flow, use_tanh, valve, u_out, p_meas, r_exhale, peep, x0, Ad, Bd, C, D,
-            p_open0, q_rest, delay_n, delay_f, p_out, seg_err):
-    nx = Ad.shape[0]
+def replay(starts, stops, u_in, q_flow, use_tanh, valve, u_out, p_meas, x0, A, B, C, D, p0, delay_n, delay_f,
+           p_out, seg_err):
+    # per phase (u_out 0 / 1) an LTI system: x+ = A x + B [qv, 1], p = p0 + C x + D [qv, 1]
+    nx = A.shape[1]
     x = np.empty(nx)
     xn = np.empty(nx)
     k, u_mid, scale, q_max = valve[0], valve[1], valve[2], valve[3]
@@ -50,6 +52,13 @@ def replay(starts, stops, u_in, q_flow, use_tanh, valve, u_out, p_meas, r_exhale
         for i in range(nx):
             x[i] = x0[s, i]
         for t in range(a, b):
+            uo = u_out[t]
+            if uo == 0.0:
+                ph = 0
+            elif uo == 1.0:
+                ph = 1
+            else:
+                return -1.0, -1     # not an on/off limb: the caller takes the general path
             if not use_tanh:
                 qv = q_flow[t]
             elif u_in[t] != u_last:   # a repeated command (e.g. 0 over expiration) has the same flow
@@ -57,20 +66,14 @@ def replay(starts, stops, u_in, q_flow, use_tanh, valve, u_out, p_meas, r_exhale
                 qv = q_last = tanh_flow(u_last, k, u_mid, scale, q_max)
             else:
                 qv = q_last
-            po = p_open0
+            p = p0 + D[ph, 0] * qv + D[ph, 1]
             for i in range(nx):
-                po += C[i] * x[i]
-            g = u_out[t] / r_exhale
-            if g == 0.0:
-                Q = qv
-            else:
-                Q = (qv - g * (po - peep)) / (1.0 + g * D)
-            p_out[t] = po + D * Q
-            dq = Q - q_rest
+                p += C[ph, i] * x[i]
+            p_out[t] = p
             for i in range(nx):
-                acc = Bd[i] * dq
+                acc = B[ph, i, 0] * qv + B[ph, i, 1]
                 for j in range(nx):
-                    acc += Ad[i, j] * x[j]
+                    acc += A[ph, i, j] * x[j]
                 xn[i] = acc
             for i in range(nx):
                 x[i] = xn[i]
@@ -107,6 +110,7 @@ def pid_loop(target, u_out, kp, ki, kd, bias, b_w, alpha, dt, lo, hi, u_min, ff,
     fk, fu, fs, fq = ff_valve[0], ff_valve[1], ff_valve[2], ff_valve[3]
     q_closed = tanh_flow(0.0, k, u_mid, scale, q_max)   # the valve's flow at u = 0 (every expiratory step)
     delayed = delay_n > 0 or delay_f > 0.0
+    a00, b0, c0 = Ad[0, 0], Bd[0], C[0]
     x = np.empty((nx, BLOCK))
     xn = np.empty((nx, BLOCK))
     po = np.empty(BLOCK)
@@ -128,11 +132,12 @@ def pid_loop(target, u_out, kp, ki, kd, bias, b_w, alpha, dt, lo, hi, u_min, ff,
             ok_all[i] = True
             y[i] = peep[n0 + i]
         for t in range(nt):
-            for i in range(m):
-                po[i] = p_open0
-            for j in range(nx):
+            if nx > 1:
                 for i in range(m):
-                    po[i] += C[j] * x[j, i]
+                    po[i] = p_open0
+                for j in range(nx):
+                    for i in range(m):
+                        po[i] += C[j] * x[j, i]
             for i in range(m):
                 n = n0 + i
                 # the controller (PID.step) on the previous sample's measurement
@@ -165,29 +170,35 @@ def pid_loop(target, u_out, kp, ki, kd, bias, b_w, alpha, dt, lo, hi, u_min, ff,
                     qv = q_closed
                 # the actuator (ValveAndLimb) and the exact plant step
                 g = uo * g_max
+                p_o = p_open0 + c0 * x[0, i] if nx == 1 else po[i]
                 if g == 0.0:
                     Q = qv
                 else:
-                    Q = (qv - g * (po[i] - p_ref[n])) / (1.0 + g * D)
-                p = po[i] + D * Q
-                dq[i] = Q - q_rest
-                ok[i] = abs(p) <= limit
-                if not ok[i]:             # diverged: NaN sample, the lung back to rest at its PEEP
+                    Q = (qv - g * (p_o - p_ref[n])) / (1.0 + g * D)
+                p = p_o + D * Q
+                good = abs(p) <= limit
+                if nx == 1:             # the one-state lung's step here, the others' below
+                    x[0, i] = a00 * x[0, i] + b0 * (Q - q_rest) if good else x_rest[n, 0]
+                else:
+                    dq[i] = Q - q_rest
+                    ok[i] = good
+                if not good:             # diverged: NaN sample, the lung back to rest at its PEEP
                     ok_all[i] = False
                     p = np.nan
                 pressure[n, t] = p
                 flow[n, t] = Q
                 u_cmd[n, t] = u
                 y[i] = p
-            for j in range(nx):
-                for i in range(m):
-                    acc = Bd[j] * dq[i]
-                    for l in range(nx):
-                        acc += Ad[j, l] * x[l, i]
-                    xn[j, i] = acc
-            for j in range(nx):
-                for i in range(m):
-                    x[j, i] = xn[j, i] if ok[i] else x_rest[n0 + i, j]
+            if nx > 1:
+                for j in range(nx):
+                    for i in range(m):
+                        acc = Bd[j] * dq[i]
+                        for l in range(nx):
+                            acc += Ad[j, l] * x[l, i]
+                        xn[j, i] = acc
+                for j in range(nx):
+                    for i in range(m):
+                        x[j, i] = xn[j, i] if ok[i] else x_rest[n0 + i, j]
             if delayed:
                 i0 = max(t - delay_n, 0)
                 i1 = max(t - delay_n - 1, 0)

@@ -36,6 +36,7 @@ import numpy as np
 from ventctl.physics.valve import TanhValve, flow_sequence
 from ventctl.sim.actuator import ValveAndLimb
 from ventctl.sim.delay import delay_split
+from ventctl.sim.plant import command_phase_systems
 
 #: batches of at least this many samples (loops x steps) take the compiled path even when numba is not
 #: loaded yet; smaller ones only once it is: importing numba and loading the cached kernels takes
@@ -69,35 +70,46 @@ def _exact_held(plant) -> bool:
     return plant.backend == "exact" and plant.exhalation == "held" and not plant.improper
 
 
-def command_replay(plant, valve, u_in, u_out, p_meas, starts, stops, peep: float, r_exhale: float):
+def _affine_states(lung, p, Q) -> np.ndarray:
+    """``lung.state_at_output(p, Q)`` (n, nx) of a linear lung, from its values at three points (the map
+    is affine in p and Q there): no per-sample model evaluation."""
+    pts = np.asarray(lung.state_at_output(np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0])), dtype=float)
+    pts = pts.reshape(3, -1)
+    return pts[0] + np.multiply.outer(p, pts[1] - pts[0]) + np.multiply.outer(Q, pts[2] - pts[0])
+
+
+def command_replay(lung, dt: float, valve, u_in, u_out, p_meas, starts, stops, peep: float, r_exhale: float):
     """The command-driven replay of a flat record, segment by segment (each segment starts in the state
     that reads its first measured pressure, as :func:`ventctl.sim.openloop.command_driven_batch`).
 
-    ``plant``: the :class:`~ventctl.sim.plant.SampledPlant` of the replay (``ValveAndLimb(None,
-    r_exhale, peep)``); ``u_in`` (%), ``u_out`` (0/1), ``p_meas`` (cmH2O): (n,); ``starts``,
-    ``stops``: segment bounds (the breaths, or the whole record). Returns ``(pressure (n,) cmH2O,
-    per-segment sums of |measured - simulated| (cmH2O), inspiratory sum, inspiratory samples)``, or
-    ``None`` (not this path's case, or too small to pay).
+    ``lung``: linear and proper, in the held convention (the caller checks); run as its two phase
+    systems (:func:`~ventctl.sim.plant.command_phase_systems`: :class:`~ventctl.sim.plant.SampledPlant`'s
+    exact step with the limb of resistance ``r_exhale`` (cmH2O/(L/s)) closed and open, the vent
+    pressure ``peep`` (cmH2O) as a constant input); ``dt`` s; ``u_in`` (%), ``u_out`` (0/1), ``p_meas``
+    (cmH2O): (n,); ``starts``, ``stops``: segment bounds (the breaths, or the whole record). Returns
+    ``(pressure (n,) cmH2O, per-segment sums of |measured - simulated| (cmH2O), inspiratory sum,
+    inspiratory samples)``, or ``None`` (a ``u_out`` other than 0/1, or too small to pay).
     """
     n = len(u_in)
-    if not (_exact_held(plant) and worth_compiling(n)):
+    if not worth_compiling(n):
         return None
-    lung, dt = plant.lung, plant.dt
     u_in, u_out = _arr(u_in), _arr(u_out)
     tanh = type(valve) is TanhValve
     q_flow = np.empty(0) if tanh else _arr(flow_sequence(valve, u_in, dt))
     starts, stops = _arr(starts, np.int64), _arr(stops, np.int64)
     p_start = np.asarray(p_meas, dtype=float)[starts]
     q0 = valve.flow(u_in[starts]) if tanh else q_flow[starts]
-    x0 = plant.from_lung_states(lung.state_at_output(p_start, q0 - u_out[starts] * (p_start - peep) / r_exhale))
-    c = plant.exact_coefficients()
+    x0 = _affine_states(lung, p_start, q0 - u_out[starts] * (p_start - peep) / r_exhale)
+    systems = command_phase_systems(lung, dt, peep, r_exhale, "held")
+    A, B, C, D = (_arr(np.stack([np.asarray(getattr(s, m), dtype=float) for s in systems])) for m in "ABCD")
     d_n, d_f = delay_split(lung.delay, dt)
     p = np.empty(n)
     seg_err = np.empty(len(starts))
     e_insp, n_insp = _kernels().replay(
-        starts, stops, u_in, q_flow, tanh, _valve_params(valve if tanh else TanhValve()), u_out,
-        _arr(p_meas), float(r_exhale), float(peep), _arr(x0.reshape(len(starts), -1)),
-        c["Ad"], c["Bd"], c["C"], c["D"], c["p_open0"], c["q_rest"], d_n, d_f, p, seg_err)
+        starts, stops, u_in, q_flow, tanh, _valve_params(valve if tanh else TanhValve()), u_out, _arr(p_meas),
+        _arr(x0.reshape(len(starts), -1)), A, B, _arr(C[:, 0, :]), _arr(D[:, 0, :]), float(lung.P0), d_n, d_f, p, seg_err)
+    if n_insp < 0:
+        return None
     return p, seg_err, float(e_insp), int(n_insp)
 
 

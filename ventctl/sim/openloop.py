@@ -20,7 +20,9 @@ sample timing, see :mod:`ventctl.sim.plant`):
   flow), or at every RK4 stage when the exhalation is faster than the sampling
   (``exhalation="continuous"``, chosen automatically, e.g. with a circuit compliance).
 
-A ``sensor_delay`` shifts the simulated measurement (the delay line, :mod:`ventctl.sim.delay`).
+A linear proper lung in the held convention runs the command-driven replay compiled when the record is
+large (:mod:`ventctl.sim.compiled`: breath by breath on the flat record, scored in the same pass; the
+same step, the same result). A ``sensor_delay`` shifts the simulated measurement (the delay line, :mod:`ventctl.sim.delay`).
 Each breath starts at its measured initial pressure (the thesis's per-breath reset; in the state that
 reads that pressure at the first sample's flow, :meth:`LungModel.state_at_output`), unless
 ``reset="none"`` runs the record as one continuous trajectory. Valve state (hysteresis, dynamics,
@@ -40,6 +42,7 @@ from ventctl.physics.lung import LungModel, flow_derivative
 from ventctl.physics.valve import TanhValve, flow_sequence
 from ventctl.replay import Replay
 from ventctl.sim.actuator import R_EXHALE_DEFAULT, FlowSource, ValveAndLimb
+from ventctl.sim import compiled
 from ventctl.sim.delay import shift_delay
 # the plant's conventions, importable from here as before
 from ventctl.sim.plant import (HELD_MIN_TAU_SAMPLES, SampledPlant, command_phase_systems,  # noqa: F401
@@ -100,6 +103,17 @@ class OpenLoopResult:
                                         sysname="open_loop", squeeze=False)
 
 
+def breath_segments(replay: Replay, reset: str = "breath") -> tuple[np.ndarray, np.ndarray]:
+    """``(starts, stops)``: sample ranges of the replay's breaths (``reset="breath"``), or of the whole
+    record as one segment (``reset="none"``)."""
+    if reset == "none":
+        return np.zeros(1, int), np.full(1, len(replay))
+    if reset != "breath":
+        raise ValueError(f"reset must be 'breath' or 'none', not {reset!r}")
+    starts = replay.breath_starts()
+    return starts, np.append(starts[1:], len(replay))
+
+
 def batch_breaths(replay: Replay, reset: str = "breath") -> tuple[np.ndarray, np.ndarray]:
     """Index arrays that lay a replay out as a padded (n_breaths, n_steps) batch.
 
@@ -110,10 +124,7 @@ def batch_breaths(replay: Replay, reset: str = "breath") -> tuple[np.ndarray, np
     if reset == "none":
         n = len(replay)
         return np.arange(n)[None, :], np.ones((1, n), bool)
-    if reset != "breath":
-        raise ValueError(f"reset must be 'breath' or 'none', not {reset!r}")
-    starts = replay.breath_starts()
-    stops = np.append(starts[1:], len(replay))
+    starts, stops = breath_segments(replay, reset)
     lengths = stops - starts
     steps = np.arange(lengths.max())
     valid = steps[None, :] < lengths[:, None]
@@ -235,8 +246,37 @@ def simulate_command_driven(lung, replay: Replay, valve=None, r_exhale: float = 
     valve = valve or TanhValve()
     peep = replay.peep() if peep is None else peep
     u_out = replay.u_out if replay.u_out is not None else (~replay.inspiration()).astype(float)
+    inputs = {"u_in": replay.u_in, "u_out": u_out}
+    fast = _compiled_command(lung, replay, valve, u_out, peep, r_exhale, reset, method, exhalation, inputs)
+    if fast is not None:
+        return fast
     idx, valid = batch_breaths(replay, reset)
     qv = flow_sequence(valve, replay.u_in, replay.dt)[idx]
     y = command_driven_batch(lung, qv, u_out[idx], replay.pressure[idx[:, 0]], replay.dt, peep,
                              r_exhale, method, exhalation=exhalation)
-    return _score(replay, y, idx, valid, "command", {"u_in": replay.u_in, "u_out": u_out})
+    return _score(replay, y, idx, valid, "command", inputs)
+
+
+def _compiled_command(lung, replay, valve, u_out, peep, r_exhale, reset, method, exhalation, inputs):
+    """The command-driven replay on the compiled path (:func:`ventctl.sim.compiled.command_replay`:
+    breaths on the flat record, scored in the same pass), or None when that path does not apply."""
+    if not (compiled.worth_compiling(len(replay)) and _method(method) != "rk4" and lung.is_linear
+            and not lung.equations.improper):
+        return None
+    if exhalation == "auto":
+        exhalation = exhalation_convention(lung, replay.dt, r_exhale)
+    if exhalation != "held":
+        return None
+    starts, stops = breath_segments(replay, reset)
+    out = compiled.command_replay(lung, replay.dt, valve, replay.u_in, u_out, replay.pressure, starts, stops, peep, r_exhale)
+    if out is None:
+        return None
+    p, seg_err, e_insp, n_insp = out
+    if reset != "breath":   # the errors per breath, not per segment
+        e = prediction_errors(replay, p)
+        mae, mae_insp, breath_mae = e["mae"], e["mae_inspiration"], e["breath_mae"]
+    else:
+        mae, mae_insp = float(seg_err.sum() / len(p)), (e_insp / n_insp if n_insp else float("nan"))
+        breath_mae = seg_err / (stops - starts)
+    return OpenLoopResult(pressure=p, mode="command", mae=mae, mae_inspiration=mae_insp, breath_mae=breath_mae,
+                          time=replay.time, measured=replay.pressure, inputs=inputs)
