@@ -10,9 +10,11 @@ Contenders (all produce the same pressure, flow and command trajectories, checke
 - **ventctl, numpy path**: the same driver with the compiled path off (one array update per step);
 - **numba, time-major** (the peer of issue 17): a fused numba loop written the way a user would, outer
   loop over time, inner over the loops, on time-major arrays;
-- **numba, loop-major** (the floor): the same fused loop, outer over the loops, no PID derivative,
-  divergence bookkeeping or general lung: the least work that gives these trajectories;
-- **plain scalar Python loop**: floats and ``math.tanh``, timed on a subset of candidates and scaled.
+- **numba, loop-major**: the same fused loop with the outer loop over the loops (each loop's steps
+  are then one chain of dependent operations);
+- **plain scalar Python loop**: floats and ``math.tanh``, timed on a subset of candidates and scaled;
+- **floor**: one pass that reads the target and phase arrays and writes the three output arrays
+  (``np.add``/``np.copyto``): the memory traffic any batched closed loop needs.
 
 Targets: < 2 s (issue 5); ventctl >= 1.0x the numba time-major loop (issue 17). The numba
 contenders and ventctl's kernels are compiled before timing; the cold compile time of ventctl's
@@ -50,6 +52,7 @@ SCALAR_SUBSET = 20
 #: interleaved rounds
 ROUNDS = 7
 ROOT = Path(__file__).resolve().parent.parent
+FLOOR = "floor (2 input arrays -> 3 output arrays, numpy copies)"
 
 
 def _problem(n_candidates: int, n_breaths: int, seed: int = 0):
@@ -211,9 +214,17 @@ def run(quick: bool = False) -> list[Result]:
         loop_major(kp_l, ki_l, tg, uo, *consts, *out)
         return out
 
+    def floor():
+        out = [np.empty(shape) for _ in range(3)]
+        np.add(tg, uo, out=out[0])
+        np.copyto(out[1], tg)
+        np.copyto(out[2], uo)
+        return out
+
     contenders = {"ventctl": lambda: ventctl_loop(lung, kp, ki, tg, uo, n_breaths),
                   "ventctl numpy path": lambda: ventctl_numpy(lung, kp, ki, tg, uo, n_breaths),
-                  "numba time-major loop": numba_time_major, "numba loop-major loop (floor)": numba_loop_major}
+                  "numba time-major loop": numba_time_major, "numba loop-major loop": numba_loop_major,
+                  FLOOR: floor}
     c = compare(contenders, rounds=2 if quick else ROUNDS)
     m = min(SCALAR_SUBSET, n_cand) if not quick else 2
     t0 = time.perf_counter()
@@ -225,18 +236,18 @@ def run(quick: bool = False) -> list[Result]:
     tm, lm = numba_time_major(), numba_loop_major()
     diff = {"ventctl numpy path": float(max(np.nanmax(np.abs(getattr(ref, k) - getattr(npy, k))) for k in ("pressure", "flow", "u_in"))),
             "numba time-major loop": float(max(np.nanmax(np.abs(a - b)) for a, b in zip((ref.pressure, ref.flow, ref.u_in), tm))),
-            "numba loop-major loop (floor)": float(max(np.nanmax(np.abs(a - b)) for a, b in zip((ref.pressure, ref.flow, ref.u_in), lm))),
+            "numba loop-major loop": float(max(np.nanmax(np.abs(a - b)) for a, b in zip((ref.pressure, ref.flow, ref.u_in), lm))),
             "plain scalar loop": float(np.nanmax(np.abs(ref.pressure[:m * n_breaths] - p_scalar)))}
     s = c["contenders"]
-    me, peer, floor, npy_s = (s[k] for k in ("ventctl", "numba time-major loop", "numba loop-major loop (floor)",
-                                              "ventctl numpy path"))
+    me, peer, lm_s, floor_s, npy_s = (s[k] for k in ("ventctl", "numba time-major loop", "numba loop-major loop",
+                                                     FLOOR, "ventctl numpy path"))
     steps = n_cand * n_breaths * N_STEPS
     extra = {"steps": steps, "rounds": c["rounds"], "load_average": c["load_average"],
              "contenders": {k: {"min_s": v["min_s"], "median_s": v["median_s"], "peak_mem_mb": v["peak_mem_mb"],
                                 "steps_per_s_median": steps / v["median_s"]} for k, v in s.items()},
              "plain_scalar_loop_s_scaled": t_scalar, "scalar_loop_subset_candidates": m,
-             "max_abs_diff_vs_ventctl": diff, "floor": "numba loop-major loop (floor)",
-             "floor_over_ventctl_median": floor["median_s"] / me["median_s"],
+             "max_abs_diff_vs_ventctl": diff, "floor": FLOOR,
+             "ventctl_over_floor_median": me["median_s"] / floor_s["median_s"],
              "stable_fraction": float(ref.stable.mean())}
     if not quick:
         extra["cold_compile"] = cold_compile_s()
@@ -250,8 +261,10 @@ def run(quick: bool = False) -> list[Result]:
                met=None if quick else ratio >= 1.0, baseline=peer["median_s"],
                baseline_name="numba time-major fused loop, same run", ratio=ratio, peak_mem_mb=me["peak_mem_mb"],
                extra=extra),
-        Result("PID search vs numba loop-major loop (floor)", t_med, "s", target="(floor)", baseline=floor["median_s"],
-               baseline_name="numba loop-major minimal loop", ratio=floor["median_s"] / me["median_s"]),
+        Result("PID search vs numba loop-major loop", t_med, "s", target="(peer)", baseline=lm_s["median_s"],
+               baseline_name="numba loop-major fused loop, same run", ratio=lm_s["median_s"] / t_med),
+        Result("PID search vs floor", t_med, "s", target="(floor)", baseline=floor_s["median_s"],
+               baseline_name=FLOOR, ratio=floor_s["median_s"] / t_med),
         Result("PID search vs ventctl's numpy path", t_med, "s", target="(own numpy path)", baseline=npy_s["median_s"],
                baseline_name="simulate_closed_loop, compiled path off", ratio=npy_s["median_s"] / t_med),
         Result("PID search vs plain scalar Python loop", t_med, "s", target="(per-step baseline)", baseline=t_scalar,

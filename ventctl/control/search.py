@@ -1,8 +1,10 @@
 """Search tuning: many PID candidates at once on the nonlinear plant (tanh valve + lung).
 
 Every candidate runs the same set of target breaths; candidates x breaths form one flat batch of
-:func:`~ventctl.sim.closed_loop.simulate_closed_loop` (one array update per time step for all of
-them), scored per breath by :mod:`ventctl.metrics` and averaged per candidate.
+:func:`~ventctl.sim.closed_loop.simulate_closed_loop` (the one closed-loop driver; for a batch this
+large, a PID on the linear lung behind the tanh valve, its compiled loop
+:func:`ventctl.sim.compiled.pid_closed_loop`, the same steps fused per block of loops), scored per
+breath by :mod:`ventctl.metrics` and averaged per candidate.
 
 - :func:`grid_search`: the thesis's grid, P, I in [0, 10] with D = 0 (the thesis's I was an
   exponential average; ours is a true integral, so here ``kp`` is in %/cmH2O and ``ki`` in

@@ -21,17 +21,17 @@ def tanh_flow(u, k, u_mid, scale, q_max):
 
 
 @numba.njit(cache=True, error_model="numpy")
-def tanh_inverse(q, k, u_mid, scale, q_max):
-    # TanhValve.inverse
+def tanh_inverse(q, k, u_mid, scale, q_max, u_lo, u_hi):
+    # TanhValve.inverse, the command clipped to [u_lo, u_hi] %
     q = min(max(q, 1e-12), q_max) if q == q else q
     a = q / scale - 1.0
     if a == a:
         a = min(max(a, -1.0 + 1e-15), 1.0 - 1e-15)
     u = u_mid + np.arctanh(a) / k
-    if u < 0.0:
-        return 0.0
-    if u > 100.0:
-        return 100.0
+    if u < u_lo:
+        return u_lo
+    if u > u_hi:
+        return u_hi
     return u
 
 
@@ -47,10 +47,12 @@ def replay(starts, stops, u_in, q_flow, use_tanh, valve, u_out, p_meas, x0, A, B
     n_insp = 0
     u_last = np.nan
     q_last = np.nan
+    delayed = delay_n > 0 or delay_f > 0.0
     for s in range(starts.shape[0]):
         a, b = starts[s], stops[s]
         for i in range(nx):
             x[i] = x0[s, i]
+        e_seg = 0.0
         for t in range(a, b):
             uo = u_out[t]
             if uo == 0.0:
@@ -67,30 +69,39 @@ def replay(starts, stops, u_in, q_flow, use_tanh, valve, u_out, p_meas, x0, A, B
             else:
                 qv = q_last
             p = p0 + D[ph, 0] * qv + D[ph, 1]
-            for i in range(nx):
-                p += C[ph, i] * x[i]
+            if nx == 1:
+                p += C[ph, 0] * x[0]
+                x[0] = B[ph, 0, 0] * qv + B[ph, 0, 1] + A[ph, 0, 0] * x[0]
+            else:
+                for i in range(nx):
+                    p += C[ph, i] * x[i]
+                for i in range(nx):
+                    acc = B[ph, i, 0] * qv + B[ph, i, 1]
+                    for j in range(nx):
+                        acc += A[ph, i, j] * x[j]
+                    xn[i] = acc
+                for i in range(nx):
+                    x[i] = xn[i]
             p_out[t] = p
-            for i in range(nx):
-                acc = B[ph, i, 0] * qv + B[ph, i, 1]
-                for j in range(nx):
-                    acc += A[ph, i, j] * x[j]
-                xn[i] = acc
-            for i in range(nx):
-                x[i] = xn[i]
-        if delay_n > 0 or delay_f > 0.0:   # the delay line within the breath, first sample held
+            if not delayed:              # scored in the same pass
+                e = abs(p_meas[t] - p)
+                e_seg += e
+                if ph == 0:
+                    err_insp += e
+                    n_insp += 1
+        if delayed:   # the delay line within the breath (first sample held), then the scores
             for t in range(b - 1, a - 1, -1):
                 i0 = max(t - delay_n, a)
                 if delay_f == 0.0:
                     p_out[t] = p_out[i0]
                 else:
                     p_out[t] = (1.0 - delay_f) * p_out[i0] + delay_f * p_out[max(t - delay_n - 1, a)]
-        e_seg = 0.0
-        for t in range(a, b):
-            e = abs(p_meas[t] - p_out[t])
-            e_seg += e
-            if u_out[t] < 0.5:
-                err_insp += e
-                n_insp += 1
+            for t in range(a, b):
+                e = abs(p_meas[t] - p_out[t])
+                e_seg += e
+                if u_out[t] < 0.5:
+                    err_insp += e
+                    n_insp += 1
         seg_err[s] = e_seg
     return err_insp, n_insp
 
@@ -107,7 +118,7 @@ def pid_loop(target, u_out, kp, ki, kd, bias, b_w, alpha, dt, lo, hi, u_min, ff,
     nb, nt = target.shape
     nx = Ad.shape[0]
     k, u_mid, scale, q_max = valve[0], valve[1], valve[2], valve[3]
-    fk, fu, fs, fq = ff_valve[0], ff_valve[1], ff_valve[2], ff_valve[3]
+    fk, fu, fs, fq, f_lo, f_hi = ff_valve[0], ff_valve[1], ff_valve[2], ff_valve[3], ff_valve[4], ff_valve[5]
     q_closed = tanh_flow(0.0, k, u_mid, scale, q_max)   # the valve's flow at u = 0 (every expiratory step)
     delayed = delay_n > 0 or delay_f > 0.0
     a00, b0, c0 = Ad[0, 0], Bd[0], C[0]
@@ -158,7 +169,7 @@ def pid_loop(target, u_out, kp, ki, kd, bias, b_w, alpha, dt, lo, hi, u_min, ff,
                     if not ((u_raw >= hi and e > 0) or (u_raw <= lo and e < 0)):
                         integral[i] = integral[i] + ki[n] * dt * e
                     if ff:
-                        u = tanh_inverse(u, fk, fu, fs, fq) if u > 0.0 else u_min
+                        u = tanh_inverse(u, fk, fu, fs, fq, f_lo, f_hi) if u > 0.0 else u_min
                     y_f[i] = y_f_new
                     fresh[i] = False
                     qv = tanh_flow(u, k, u_mid, scale, q_max) if u != 0.0 else q_closed

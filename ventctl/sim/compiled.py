@@ -33,7 +33,7 @@ import sys
 
 import numpy as np
 
-from ventctl.physics.valve import TanhValve, flow_sequence
+from ventctl.physics.valve import U_MAX_PCT, U_MIN_PCT, TanhValve, flow_sequence
 from ventctl.sim.actuator import ValveAndLimb
 from ventctl.sim.delay import delay_split
 from ventctl.sim.plant import command_phase_systems
@@ -63,7 +63,8 @@ def _arr(a, dtype=float) -> np.ndarray:
 
 
 def _valve_params(valve: TanhValve) -> np.ndarray:
-    return np.array([valve.k, valve.u_mid, valve.scale, valve.q_max], dtype=float)
+    """The tanh valve's curve (1/%, %, L/s, L/s) and its inverse's command range (%)."""
+    return np.array([valve.k, valve.u_mid, valve.scale, valve.q_max, U_MIN_PCT, U_MAX_PCT], dtype=float)
 
 
 def _exact_held(plant) -> bool:
