@@ -28,11 +28,12 @@ from __future__ import annotations
 
 import math
 import time
+from pathlib import Path
 
 import numpy as np
 
 from bench.common import Result
-from bench.interleave import compare
+from bench.interleave import compare, first_call
 from ventctl.physics.lung import SingleCompartment
 from ventctl.physics.valve import TanhValve
 from ventctl.replay import Replay, ReplayMeta
@@ -115,6 +116,19 @@ def _numba_loop():
     return loop
 
 
+def first_calls() -> dict:
+    """ventctl's compiled replay, first call in a fresh process after the numpy path has run once
+    (python-control, CasADi loaded): cold (an empty numba cache: compile) and with the on-disk cache (load)."""
+    setup = ("from bench.bench_openloop import make_replay\nfrom ventctl.physics.lung import SingleCompartment\n"
+             "from ventctl.sim.openloop import simulate_command_driven\nreplay = make_replay(100)\n"
+             "lung = SingleCompartment(R=20, C=20, P0=5.0)\nimport ventctl.sim.compiled as vc\n"
+             "keep = vc.worth_compiling\nvc.worth_compiling = lambda n: False\n"
+             "simulate_command_driven(lung, replay)\nvc.worth_compiling = keep")
+    call = "simulate_command_driven(lung, replay)"
+    root = Path(__file__).resolve().parent.parent
+    return {"cold_no_cache": first_call(setup, call, False, root), "with_cache": first_call(setup, call, True, root)}
+
+
 def run(quick: bool = False) -> list[Result]:
     lung, valve = SingleCompartment(R=20, C=20, P0=PEEP), TanhValve()
     n_breaths = 750 if quick else 75_000
@@ -164,6 +178,7 @@ def run(quick: bool = False) -> list[Result]:
              "plain_scalar_loop_steps_per_s": scalar_rate, "scalar_subset_steps": len(sub),
              "max_abs_diff_vs_ventctl_cmH2O": diff, "floor": "floor (read 2 arrays, write 1)",
              "ventctl_vs_floor": me["median_s"] / s["floor (read 2 arrays, write 1)"]["median_s"],
+             "first_call": None if quick else first_calls(),
              "note": "ventctl's figure includes the scoring (MAE, inspiratory MAE, per-breath MAE); the peers "
                      "compute the pressure only"}
     r_lf = rate["ventctl"] / rate["lfilter per phase"]

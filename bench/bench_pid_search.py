@@ -17,23 +17,20 @@ Contenders (all produce the same pressure, flow and command trajectories, checke
   (``np.add``/``np.copyto``): the memory traffic any batched closed loop needs.
 
 Targets: < 2 s (issue 5); ventctl >= 1.0x the numba time-major loop (issue 17). The numba
-contenders and ventctl's kernels are compiled before timing; the cold compile time of ventctl's
-kernel (numba cache off, a fresh process) is reported in ``extra``.
+contenders and ventctl's kernels are compiled before timing; the first call of ventctl's compiled
+loop in a fresh process, cold (an empty numba cache: compile) and cached, is reported in ``extra``.
 """
 
 from __future__ import annotations
 
 import math
-import os
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
 from bench.common import Result
-from bench.interleave import compare
+from bench.interleave import compare, first_call
 from ventctl.control.pid import PID
 from ventctl.physics.lung import SingleCompartment
 from ventctl.physics.valve import TanhValve
@@ -173,23 +170,15 @@ def scalar_loop(kp, ki, tg, uo, nb: int, valve: TanhValve, R=R_LUNG, C=C_LUNG / 
     return np.array(out)
 
 
-def cold_compile_s() -> dict:
-    """First call of ventctl's compiled closed loop in a fresh process with numba's cache off: the
-    import of numba and the compile (what a first-ever run pays; later runs load the cache)."""
-    code = ("import time; t0 = time.perf_counter(); import numba; t1 = time.perf_counter();"
-            "import numpy as np; from ventctl.sim import compiled as vc; vc.MIN_COMPILED_SAMPLES = 0;"
-            "from bench.bench_pid_search import _problem, ventctl_loop; from ventctl.physics.lung import SingleCompartment;"
-            "from ventctl.sim.waveform import target_batch; kp, ki, pips = _problem(2, 2);"
-            "tg, uo = target_batch(5.0, np.tile(pips, 2), 1.0, 0.0, 100, 0.03); lung = SingleCompartment(20.0, 20.0, P0=5.0);"
-            "t2 = time.perf_counter(); ventctl_loop(lung, kp, ki, tg, uo, 2); t3 = time.perf_counter();"
-            "ventctl_loop(lung, kp, ki, tg, uo, 2); t4 = time.perf_counter();"
-            "print(t1 - t0, t3 - t2, t4 - t3)")
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "NUMBA_DISABLE_CACHE": "1"}
-    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600, cwd=ROOT, env=env)
-    if p.returncode != 0:
-        return {"error": p.stderr.strip().splitlines()[-1:]}
-    imp, first, second = (float(v) for v in p.stdout.split())
-    return {"numba_import_s": imp, "first_call_compile_s": first, "second_call_s": second}
+def first_calls() -> dict:
+    """ventctl's compiled closed loop, first call in a fresh process after the numpy path has run once
+    (python-control, CasADi loaded): cold (an empty numba cache: compile) and with the on-disk cache (load)."""
+    setup = ("import numpy as np\nfrom bench.bench_pid_search import _problem, ventctl_loop, ventctl_numpy\n"
+             "from ventctl.physics.lung import SingleCompartment\nfrom ventctl.sim.waveform import target_batch\n"
+             "kp, ki, pips = _problem(2, 2)\ntg, uo = target_batch(5.0, np.tile(pips, 2), 1.0, 0.0, 100, 0.03)\n"
+             "lung = SingleCompartment(20.0, 20.0, P0=5.0)\nventctl_numpy(lung, kp, ki, tg, uo, 2)")
+    call = "ventctl_loop(lung, kp, ki, tg, uo, 2)"
+    return {"cold_no_cache": first_call(setup, call, False, ROOT), "with_cache": first_call(setup, call, True, ROOT)}
 
 
 def run(quick: bool = False) -> list[Result]:
@@ -250,7 +239,7 @@ def run(quick: bool = False) -> list[Result]:
              "ventctl_over_floor_median": me["median_s"] / floor_s["median_s"],
              "stable_fraction": float(ref.stable.mean())}
     if not quick:
-        extra["cold_compile"] = cold_compile_s()
+        extra["first_call"] = first_calls()
     ratio = peer["median_s"] / me["median_s"]
     t_med = me["median_s"]
     return [

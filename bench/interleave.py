@@ -35,3 +35,28 @@ def compare(contenders: dict, rounds: int, warmup: int = 1, memory: bool = True)
         out[name] = {"min_s": min(ts), "median_s": statistics.median(ts), "times_s": ts,
                      "peak_mem_mb": peak_memory_mb(contenders[name]) if memory else None}
     return {"contenders": out, "rounds": rounds, "load_average": [list(load0), list(load1)]}
+
+
+def first_call(setup: str, call: str, cache: bool, root) -> dict:
+    """A compiled path's first call in a fresh process: ``setup`` (untimed statements), then ``call``
+    timed twice. ``cache=False``: an empty numba cache directory (``NUMBA_CACHE_DIR``), so the first call
+    compiles (what a first-ever run pays); ``cache=True``: the cache as left by earlier runs (what every
+    later process pays). Returns ``{"numba_import_s", "first_call_s", "second_call_s"}`` (or
+    ``{"error": ...}``)."""
+    import subprocess
+    import sys
+    import tempfile
+
+    code = (f"import time\nt0 = time.perf_counter()\nimport numba\nt1 = time.perf_counter()\n{setup}\n"
+            f"t2 = time.perf_counter()\n{call}\nt3 = time.perf_counter()\n{call}\nt4 = time.perf_counter()\n"
+            f"print(t1 - t0, t3 - t2, t4 - t3)")
+    env = {**os.environ, "PYTHONPATH": str(root)}
+    with tempfile.TemporaryDirectory() as empty:
+        if not cache:
+            env["NUMBA_CACHE_DIR"] = empty
+        p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600, cwd=root,
+                           env=env)
+    if p.returncode != 0:
+        return {"error": p.stderr.strip().splitlines()[-1:]}
+    imp, first, second = (float(v) for v in p.stdout.split()[-3:])
+    return {"numba_import_s": imp, "first_call_s": first, "second_call_s": second}

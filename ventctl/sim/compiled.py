@@ -39,9 +39,10 @@ from ventctl.sim.delay import delay_split
 from ventctl.sim.plant import command_phase_systems
 
 #: batches of at least this many samples (loops x steps) take the compiled path even when numba is not
-#: loaded yet; smaller ones only once it is: importing numba and loading the cached kernels takes
-#: ~0.3-0.6 s, what the numpy path (5-10 Msamples/s) needs for a few million samples
-MIN_COMPILED_SAMPLES = 2_000_000
+#: loaded yet; smaller ones only once it is. A process's first compiled call pays numba's import and the
+#: load of the cached kernel (measured 0.65-0.85 s + 0.7-0.8 s at load average ~18 on 2 cores,
+#: bench/results.json "first_call"), what the numpy path (2.6-4.6 Msamples/s there) needs for ~4-7 M samples
+MIN_COMPILED_SAMPLES = 5_000_000
 
 
 def worth_compiling(n_samples: int) -> bool:
