@@ -223,9 +223,13 @@ def run(quick: bool = False) -> list[Result]:
     ref = ventctl_loop(lung, kp, ki, tg, uo, n_breaths)
     npy = ventctl_numpy(lung, kp, ki, tg, uo, n_breaths)
     tm, lm = numba_time_major(), numba_loop_major()
-    diff = {"ventctl numpy path": float(max(np.nanmax(np.abs(getattr(ref, k) - getattr(npy, k))) for k in ("pressure", "flow", "u_in"))),
-            "numba time-major loop": float(max(np.nanmax(np.abs(a - b)) for a, b in zip((ref.pressure, ref.flow, ref.u_in), tm))),
-            "numba loop-major loop": float(max(np.nanmax(np.abs(a - b)) for a, b in zip((ref.pressure, ref.flow, ref.u_in), lm))),
+    mine = (ref.pressure, ref.flow, ref.u_in)
+
+    def worst(other):
+        return float(max(np.nanmax(np.abs(a - b)) for a, b in zip(mine, other)))
+
+    diff = {"ventctl numpy path": worst((npy.pressure, npy.flow, npy.u_in)), "numba time-major loop": worst(tm),
+            "numba loop-major loop": worst(lm),
             "plain scalar loop": float(np.nanmax(np.abs(ref.pressure[:m * n_breaths] - p_scalar)))}
     s = c["contenders"]
     me, peer, lm_s, floor_s, npy_s = (s[k] for k in ("ventctl", "numba time-major loop", "numba loop-major loop",

@@ -1,7 +1,8 @@
 """numba kernels of :mod:`ventctl.sim.compiled` (imported only by it, on the first compiled call).
 
 Each is the numpy path's step written out per sample (see :mod:`ventctl.sim.compiled` for what they
-implement and where their coefficients come from); ``cache=True``: compiled once, then loaded from disk.
+implement and where their coefficients come from); ``cache=True``: compiled once, then loaded from disk;
+``error_model="numpy"``: a division by zero gives inf/NaN as in numpy.
 """
 
 import numba

@@ -6,11 +6,14 @@ coefficient taken from the existing classes -- the lung's exact discretisation f
 ``control.c2d`` of the lung's own Jacobians), the valve curve from
 :class:`~ventctl.physics.valve.TanhValve`'s fields, the exhale limb from
 :class:`~ventctl.sim.actuator.ValveAndLimb`, the delay from :func:`~ventctl.sim.delay.delay_split`, the
-control law from :class:`~ventctl.control.pid.PID`'s fields. Each sample runs the numpy path's
-operations in the same order (the sample timing of :mod:`ventctl.sim.plant`); the kernels
-(:mod:`ventctl.sim._kernels`, numba) only fuse them into one pass per breath or per loop, without
-batch-wide temporaries. ``tests/test_compiled_*.py`` check both against the numpy path and
-python-control to 1e-9.
+control law from :class:`~ventctl.control.pid.PID`'s fields. Each sample is the numpy path's step
+with the sample timing of :mod:`ventctl.sim.plant`; the kernels (:mod:`ventctl.sim._kernels`, numba)
+fuse the steps into one pass per breath or per block of loops, without batch-wide temporaries. Two
+rewritings change only the rounding: the replay steps the two exact phase systems
+(:func:`~ventctl.sim.plant.command_phase_systems`, the exhale limb's vent pressure a constant input),
+and the tanh valve's curve is evaluated as ``2 scale / (1 + exp(-2 k (u - u_mid)))`` (= ``scale
+(tanh(k (u - u_mid)) + 1)``). ``tests/test_compiled_*.py`` check both paths against the numpy path and
+python-control's ``forced_response`` to 1e-9.
 
 - :func:`command_replay` (used by :func:`ventctl.sim.openloop.simulate_command_driven`): a linear
   proper lung in the held convention, any valve (the tanh valve is evaluated in the kernel; any other
@@ -109,7 +112,8 @@ def command_replay(lung, dt: float, valve, u_in, u_out, p_meas, starts, stops, p
     seg_err = np.empty(len(starts))
     e_insp, n_insp = _kernels().replay(
         starts, stops, u_in, q_flow, tanh, _valve_params(valve if tanh else TanhValve()), u_out, _arr(p_meas),
-        _arr(x0.reshape(len(starts), -1)), A, B, _arr(C[:, 0, :]), _arr(D[:, 0, :]), float(lung.P0), d_n, d_f, p, seg_err)
+        _arr(x0.reshape(len(starts), -1)), A, B, _arr(C[:, 0, :]), _arr(D[:, 0, :]), float(lung.P0), d_n, d_f,
+        p, seg_err)
     if n_insp < 0:
         return None
     return p, seg_err, float(e_insp), int(n_insp)

@@ -21,8 +21,9 @@ sample timing, see :mod:`ventctl.sim.plant`):
   (``exhalation="continuous"``, chosen automatically, e.g. with a circuit compliance).
 
 A linear proper lung in the held convention runs the command-driven replay compiled when the record is
-large (:mod:`ventctl.sim.compiled`: breath by breath on the flat record, scored in the same pass; the
-same step, the same result). A ``sensor_delay`` shifts the simulated measurement (the delay line, :mod:`ventctl.sim.delay`).
+large (:mod:`ventctl.sim.compiled`: the same step, breath by breath on the flat record, scored in the
+same pass; equal to the batch path to rounding). A ``sensor_delay`` shifts the simulated measurement
+(the delay line, :mod:`ventctl.sim.delay`).
 Each breath starts at its measured initial pressure (the thesis's per-breath reset; in the state that
 reads that pressure at the first sample's flow, :meth:`LungModel.state_at_output`), unless
 ``reset="none"`` runs the record as one continuous trajectory. Valve state (hysteresis, dynamics,
@@ -268,7 +269,8 @@ def _compiled_command(lung, replay, valve, u_out, peep, r_exhale, reset, method,
     if exhalation != "held":
         return None
     starts, stops = breath_segments(replay, reset)
-    out = compiled.command_replay(lung, replay.dt, valve, replay.u_in, u_out, replay.pressure, starts, stops, peep, r_exhale)
+    out = compiled.command_replay(lung, replay.dt, valve, replay.u_in, u_out, replay.pressure, starts, stops,
+                                  peep, r_exhale)
     if out is None:
         return None
     p, seg_err, e_insp, n_insp = out
