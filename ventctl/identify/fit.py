@@ -21,10 +21,18 @@ Two stages:
 The fit names no effect: it loops over the model's components (:mod:`ventctl.physics.effects`).
 
 Flow-driven: the measured flow drives the model; each breath starts at rest at P0 and keeps its own
-offset. Command-driven: the recorded valve command drives the valve (default
+offset (``criterion="offsets"``, the default). Command-driven: the recorded valve command drives the valve (default
 :class:`~ventctl.physics.valve.TanhValve`) and the exhalation limb (``r_exhale``); each breath starts at
 rest at PEEP (where the open exhalation limb drives the lung; a breath that starts before the lung has
 emptied is a model error the residual shows); stage 1 runs on the flow estimated from the valve.
+
+``criterion="thesis"`` (the thesis's open-loop test, Nadeem 2021, Table 3): every breath starts in the
+model's physical state at its first measured sample (:meth:`LungModel.state_at_output` of the first
+pressure and flow, as :func:`ventctl.sim.openloop.simulate_flow_driven` starts it), with no offsets,
+so the free run from the first sample is what the nonlinear stage minimises (it always runs). The
+criterion is an MAE, so that stage uses a robust loss (``THESIS_LOSS``: soft L1, quadratic below
+``THESIS_F_SCALE`` times stage 1's MAE and linear above it). Whatever the criterion, every result
+reports that free run's MAE (``mae_thesis``).
 
 Standard errors come from ``(J'J)^-1`` with the residual variance (white-noise assumption: optimistic
 when residuals are correlated). A parameter whose relative standard error exceeds
@@ -48,7 +56,8 @@ from ventctl.physics.lung import LungModel, flow_derivative
 from ventctl.physics.valve import TanhValve, flow_sequence
 from ventctl.replay import Replay
 from ventctl.sim.delay import delay_indices, shift_delay
-from ventctl.sim.openloop import R_EXHALE_DEFAULT, batch_breaths, exhalation_convention
+from ventctl.sim.openloop import (R_EXHALE_DEFAULT, batch_breaths, exhalation_convention, simulate_command_driven,
+                                  simulate_flow_driven)
 
 scipy_optimize = lazy_module("scipy.optimize")
 
@@ -67,6 +76,13 @@ XTOL = 1e-8
 MAX_SUBSTEPS = 256
 #: below this the pressure (cmH2O) or flow (L/s) range counts as no excitation at all
 MIN_PRESSURE_RANGE, MIN_FLOW_RANGE = 1e-3, 1e-4
+#: what a fit minimises: ``"offsets"`` (every breath from rest with its own pressure offset) or
+#: ``"thesis"`` (every breath free-run from its first measured sample)
+CRITERIA = ("offsets", "thesis")
+#: loss of the nonlinear stage with ``criterion="thesis"`` (``scipy.optimize.least_squares``' loss)
+THESIS_LOSS = "soft_l1"
+#: the soft-L1 loss is quadratic below this fraction of stage 1's MAE (cmH2O) and linear above it
+THESIS_F_SCALE = 0.2
 
 
 @dataclass(frozen=True)
@@ -105,6 +121,11 @@ class FitResult:
         Simulations run by the nonlinear stage (0 for a linear fit).
     free : tuple of str
         Names of the fitted parameters.
+    criterion : str
+        What the fit minimised: ``"offsets"`` or ``"thesis"`` (see :func:`fit`).
+    mae_thesis : float
+        MAE of the fitted model's free run from each breath's first measured sample (the thesis's
+        open-loop test, :func:`thesis_mae`), cmH2O, whatever the criterion.
     """
 
     model: object
@@ -125,11 +146,15 @@ class FitResult:
     stage: str = "linear"
     nfev: int = 0
     free: tuple = ()
+    criterion: str = "offsets"
+    mae_thesis: float = float("nan")
 
     def to_dict(self) -> dict:
-        """The CLI's JSON form: model, mode, params, mae, rmse, mae_inspiration (+ stderr, warnings)."""
+        """The CLI's JSON form: model, mode, params, mae, rmse, mae_inspiration, mae_thesis, criterion (+
+        stderr, warnings)."""
         return {"model": self.model.name, "mode": self.mode, "params": {k: float(v) for k, v in self.params.items()},
                 "mae": self.mae, "rmse": self.rmse, "mae_inspiration": self.mae_inspiration,
+                "mae_thesis": _finite(self.mae_thesis), "criterion": self.criterion,
                 "stderr": {k: _finite(v) for k, v in self.stderr.items()}, "aic": self.aic, "bic": self.bic,
                 "warnings": list(self.warnings)}
 
@@ -169,6 +194,16 @@ def score(replay: Replay, prediction: np.ndarray, n_params: int) -> dict:
     n = len(e["residual"])
     ll = n * np.log(max(e["rmse"] ** 2, 1e-300))
     return dict(e, aic=float(ll + 2 * n_params), bic=float(ll + n_params * np.log(n)))
+
+
+def thesis_mae(model: LungModel, replay: Replay, mode: str = "flow", valve=None,
+               r_exhale: float = R_EXHALE_DEFAULT) -> float:
+    """MAE (cmH2O) of the thesis's open-loop test: ``model`` free-run over every breath from its first
+    measured sample (:func:`ventctl.sim.openloop.simulate_flow_driven`, or
+    :func:`~ventctl.sim.openloop.simulate_command_driven` for ``mode="command"``)."""
+    if mode == "flow":
+        return float(simulate_flow_driven(model, replay).mae)
+    return float(simulate_command_driven(model, replay, valve or TanhValve(), r_exhale).mae)
 
 
 def as_model(model) -> LungModel:
@@ -312,8 +347,12 @@ def substeps(model: LungModel, dt: float, g: float = 0.0) -> int:
 class _Problem:
     """Residuals and Jacobian of one output-error fit (cached per parameter vector)."""
 
-    def __init__(self, model: LungModel, replay: Replay, mode: str, free: tuple, valve, r_exhale: float):
+    def __init__(self, model: LungModel, replay: Replay, mode: str, free: tuple, valve, r_exhale: float,
+                 criterion: str = "offsets"):
         self.model, self.replay, self.mode, self.free = model, replay, mode, free
+        # per-breath offsets (demeaned residuals) only for the flow-driven offsets criterion
+        self.offsets = mode == "flow" and criterion == "offsets"
+        self.thesis = criterion == "thesis"
         self.info = {p.name: p for p in model.parameters()}
         self.idx, self.valid = batch_breaths(replay)
         self.meas = replay.pressure[self.idx]
@@ -328,6 +367,7 @@ class _Problem:
             self.inputs = [q, qd]
             self.sim_mode = "flow"
             self.g_sub = 0.0
+            q_first = q[:, 0]
         else:
             peep = replay.peep()
             u_out = replay.u_out if replay.u_out is not None else (~replay.inspiration()).astype(float)
@@ -340,6 +380,11 @@ class _Problem:
             self.g_sub = 1.0 / r_exhale if conv != "held" else 0.0
             # each breath starts at rest at PEEP, the state the open exhalation limb drives the lung to
             self.p_start = np.full(nb, peep)
+            q_first = qv[:, 0] - uo[:, 0] * (self.meas[:, 0] - peep) / r_exhale
+        if self.thesis:
+            # the thesis's open-loop test: each breath from its first measured sample (as the open-loop
+            # simulators start it, ventctl.sim.openloop)
+            self.p_start, self.q_start = self.meas[:, 0], q_first
         n0 = model.substeps(dt, self.g_sub)
         if n0 > MAX_SUBSTEPS:
             raise FitError(f"{_name(replay)}: {model.name} is too stiff to fit at dt = {dt:g} s "
@@ -357,6 +402,8 @@ class _Problem:
 
     def _x0(self, m: LungModel) -> np.ndarray:
         nb = self.idx.shape[0]
+        if self.thesis:
+            return np.asarray(m.state_at_output(self.p_start, self.q_start), dtype=float)
         if self.mode == "flow":
             return np.broadcast_to(m.state_at_pressure(m.P0), (nb, len(m.state_names))).copy()
         return np.asarray(m.state_at_pressure(self.p_start), dtype=float)
@@ -373,7 +420,7 @@ class _Problem:
             y = simulate(m, self.sim_mode, self.dt, n_sub, x0, self.inputs)
             y = _shift(y, m.delay, self.dt)
             r = y - self.meas
-            if self.mode == "flow":
+            if self.offsets:
                 r = self._demean(r)
             self._key, self._out = key, (y, r[self.valid], None)
             return self._out
@@ -396,7 +443,7 @@ class _Problem:
             y = _shift(y, m.delay, self.dt)
             J = _shift(J, m.delay, self.dt)
         r = y - self.meas
-        if self.mode == "flow":
+        if self.offsets:
             r = self._demean(r)
             J = self._demean(J)
         self._key, self._out = key, (y, r[self.valid], J[self.valid])
@@ -429,7 +476,8 @@ def _delay(y, J, delay, dt):
 
 # ================================================================================ the fit
 def fit(model, replay: Replay, *, mode: str | None = None, free=None, valve=None,
-        r_exhale: float = R_EXHALE_DEFAULT, max_nfev: int = MAX_NFEV, start: dict | None = None) -> FitResult:
+        r_exhale: float = R_EXHALE_DEFAULT, max_nfev: int = MAX_NFEV, start: dict | None = None,
+        criterion: str = "offsets") -> FitResult:
     """Fit ``model``'s parameters to ``replay``.
 
     Parameters
@@ -451,12 +499,17 @@ def fit(model, replay: Replay, *, mode: str | None = None, free=None, valve=None
         Budget of the nonlinear stage.
     start : dict, optional
         Start values (user units) of the nonlinear stage that override stage 1's.
+    criterion : {"offsets", "thesis"}
+        What the nonlinear stage minimises. ``"offsets"``: the output error with every breath started at
+        rest (flow-driven: at P0, each breath with its own pressure offset). ``"thesis"``: the free run
+        of every breath from its first measured sample, no offsets (the thesis's open-loop test; the
+        nonlinear stage always runs, with the robust ``THESIS_LOSS``).
 
     Raises
     ------
     FitError
-        Fewer than 2 breaths, no flow / command, no excitation, or base parameters the data do not
-        determine.
+        Fewer than 2 breaths, no flow / command, no excitation, base parameters the data do not
+        determine, or an unknown ``criterion``.
     ModelError
         Unknown model names or parameters.
     """
@@ -464,6 +517,8 @@ def fit(model, replay: Replay, *, mode: str | None = None, free=None, valve=None
     mode = mode or replay.mode
     if mode not in ("flow", "command"):
         raise FitError(f"mode must be 'flow' or 'command', not {mode!r}")
+    if criterion not in CRITERIA:
+        raise FitError(f"criterion must be one of {', '.join(CRITERIA)}, not {criterion!r}")
     _check_replay(replay, mode)
     valve = valve or TanhValve()
     if mode == "flow":
@@ -482,13 +537,13 @@ def fit(model, replay: Replay, *, mode: str | None = None, free=None, valve=None
                        f"{lin.params['C']:.4g} mL/cmH2O): no volume excitation")
     all_names = tuple(model.params)
     # P0 cancels with the per-breath offsets unless a leak (a shunt at the sensor node) makes the
-    # absolute pressure matter
-    leaks = _overrides(model, "shunt")
-    free = tuple(n for n in all_names if n != "P0" or leaks) if free is None else tuple(free)
+    # absolute pressure matter; started at the first sample, it also sets the volume a recoil sees
+    absolute = _overrides(model, "shunt") or (criterion == "thesis" and _overrides(model, "recoil_extra"))
+    free = tuple(n for n in all_names if n != "P0" or absolute) if free is None else tuple(free)
     unknown = [n for n in free if n not in all_names]
     if unknown:
         raise ModelError(f"fit of {model.name}: unknown parameter(s) {', '.join(unknown)}; valid: {', '.join(all_names)}")
-    linear_only = (mode == "flow" and all(c.exact_regression for c in _components(model))
+    linear_only = (mode == "flow" and criterion == "offsets" and all(c.exact_regression for c in _components(model))
                    and set(free) >= set(all_names) - {"P0"})
     if linear_only:
         params = {n: float(lin.params[n]) for n in all_names}
@@ -498,12 +553,14 @@ def fit(model, replay: Replay, *, mode: str | None = None, free=None, valve=None
         warnings = _warnings(fitted, params, stderr, free)
         return FitResult(model=fitted, params=params, stderr=stderr, mode=mode, prediction=lin.prediction,
                          n_params=n_params, condition=lin.condition, warnings=warnings, stage="linear",
-                         nfev=0, free=free, **score(replay, lin.prediction, n_params))
+                         nfev=0, free=free, mae_thesis=thesis_mae(fitted, replay, mode, valve, r_exhale),
+                         **score(replay, lin.prediction, n_params))
     data = fit_data(replay, q, shift_s=delay0, R=lin.R, C=lin.params["C"])
-    return _nonlinear(model, replay, mode, free, lin, data, valve, r_exhale, max_nfev, start)
+    return _nonlinear(model, replay, mode, free, lin, data, valve, r_exhale, max_nfev, start, criterion)
 
 
-def _nonlinear(model, replay, mode, free, lin, data, valve, r_exhale, max_nfev, override=None) -> FitResult:
+def _nonlinear(model, replay, mode, free, lin, data, valve, r_exhale, max_nfev, override=None,
+               criterion="offsets") -> FitResult:
     start = _start_values(model, lin, data)
     info0 = {q.name: q for q in model.parameters()}
     for n, v in (override or {}).items():
@@ -513,7 +570,7 @@ def _nonlinear(model, replay, mode, free, lin, data, valve, r_exhale, max_nfev, 
         # the absolute pressure (leak) or volume (recoil) matters: the limb holds the lung at PEEP
         start["P0"] = replay.peep()
     m0 = model.with_params(**start)
-    prob = _Problem(m0, replay, mode, free, valve, r_exhale)
+    prob = _Problem(m0, replay, mode, free, valve, r_exhale, criterion)
     info = prob.info
     x0 = np.array([start[n] for n in free])
     lb = np.array([info[n].lower for n in free])
@@ -521,23 +578,26 @@ def _nonlinear(model, replay, mode, free, lin, data, valve, r_exhale, max_nfev, 
     # keep the start strictly inside the bounds (trust-region reflective needs an interior point)
     span = ub - lb
     x0 = np.clip(x0, lb + 1e-6 * np.where(np.isfinite(span), span, 1.0), ub - 1e-6 * np.where(np.isfinite(span), span, 1.0))
+    # the thesis criterion is an MAE: soft L1, quadratic only within the noise-sized residuals
+    loss = dict(loss=THESIS_LOSS, f_scale=THESIS_F_SCALE * float(np.mean(np.abs(replay.pressure - lin.prediction))))\
+        if prob.thesis else {}
     try:
         with np.errstate(over="ignore", invalid="ignore"):
             res = scipy_optimize.least_squares(prob.fun, x0, jac=prob.jac, bounds=(lb, ub), x_scale="jac",
-                                               ftol=FTOL, xtol=XTOL, max_nfev=max_nfev, method="trf")
+                                               ftol=FTOL, xtol=XTOL, max_nfev=max_nfev, method="trf", **loss)
     except (RuntimeError, ValueError, np.linalg.LinAlgError) as e:
         raise FitError(f"{_name(replay)}: the fit of {model.name} failed: {e}") from None
     theta = res.x
     fitted = prob.model_at(theta)
     y, r, J = prob.evaluate(theta)
     pred_b = y
-    if mode == "flow":
+    if prob.offsets:
         off = ((prob.meas - y) * prob.valid).sum(axis=1) / prob.counts
         pred_b = y + off[:, None]
         p0 = float(fitted.P0 + np.median(off))
     prediction = np.empty(len(replay))
     prediction[prob.idx[prob.valid]] = pred_b[prob.valid]
-    n_offsets = prob.idx.shape[0] if mode == "flow" else 0
+    n_offsets = prob.idx.shape[0] if prob.offsets else 0
     n = r.size
     k = len(free)
     sigma2 = float(r @ r) / max(n - k - n_offsets, 1)
@@ -552,7 +612,7 @@ def _nonlinear(model, replay, mode, free, lin, data, valve, r_exhale, max_nfev, 
     except np.linalg.LinAlgError:
         se = np.full(k, np.nan)
     params = dict(fitted.params)
-    if mode == "flow" and "P0" not in free:
+    if prob.offsets and "P0" not in free:
         params["P0"] = p0
     stderr = {n: np.nan for n in params}
     stderr.update(dict(zip(free, map(float, se))))
@@ -566,7 +626,8 @@ def _nonlinear(model, replay, mode, free, lin, data, valve, r_exhale, max_nfev, 
         warnings.append(f"the data do not excite all of {', '.join(free)} independently (condition {cond:.3g})")
     return FitResult(model=fitted, params=params, stderr=stderr, mode=mode, prediction=prediction,
                      n_params=n_params, condition=cond, warnings=warnings, stage="nonlinear",
-                     nfev=int(res.nfev), free=tuple(free), **score(replay, prediction, n_params))
+                     nfev=int(res.nfev), free=tuple(free), criterion=criterion,
+                     mae_thesis=thesis_mae(fitted, replay, mode, valve, r_exhale), **score(replay, prediction, n_params))
 
 
 def _warnings(model: LungModel, params: dict, stderr: dict, free) -> list[str]:
