@@ -3,9 +3,9 @@ physical effect it is missing.
 
 JSON contracts (stable; scripts depend on them):
 
-- ``fit``: ``{"model", "mode", "params": {name: value}, "mae", "rmse", "mae_inspiration"}`` (+ stderr,
-  aic, bic, warnings);
-- ``diagnose``: ``{"baseline": {"model", "mae"}, "noise_floor", "candidates": [{"effect", "mae",
+- ``fit``: ``{"model", "mode", "params": {name: value}, "mae", "rmse", "mae_inspiration", "mae_thesis",
+  "criterion"}`` (+ stderr, aic, bic, warnings);
+- ``diagnose``: ``{"baseline": {"model", "mae", "mae_thesis"}, "noise_floor", "candidates": [{"effect", "mae",
   "improvement", "params", "plausible", "evidence"}, ...], "recommended": name | "none"}`` (+ ``added``:
   the before/after of each ``--add``).
 """
@@ -29,6 +29,11 @@ from ventctl.physics.lung import LungModel
 
 MODEL_HELP = ("Model: 'single_compartment', a chain like 'single_compartment+rohrer_resistance+leak', "
               "or a YAML design spec (its lung.model + lung.add).")
+CRITERION_HELP = ("What the fit minimises: 'offsets' (every breath from rest with its own pressure offset) or "
+                  "'thesis' (every breath free-run from its first measured sample, the thesis's open-loop "
+                  "test). Both report mae_thesis, that free run's MAE (cmH2O).")
+criterion_option = click.option("--criterion", type=click.Choice(["offsets", "thesis"]), default="offsets",
+                                show_default=True, help=CRITERION_HELP)
 
 
 def resolve_model(model: str) -> LungModel:
@@ -49,8 +54,9 @@ def _console() -> tuple[Console, bool]:
 @cli.command("fit")
 @click.argument("file", type=click.Path(dir_okay=False))
 @click.option("--model", "model", default="single_compartment", show_default=True, help=MODEL_HELP)
+@criterion_option
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout and nothing else.")
-def fit_cmd(file: str, model: str, as_json: bool) -> None:
+def fit_cmd(file: str, model: str, criterion: str, as_json: bool) -> None:
     """Fit a lung model to a recording (flow-driven when it carries flow, else command-driven).
 
     Units: R cmH2O/(L/s), C mL/cmH2O, P0 cmH2O, errors cmH2O."""
@@ -58,19 +64,21 @@ def fit_cmd(file: str, model: str, as_json: bool) -> None:
 
     lung = resolve_model(model)
     replay = read_replay(file)
-    res = fit(lung, replay)
+    res = fit(lung, replay, criterion=criterion)
     if as_json:
         click.echo(json.dumps(res.to_dict(), allow_nan=False))
         return
     console, _ = _console()
-    t = Table(title=f"{res.model.name} fitted to {Path(file).name} ({res.mode}-driven)", title_justify="left")
+    t = Table(title=f"{res.model.name} fitted to {Path(file).name} ({res.mode}-driven, criterion {criterion})",
+              title_justify="left")
     for c in ("parameter", "value", "± stderr", "unit"):
         t.add_column(c, justify="left" if c in ("parameter", "unit") else "right")
     units = {p.name: p.unit for p in res.model.parameters()}
     for k, v in res.params.items():
         t.add_row(k, f"{v:.4g}", f"{res.stderr.get(k, float('nan')):.2g}", units[k])
     console.print(t)
-    console.print(f"MAE {res.mae:.3f}  RMSE {res.rmse:.3f}  MAE inspiration {res.mae_inspiration:.3f} cmH2O  "
+    console.print(f"MAE {res.mae:.3f}  RMSE {res.rmse:.3f}  MAE inspiration {res.mae_inspiration:.3f}  "
+                  f"MAE thesis (free run from each breath's first sample) {res.mae_thesis:.3f} cmH2O  "
                   f"AIC {res.aic:.1f}  BIC {res.bic:.1f}")
     for w in res.warnings:
         console.print(f"[yellow]warning:[/yellow] {w}")
@@ -78,8 +86,9 @@ def fit_cmd(file: str, model: str, as_json: bool) -> None:
 
 def print_diagnosis(d, console: Console) -> None:
     """Terminal view of a diagnosis: baseline, noise floor, ranked candidates, the recommendation."""
-    console.print(f"baseline {d.baseline.model.name}: MAE {d.baseline.mae:.3f} cmH2O "
-                  f"({params_text(d.baseline.params)}); noise floor {d.noise_floor:.3f} cmH2O")
+    console.print(f"baseline {d.baseline.model.name}: MAE {d.baseline.mae:.3f} cmH2O, MAE thesis "
+                  f"{d.baseline.mae_thesis:.3f} cmH2O ({params_text(d.baseline.params)}); noise floor "
+                  f"{d.noise_floor:.3f} cmH2O")
     t = Table(title="candidates (ranked)", title_justify="left")
     for c in ("effect", "MAE", "improvement", "ΔBIC", "signature", "plausible", "earns", "fitted parameters"):
         t.add_column(c, justify="left" if c in ("effect", "fitted parameters") else "right")
@@ -104,8 +113,9 @@ def print_diagnosis(d, console: Console) -> None:
                    "model for the next missing effect. Repeatable.")
 @click.option("--report", "report_dir", type=click.Path(file_okay=False), callback=writable_dir("--report"),
               help="Write PNG figures and report.html into this directory.")
+@criterion_option
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout and nothing else.")
-def diagnose_cmd(file: str, model: str, add: tuple, report_dir: str | None, as_json: bool) -> None:
+def diagnose_cmd(file: str, model: str, add: tuple, report_dir: str | None, criterion: str, as_json: bool) -> None:
     """Find the physical effect the model is missing: try every effect, refit, rank by evidence
     (error reduction, BIC, plausibility, residual signature); "none" when nothing earns its parameters."""
     from ventctl.identify.diagnose import adopt, candidate_effects, diagnose
@@ -119,16 +129,16 @@ def diagnose_cmd(file: str, model: str, add: tuple, report_dir: str | None, as_j
     adoptions = []
     before = None
     for name in add:
-        a = adopt(lung, replay, name, before=before)
+        a = adopt(lung, replay, name, before=before, criterion=criterion)
         adoptions.append(a)
         lung, before = a.after.model, a.after
     n_candidates = len(candidate_effects(lung))
     if tty and not as_json:
         with Progress(console=console, transient=True) as bar:
             task = bar.add_task("fitting candidates", total=n_candidates)
-            d = diagnose(lung, replay, progress=lambda name: bar.advance(task))
+            d = diagnose(lung, replay, progress=lambda name: bar.advance(task), criterion=criterion)
     else:
-        d = diagnose(lung, replay)
+        d = diagnose(lung, replay, criterion=criterion)
     out = d.to_dict()
     if adoptions:
         out["added"] = [a.to_dict() for a in adoptions]

@@ -160,6 +160,7 @@ class Diagnosis:
     def to_dict(self) -> dict:
         """The CLI's JSON form (keys of the issue's contract, plus a few extra)."""
         return {"baseline": {"model": self.baseline.model.name, "mae": self.baseline.mae,
+                             "mae_thesis": _f(self.baseline.mae_thesis), "criterion": self.baseline.criterion,
                              "params": {k: float(v) for k, v in self.baseline.params.items()},
                              "mode": self.baseline.mode, "bic": self.baseline.bic},
                 "noise_floor": _f(self.noise_floor),
