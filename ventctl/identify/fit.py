@@ -42,6 +42,7 @@ cannot determine at all raise :class:`FitError`.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -123,9 +124,8 @@ class FitResult:
         Names of the fitted parameters.
     criterion : str
         What the fit minimised: ``"offsets"`` or ``"thesis"`` (see :func:`fit`).
-    mae_thesis : float
-        MAE of the fitted model's free run from each breath's first measured sample (the thesis's
-        open-loop test, :func:`thesis_mae`), cmH2O, whatever the criterion.
+    source : tuple
+        ``(replay, valve, r_exhale)`` the model was fitted to (what :attr:`mae_thesis` simulates).
     """
 
     model: object
@@ -147,7 +147,16 @@ class FitResult:
     nfev: int = 0
     free: tuple = ()
     criterion: str = "offsets"
-    mae_thesis: float = float("nan")
+    source: tuple | None = field(default=None, repr=False, compare=False)
+
+    @functools.cached_property
+    def mae_thesis(self) -> float:
+        """MAE (cmH2O) of the fitted model's free run from each breath's first measured sample (the
+        thesis's open-loop test, :func:`thesis_mae`), whatever the criterion; simulated on first use."""
+        if self.source is None:
+            return float("nan")
+        replay, valve, r_exhale = self.source
+        return thesis_mae(self.model, replay, self.mode, valve, r_exhale)
 
     def to_dict(self) -> dict:
         """The CLI's JSON form: model, mode, params, mae, rmse, mae_inspiration, mae_thesis, criterion (+
@@ -553,7 +562,7 @@ def fit(model, replay: Replay, *, mode: str | None = None, free=None, valve=None
         warnings = _warnings(fitted, params, stderr, free)
         return FitResult(model=fitted, params=params, stderr=stderr, mode=mode, prediction=lin.prediction,
                          n_params=n_params, condition=lin.condition, warnings=warnings, stage="linear",
-                         nfev=0, free=free, mae_thesis=thesis_mae(fitted, replay, mode, valve, r_exhale),
+                         nfev=0, free=free, source=(replay, valve, r_exhale),
                          **score(replay, lin.prediction, n_params))
     data = fit_data(replay, q, shift_s=delay0, R=lin.R, C=lin.params["C"])
     return _nonlinear(model, replay, mode, free, lin, data, valve, r_exhale, max_nfev, start, criterion)
@@ -627,7 +636,7 @@ def _nonlinear(model, replay, mode, free, lin, data, valve, r_exhale, max_nfev, 
     return FitResult(model=fitted, params=params, stderr=stderr, mode=mode, prediction=prediction,
                      n_params=n_params, condition=cond, warnings=warnings, stage="nonlinear",
                      nfev=int(res.nfev), free=tuple(free), criterion=criterion,
-                     mae_thesis=thesis_mae(fitted, replay, mode, valve, r_exhale), **score(replay, prediction, n_params))
+                     source=(replay, valve, r_exhale), **score(replay, prediction, n_params))
 
 
 def _warnings(model: LungModel, params: dict, stderr: dict, free) -> list[str]:
