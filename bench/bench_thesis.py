@@ -94,11 +94,12 @@ def run(quick: bool = False) -> list[Result]:
              "load_average_1min": os.getloadavg()[0]}
     if not quick:
         worst_chain = max(rows, key=lambda d: d["chain_over_grid"])
-        extra.update(worst_chain_over_grid=worst_chain["chain_over_grid"], worst_chain_recording=worst_chain["recording"],
+        extra.update(worst_chain_over_grid=worst_chain["chain_over_grid"],
+                     worst_chain_recording=worst_chain["recording"],
                      chain_wins=sum(d["chain_mae"] <= d["grid_best_mae"] for d in rows))
+    met = None if quick else bool(worst["fit_over_grid"] <= 1.0)
     results.append(Result("thesis criterion: worst fit / grid-best MAE over the recordings", worst["fit_over_grid"],
-                          "1", target="<= 1 on every recording", met=None if quick else bool(worst["fit_over_grid"] <= 1.0),
-                          extra=extra))
+                          "1", target="<= 1 on every recording", met=met, extra=extra))
     return results
 
 

@@ -59,12 +59,13 @@ def test_unknown_criterion_is_a_fit_error(null_r20c20):
         fit("single_compartment", null_r20c20.replay, criterion="l1")
 
 
-@pytest.mark.parametrize("folder", ["2020-06-21-RunForRecord2-AIR", "2020-07-31-UFlow-Performance"])
-def test_real_thesis_fit_no_worse_than_the_grid(respiraworks, folder):
+@pytest.mark.parametrize("folder, name", [("2020-06-21-RunForRecord2-AIR", "covent_pc_2.dat"),
+                                          ("2020-07-31-UFlow-Performance", "covent_pc_6.dat")])
+def test_real_thesis_fit_no_worse_than_the_grid(respiraworks, folder, name):
     """On the real recordings where the grid comes closest (RunForRecord2 test 2: R20/C50; UFlow test 6:
     R50/C20) the thesis-criterion fit beats the 20 x 20 grid's best by the same free run, and the
     offsets fit's free run."""
-    replay = read_replay(respiraworks / folder / ("covent_pc_2.dat" if folder.startswith("2020-06") else "covent_pc_6.dat"))
+    replay = read_replay(respiraworks / folder / name)
     g_mae, g_R, g_C = grid_best(replay)
     res = fit("single_compartment", replay, criterion="thesis")
     assert res.mae_thesis <= g_mae, (res.params, g_R, g_C)
