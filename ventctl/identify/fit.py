@@ -152,11 +152,16 @@ class FitResult:
     @functools.cached_property
     def mae_thesis(self) -> float:
         """MAE (cmH2O) of the fitted model's free run from each breath's first measured sample (the
-        thesis's open-loop test, :func:`thesis_mae`), whatever the criterion; simulated on first use."""
+        thesis's open-loop test, :func:`thesis_mae`), whatever the criterion; simulated on first use. NaN
+        when the model has no state that reads a breath's first pressure (:meth:`LungModel.state_at_output`
+        raises :class:`ModelError`)."""
         if self.source is None:
             return float("nan")
         replay, valve, r_exhale = self.source
-        return thesis_mae(self.model, replay, self.mode, valve, r_exhale)
+        try:
+            return thesis_mae(self.model, replay, self.mode, valve, r_exhale)
+        except ModelError:
+            return float("nan")
 
     def to_dict(self) -> dict:
         """The CLI's JSON form: model, mode, params, mae, rmse, mae_inspiration, mae_thesis, criterion (+
