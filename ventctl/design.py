@@ -20,7 +20,7 @@ margins are checked on it. Nothing here prints or writes.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -34,6 +34,7 @@ from ventctl.physics.lung import LungModel
 from ventctl.physics.plant import Plant
 from ventctl.physics.valve import TableValve, TanhValve, ValveDynamics
 from ventctl.spec import DesignSpec, load_spec
+from ventctl.units import PERCENT_PER_FRACTION
 
 #: growth factors of IMC lambda / SIMC tau_c tried until the whole-plant loop is robust
 DETUNE_FACTORS = (1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0)
@@ -218,6 +219,10 @@ class Design:
         The controller object (``PID``, ``ScheduledPID``, ``PressureMPC``).
     info : ControllerInfo
     operating_points : list of OperatingPointAnalysis
+    actuator : VentilatorActuators or None
+        With ``plant: {twin: ...}``: the twin's valves, at rest on the PEEP-holding commands, as the
+        closed-loop driver's actuator (the ``valve`` is then their static inhale curve at the rise
+        pressure, for the linearisation only).
     """
 
     spec: DesignSpec
@@ -232,6 +237,7 @@ class Design:
     controller: object
     info: ControllerInfo
     operating_points: list
+    actuator: object = None
 
     @property
     def chain(self) -> str:
@@ -277,6 +283,65 @@ def identify_lung(spec: DesignSpec, valve, diagnose: bool = True):
     return result.model, info, diagnosis, replay
 
 
+@dataclass(frozen=True)
+class TwinPlant:
+    """A fitted twin as the design's plant (``plant: {twin: ...}``).
+
+    Attributes
+    ----------
+    lung : LungModel
+        The twin's lung of the named recording.
+    actuators : VentilatorActuators
+        Its valves (the fold that held the recording out, when the twin has folds), at rest on the
+        commands that hold the spec's PEEP.
+    valve : TableValve
+        The inhale valve's static flow curve at the rise pressure (:func:`rise_pressure`), command %
+        -> L/s, for the whole-plant linearisation.
+    mapping : ValveMapping
+        The firmware's PID output -> valve commands.
+    holding_output : float
+        The PID output (0-1) whose commands hold PEEP at rest (the controller's integrator start).
+    info : LungInfo
+    """
+
+    lung: LungModel
+    actuators: object
+    valve: object
+    mapping: object
+    holding_output: float
+    info: LungInfo
+
+
+#: command grid of a twin's static inhale valve curve, 0-1
+TWIN_VALVE_GRID = np.linspace(0.0, 1.0, 101)
+
+
+def twin_plant(spec: DesignSpec) -> TwinPlant:
+    """The plant of a spec with ``plant: {twin: ...}`` (the twin file was checked by the spec loader)."""
+    from ventctl.twin.model import load_twin
+
+    path = spec.resolve(spec.plant.twin)
+    twin = load_twin(path)
+    entry = twin.lung(spec.plant.recording if spec.plant.recording is not None else twin.lungs[0].file)
+    act, cross_validated = twin.actuators_for(entry.file)
+    peep = spec.target.peep
+    mp = twin.mapping
+    out0 = act.holding_output(mp.inhale, mp.exhale, peep, float(entry.model.rest_flow(peep)))
+    act = replace(act, rest_commands=(float(mp.inhale(out0)), float(mp.exhale(out0))))
+    q = act.inhale.flow(TWIN_VALVE_GRID, rise_pressure(spec))
+    q_max = float(q[-1])
+    if not q_max > 0:
+        raise SpecError(f"{spec.path}: plant: the twin's inhale valve gives no flow at {rise_pressure(spec):g} cmH2O "
+                        f"(its supply is {act.inhale.supply_cmh2o:g} cmH2O): lower target.pip")
+    grid = 100.0 * TWIN_VALVE_GRID
+    valve = TableValve(setpoint_pct=100.0 * q / q_max, duty_rising=grid / 100.0, duty_falling=grid / 100.0,
+                       q_max=q_max, source=f"{Path(path).name}: inhale pinch valve at {rise_pressure(spec):g} cmH2O")
+    info = LungInfo(entry.model.name, f"twin:{Path(path).name}:{Path(entry.file).name}", dict(entry.model.params),
+                    {"cross_validated_actuators": cross_validated, "breaths_fitted": entry.breaths_fitted,
+                     "labels": entry.labels, "diagnosis": entry.diagnosis})
+    return TwinPlant(entry.model, act, valve, mp, out0, info)
+
+
 def build_targets(spec: DesignSpec) -> Targets:
     """Target breaths of the spec: rows = PIP values x breaths."""
     from ventctl.sim.waveform import BreathTarget, target_batch
@@ -311,6 +376,7 @@ class _Context:
     targets: Targets
     u0: float
     linear: LinearPlant   # the whole plant linearised at the design point
+    twin: TwinPlant | None = None
 
 
 ControllerFactory = Callable[[_Context], tuple]
@@ -414,8 +480,35 @@ def _mpc(ctx: _Context):
     return ctrl, info
 
 
-def analyse_operating_points(spec: DesignSpec, plant: Plant, controller, info: ControllerInfo) -> list:
-    """The whole plant linearised at every operating point (on the rise half-way up the mean step) and,
+@register_controller("respiraworks_pi")
+def _respiraworks(ctx: _Context):
+    """The RespiraWorks firmware's PI law on a twin plant: the spec's gains (%/cmH2O, %/(cmH2O s),
+    converted to the firmware's 1/kPa on a 0-1 output), else the firmware's kp and its ki scheduled
+    from each target row's PIP and PEEP; the integrator starts on the PEEP-holding output."""
+    from ventctl.control.respiraworks import KP_PER_KPA, RespiraWorksPI, scheduled_ki
+    from ventctl.units import CMH2O_PER_KPA, PERCENT_PER_FRACTION
+
+    spec, c, lp, tw = ctx.spec, ctx.spec.controller, ctx.linear, ctx.twin
+    per_kpa = CMH2O_PER_KPA / PERCENT_PER_FRACTION         # (1/kPa on 0-1) per (%/cmH2O)
+    if c.gains is not None:
+        kp, ki, method = c.gains.kp * per_kpa, c.gains.ki * per_kpa, "given"
+    else:
+        kp, ki, method = KP_PER_KPA, scheduled_ki(ctx.targets.pip, spec.target.peep), "firmware"
+    ctrl = RespiraWorksPI(ki=ki, kp=kp, dt=spec.dt, mapping=tw.mapping, integral_start=tw.holding_output)
+    ki_arr = np.atleast_1d(np.asarray(ki, float))
+    details = {"firmware_gains": {"kp_per_kpa": float(kp), "ki_per_kpa_s": jsonable(ki_arr.tolist())},
+               "integral_start": tw.holding_output}
+    gains = {"kp": float(kp) / per_kpa, "ki": float(np.mean(ki_arr)) / per_kpa, "kd": 0.0}
+    # no margins: the law also moves the exhale valve, which the one-valve loop analysis does not model
+    info = ControllerInfo("respiraworks_pi", method, ctx.u0, lp.R, lp.C, None, False, 0.0, 1.0,
+                          {**details, "gains_pct_per_cmh2o": gains})
+    return ctrl, info
+
+
+def analyse_operating_points(spec: DesignSpec, plant: Plant, controller, info: ControllerInfo,
+                             points=None) -> list:
+    """The whole plant linearised at every operating point (``points``, default the spec's; on the rise
+    half-way up the mean step) and,
     for a PID, the margins of its loop there: a schedule's gains at each point; behind the valve
     inverse the loop sees the design point's valve gain, ``g(u_design) / g(u0)`` times the plant."""
     if info.type == "scheduled_pid":
@@ -428,7 +521,7 @@ def analyse_operating_points(spec: DesignSpec, plant: Plant, controller, info: C
         gains_at = None
     ff_gain = float(plant.valve.gain(info.operating_point_u_in)) if info.feedforward else None
     out = []
-    for u0 in spec.operating_points:
+    for u0 in (spec.operating_points if points is None else points):
         q, g = float(plant.valve.flow(u0)), float(plant.valve.gain(u0))
         gains = gains_at(u0) if gains_at is not None else None
         try:
@@ -459,31 +552,48 @@ def build_design(spec: DesignSpec | str | Path, diagnose: bool = True) -> Design
         Bad data, a model or design that cannot be computed.
     """
     spec = spec if isinstance(spec, DesignSpec) else load_spec(spec)
-    valve = make_valve(spec)
-    lung, lung_info, diagnosis, replay = identify_lung(spec, valve, diagnose)
+    if spec.plant is not None:
+        tw = twin_plant(spec)
+        valve, lung, lung_info, diagnosis, replay = tw.valve, tw.lung, tw.info, None, None
+    else:
+        tw = None
+        valve = make_valve(spec)
+        lung, lung_info, diagnosis, replay = identify_lung(spec, valve, diagnose)
     plant = Plant(lung, valve, peep=spec.target.peep)
     targets = build_targets(spec)
-    u0 = design_point(spec)
+    points = spec.operating_points
+    if tw is not None and "operating_points" not in spec.model_fields_set:
+        # a twin's valve curve is its own: linearise at the command that holds PEEP
+        points = [PERCENT_PER_FRACTION * tw.actuators.rest_commands[0]]
+    u0 = design_point(spec) if tw is None else points[0]
     linear = LinearPlant.from_plant(plant, u0, rise_pressure(spec), spec.dt)
-    ctx = _Context(spec, lung, valve, plant, targets, u0, linear)
+    ctx = _Context(spec, lung, valve, plant, targets, u0, linear, tw)
     factory = CONTROLLERS.get(spec.controller.type)
     if factory is None:
         raise SpecError(f"{spec.path}: controller.type: {spec.controller.type!r} has no controller factory; "
                         f"valid: {', '.join(CONTROLLERS)}")
     controller, info = factory(ctx)
-    ops = analyse_operating_points(spec, plant, controller, info)
-    return Design(spec, lung, lung_info, diagnosis, replay, valve, plant, linear, targets, controller, info, ops)
+    ops = analyse_operating_points(spec, plant, controller, info, points)
+    return Design(spec, lung, lung_info, diagnosis, replay, valve, plant, linear, targets, controller, info, ops,
+                  tw.actuators if tw is not None else None)
 
 
-def simulate(design: Design, noise_std: float = 0.0, seed: int = 0):
-    """The design's closed loop on its own lung over its target breaths (noise-free by default;
-    seeded sensor noise of ``noise_std`` cmH2O otherwise). Returns the ``ClosedLoopResult``."""
+def simulate(design: Design, noise_std: float = 0.0, seed: int = 0, *, lung=None, controller=None,
+             copies: int = 1):
+    """The design's closed loop on its own plant over its target breaths (noise-free by default;
+    seeded sensor noise of ``noise_std`` cmH2O otherwise): its lung behind its valve, or a twin's lung
+    behind the twin's valves. ``lung`` replaces the design's lung (e.g. a population's), ``controller``
+    the design's controller (e.g. the same law with gain arrays of shape ``(copies * n_breaths,)``);
+    ``copies`` runs the target breaths that many times side by side (copy-major rows). Returns the
+    ``ClosedLoopResult``."""
     from ventctl.sim.closed_loop import simulate_closed_loop
 
     spec = design.spec
-    return simulate_closed_loop(design.lung, design.controller, design.targets.pressure, design.targets.u_out,
-                                spec.dt, valve=design.valve, peep=spec.target.peep, r_exhale=spec.r_exhale,
-                                noise_std=noise_std, rng=np.random.default_rng(seed))
+    target, u_out = (np.tile(a, (copies, 1)) for a in (design.targets.pressure, design.targets.u_out))
+    actuator = design.actuator.for_driver() if design.actuator is not None else None
+    return simulate_closed_loop(design.lung if lung is None else lung, controller if controller is not None else design.controller, target,
+                                u_out, spec.dt, valve=design.valve, peep=spec.target.peep, r_exhale=spec.r_exhale,
+                                noise_std=noise_std, rng=np.random.default_rng(seed), actuator=actuator)
 
 
 def margins_table(design: Design) -> list[dict]:

@@ -564,6 +564,9 @@ def population_lungs(design: Design, n: int = POPULATION_SIZE, seed: int = POPUL
             R, C = np.exp(rng.uniform(lo[0], lo[1])), np.exp(rng.uniform(hi[0], hi[1]))
             lung, fr, fc, kind = SingleCompartment(float(R), float(C), P0=nominal.P0), 1.0, 1.0, "range"
         if leak:
+            # the test leak takes the leak slot (replacing an orifice leak the lung was fitted with)
+            own = next((e.name for e in lung.effects if e.slot == "leak" and e.name != "leak"), None)
+            lung = lung.without(own) if own else lung
             lung = (lung if "G" in lung.params else lung + "leak").with_params(G=leak)
         out.append((kind, lung, float(fr), float(fc), leak))
     return out
@@ -574,11 +577,9 @@ def population_section(design: Design, n: int = POPULATION_SIZE, seed: int = POP
     """The design's controller, unchanged, on every lung of the population (``lungs``: explicit
     ``(kind, LungModel, r_factor, c_factor, leak)`` rows, default :func:`population_lungs`), each lung's
     target breaths one batch of the closed-loop driver, noise-free."""
-    spec = design.spec
     rows = []
     for kind, lung, fr, fc, leak in (lungs if lungs is not None else population_lungs(design, n, seed)):
-        res = simulate_closed_loop(lung, design.controller, design.targets.pressure, design.targets.u_out,
-                                   spec.dt, valve=design.valve, peep=spec.target.peep, r_exhale=spec.r_exhale)
+        res = simulate(design, lung=lung)
         rows.append(_population_row(kind, lung, fr, fc, leak, res))
     return Population(rows, seed)
 

@@ -1,7 +1,7 @@
 """YAML controller design specs (pydantic models).
 
 A design spec holds one whole design: the lung (a model chain with parameters, or ``fit_from`` a
-replay), the valve, the operating points, the target breaths, the controller, the data to compare
+replay) or a fitted twin of a real ventilator as the plant (``plant: {twin: twin.yaml}``), the valve, the operating points, the target breaths, the controller, the data to compare
 with, and the requirements the design must meet. Every unit is stated in the schema
 (``ventctl spec --schema``).
 
@@ -21,7 +21,7 @@ from pydantic import (AfterValidator, BaseModel, ConfigDict, Field, PrivateAttr,
 
 from ventctl import limits
 from ventctl.defaults import DT_S, OPERATING_POINTS_PCT, PEEP_CMH2O, R_EXHALE_CMH2O_S_PER_L, RR_PER_MIN, TI_S
-from ventctl.errors import ModelError, SpecError
+from ventctl.errors import ModelError, SpecError, VentctlError
 
 PositiveFloat = Annotated[float, Field(gt=0)]
 NonNegFloat = Annotated[float, Field(ge=0)]
@@ -94,6 +94,17 @@ class LungSpec(_Strict):
         if self.fit_from is None and not ({"R", "C"} <= set(self.params) or "K1" in self.params):
             raise ValueError("give the lung's parameters (at least R and C) or fit_from: <replay file>")
         return self
+
+
+class PlantSpec(_Strict):
+    """A fitted twin of a real ventilator as the plant (``ventctl twin fit``): one recording's lung and
+    the twin's identified valves (the leave-one-test-out fold that held that recording out, when the
+    twin has the folds). Replaces ``lung`` and ``valve``; the controller runs the firmware's law
+    (``controller.type: respiraworks_pi``)."""
+
+    twin: str = Field(description="Twin file written by 'ventctl twin fit --out' (path relative to the spec).")
+    recording: str | int | None = Field(None, description="Which of the twin's lungs: a recording's file name or its "
+                                  "CoVent test number (default: the twin's first).")
 
 
 class ValveSpec(_Strict):
@@ -169,8 +180,11 @@ class MPCWeightsSpec(_Strict):
 class ControllerSpec(_Strict):
     """The controller: a PID (given gains or tuned), a gain-scheduled PID, or an MPC."""
 
-    type: Literal["pid", "scheduled_pid", "mpc"] = Field("pid", description="Controller family.")
-    gains: GainsSpec | None = Field(None, description="Fixed PID gains (type pid).")
+    type: Literal["pid", "scheduled_pid", "mpc", "respiraworks_pi"] = Field(
+        "pid", description="Controller family (respiraworks_pi: the RespiraWorks firmware's PI law, which also "
+        "commands the exhale valve; on a twin plant only).")
+    gains: GainsSpec | None = Field(None, description="Fixed PID gains (type pid; type respiraworks_pi: kp, ki in "
+                                    "the same units, default the firmware's kp and scheduled ki).")
     tuning: TuningSpec | None = Field(None, description="Tuning method (when gains are not given).")
     bias: Annotated[float, Field(ge=0, le=100)] = Field(0.0, description="Constant command feed-forward, %.")
     feedforward: bool = Field(False, description="Feed-forward through the valve's inverse characteristic.")
@@ -211,7 +225,8 @@ class DesignSpec(_Strict):
     description: str = Field("", description="Free text.")
     dt: _bounded(limits.DT) = Field(DT_S, description="Control period, s.")
     r_exhale: PositiveFloat = Field(R_EXHALE_CMH2O_S_PER_L, description="Open exhalation-limb resistance, cmH2O/(L/s).")
-    lung: LungSpec
+    lung: LungSpec | None = Field(None, description="The lung (required unless plant names a twin).")
+    plant: PlantSpec | None = Field(None, description="A fitted twin as the plant (instead of lung and valve).")
     valve: ValveSpec = Field(default_factory=ValveSpec)
     operating_points: list[Annotated[float, Field(ge=0, le=100)]] = Field(
         default_factory=lambda: list(OPERATING_POINTS_PCT), description="Valve commands u_in to linearise at, %.")
@@ -224,6 +239,22 @@ class DesignSpec(_Strict):
 
     #: file the spec was read from (set by :func:`load_spec`; not part of the YAML)
     _path: str = PrivateAttr("")
+
+    @model_validator(mode="after")
+    def _one_plant(self):
+        if self.lung is None and self.plant is None:
+            raise ValueError("lung: required field is missing (or give plant: {twin: <twin.yaml>} instead)")
+        if self.lung is not None and self.plant is not None:
+            raise ValueError("plant: a twin plant has its own lung; give lung: or plant:, not both")
+        if (self.plant is not None) != (self.controller.type == "respiraworks_pi"):
+            raise ValueError("controller.type respiraworks_pi runs on a twin plant (plant: {twin: ...}) and a twin "
+                             "plant runs respiraworks_pi: the twin's exhale valve needs the command the firmware's "
+                             "law maps (pid, scheduled_pid and mpc command the inhale valve only)")
+        if self.controller.type == "respiraworks_pi" and (self.controller.tuning is not None
+                                                          or (self.controller.gains and self.controller.gains.kd)):
+            raise ValueError("controller: respiraworks_pi takes gains: {kp, ki} (no kd, no tuning; the re-tuning "
+                             "on twins is ventctl.twin.redesign.retune)")
+        return self
 
     @model_validator(mode="after")
     def _bounded_work(self):
@@ -350,7 +381,39 @@ def validate_spec(data: dict, path: str | Path = "", root=None) -> DesignSpec:
         messages = _format_errors(p or "spec", root, e)
         raise SpecError("; ".join(messages), messages) from None
     spec._path = p
+    if spec.plant is not None:
+        spec = _with_twin(spec, p, root)
     return spec
+
+
+def _with_twin(spec: DesignSpec, path: str, root) -> DesignSpec:
+    """Check the twin of ``plant`` before any work (the file exists, is a twin, has the named
+    recording) and run the design at the twin's sample period (its valves' dynamics are sampled
+    there): ``dt`` defaults to it, another given ``dt`` is an error."""
+    from ventctl.twin.model import load_twin
+
+    def fail(keys, msg):
+        line = _line_of(root, keys) if root is not None else None
+        where = f"{path or 'spec'}:{line}" if line else (path or "spec")
+        raise SpecError(f"{where}: {'.'.join(keys)}: {msg}", [f"{where}: {'.'.join(keys)}: {msg}"])
+
+    try:
+        twin = load_twin(spec.resolve(spec.plant.twin))
+        if not twin.lungs:
+            fail(["plant", "twin"], "the twin has no lungs")
+        twin.lung(spec.plant.recording if spec.plant.recording is not None else twin.lungs[0].file)
+    except SpecError:
+        raise
+    except VentctlError as e:
+        fail(["plant", "twin"] if spec.plant.recording is None or "no lung" not in str(e) else ["plant", "recording"],
+             str(e))
+    dt = twin.actuators.dt
+    if "dt" in spec.model_fields_set and abs(spec.dt - dt) > 1e-12:
+        fail(["dt"], f"{spec.dt:g} s is not the twin's sample period {dt:g} s (its valves' lags and delays are "
+                     "sampled there); leave dt out or give that")
+    out = spec.model_copy(update={"dt": dt})
+    out._path = spec.path
+    return out
 
 
 def json_schema() -> dict:

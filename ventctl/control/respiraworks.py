@@ -113,6 +113,9 @@ class RespiraWorksPI:
     kp: float | np.ndarray = KP_PER_KPA
     dt: float = LOOP_PERIOD_S
     mapping: ValveMapping = BLOWER_MAPPING
+    #: integrator sum (0-1) a loop starts with when :meth:`init` is given none (0: after a reset;
+    #: a loop that starts in a steady expiration: the PEEP-holding output)
+    integral_start: float = 0.0
 
     name = "respiraworks_pi"
     #: the loop regulates PEEP too: drivers keep it active through expiration
@@ -142,6 +145,7 @@ class RespiraWorksPI:
         ``integral0`` (0-1) it had *after* the first step's integration (the first step then adds none,
         like the first call after a reset)."""
         z = np.zeros(n)
+        integral0 = self.integral_start if integral0 is None and self.integral_start else integral0
         s = z.copy() if integral0 is None else np.clip(np.broadcast_to(np.asarray(integral0, float), (n,)), 0.0, 1.0)
         return RespiraWorksState(integral=s.copy(), fresh=np.ones(n, bool), inhale=z.copy(), exhale=np.ones(n))
 

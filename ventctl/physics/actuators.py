@@ -205,14 +205,35 @@ class VentilatorActuators:
     inhale: InhalePinchValve
     exhale: ExhalePinchValve
     dt: float = 0.01
+    #: commands (0-1) both valves have held before a loop starts (:meth:`init`'s defaults): the
+    #: closed inhale and open exhale valve of an idle ventilator, or the PEEP-holding commands
+    #: (:meth:`holding_output`) for a loop that starts in a steady expiration
+    rest_commands: tuple = (0.0, 1.0)
+
+    def holding_output(self, inhale_command, exhale_command, p, q_lung: float = 0.0) -> float:
+        """The controller output ``out`` (0-1) whose valve commands hold pressure ``p`` (cmH2O) at rest:
+        inhale flow = exhale flow + ``q_lung`` (L/s, e.g. a leak's flow at ``p``), with the commands
+        ``inhale_command(out)``, ``exhale_command(out)`` (0-1). The end of [0, 1] nearer the balance
+        when none holds it."""
+        from scipy.optimize import brentq
+
+        def excess(out):
+            return float(self.inhale.flow(inhale_command(out), p) - self.exhale.flow(exhale_command(out), p) - q_lung)
+        lo, hi = excess(0.0), excess(1.0)
+        if lo >= 0 or hi <= 0:
+            return 0.0 if lo >= 0 else 1.0
+        return float(brentq(excess, 0.0, 1.0, xtol=1e-9))
 
     def static(self, u_in, u_ex, p) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Memoryless map (inhale command, exhale command 0-1, pressure cmH2O) -> (inhale flow L/s,
         exhale flow L/s, exhale conductance L/s/cmH2O); broadcasts."""
         return self.inhale.flow(u_in, p), self.exhale.flow(u_ex, p), self.exhale.conductance(u_ex, p)
 
-    def init(self, n: int, u_in0=0.0, u_ex0=1.0) -> ActuatorState:
-        """State of ``n`` loops at rest at commands ``u_in0``, ``u_ex0`` (0-1; scalars or shape (n,))."""
+    def init(self, n: int, u_in0=None, u_ex0=None) -> ActuatorState:
+        """State of ``n`` loops at rest at commands ``u_in0``, ``u_ex0`` (0-1; scalars or shape (n,);
+        default :attr:`rest_commands`)."""
+        u_in0 = self.rest_commands[0] if u_in0 is None else u_in0
+        u_ex0 = self.rest_commands[1] if u_ex0 is None else u_ex0
         def f(x):
             return np.broadcast_to(np.asarray(x, float), (n,)).copy()
 
