@@ -211,13 +211,21 @@ def test_predict_json_contract_and_unknown_recording(held_out_twin, respiraworks
     assert d["summary"]["pressure_mae"] <= 1.5
 
 
-def test_redesigned_gains_on_the_air_twins(held_out_twin):
+def test_redesigned_gains_on_the_air_twins(held_out_twin, tmp_path):
+    """The re-tuned gains, through the design factory on each held-out test's twin (its lung, the valves
+    fitted without it, the recording's own breath as the target): no ringing, overshoot <= 10 %, and
+    no slower a rise than the firmware's gains give on the same design."""
     from test_twin_psol import REDESIGN
 
-    from ventctl.twin.redesign import Case, predicted_metrics
+    from ventctl.twin.model import write_twin
+    from ventctl.twin.redesign import case_design, predicted_metrics
 
     twin, reps = held_out_twin
+    path = write_twin(twin, tmp_path / "twin.yaml")
     for n, r in reps.items():
-        e = twin.lung(r.path)
-        m = predicted_metrics(Case(str(n), r, e.model, twin.actuators, e.controller(r.dt)), *REDESIGN)[0]
-        assert m["overshoot"] <= 10.0 and m["ring_crossings"] <= 1, (n, m)
+        d = case_design(path, r)
+        assert d.lung == twin.lung(r.path).model and d.actuator.inhale == twin.actuators.inhale
+        firmware, new = predicted_metrics(d, [d.controller.kp, REDESIGN[0]], [float(np.mean(d.controller.ki)),
+                                                                           REDESIGN[1]])
+        assert new["overshoot"] <= 10.0 and new["ring_crossings"] <= 1, (n, new)
+        assert new["overshoot"] <= firmware["overshoot"] and new["rise_time"] <= firmware["rise_time"] + DT, (n, new)

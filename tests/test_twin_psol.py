@@ -63,14 +63,19 @@ REDESIGN = (0.2, 19.0)
 @pytest.mark.parametrize("test", [pytest.param(1, marks=pytest.mark.xfail(
     strict=True, reason="overshoot 10.9 % on this test's twin (exhale valve from 3 air tests, PSOL from 6 UFlow "
                         "tests), 9.6 % on the docs' twin: the 10 % target is met there with no margin")), 7])
-def test_redesigned_gains_remove_the_ringing_with_overshoot_within_10_percent(runs, respiraworks, test):
+def test_redesigned_gains_remove_the_ringing_with_overshoot_within_10_percent(runs, respiraworks, test, tmp_path):
+    """Through the design factory: the PSOL twin written as a twin file is the plant of a design spec
+    whose target is the recording's breath; the firmware's gains ring there, the re-tuned ones do not."""
+    from ventctl.control.respiraworks import KI_PSOL, KP_PER_KPA, PSOL_MAPPING
     from ventctl.io import read_replay
-    from ventctl.twin.redesign import Case, predicted_metrics
+    from ventctl.twin.model import write_twin
+    from ventctl.twin.redesign import case_design, predicted_metrics
 
     tw, _ = runs[test]
     r = read_replay(respiraworks / UFLOW / f"covent_pc_{test}.dat")
-    case = Case(f"uflow{test}", r, tw.lung.model, tw.actuators, tw.controller, tw.lung.breaths_fitted)
-    recorded_gains, new = predicted_metrics(case, [tw.controller.kp, REDESIGN[0]], [tw.controller.ki, REDESIGN[1]])
+    d = case_design(write_twin(tw.to_twin(), tmp_path / "twin.yaml"), r, gains=(KP_PER_KPA, KI_PSOL))
+    assert d.controller.mapping == PSOL_MAPPING and np.allclose([d.controller.kp, d.controller.ki], [KP_PER_KPA, KI_PSOL])
+    recorded_gains, new = predicted_metrics(d, [KP_PER_KPA, REDESIGN[0]], [KI_PSOL, REDESIGN[1]])
     assert new["ring_crossings"] <= 1 and new["overshoot"] <= 10.0
     if test == 7:  # the recorded gains ring on the same twin (noise-free here)
         assert recorded_gains["ring_crossings"] >= 10

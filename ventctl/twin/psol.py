@@ -24,7 +24,7 @@ import numpy as np
 from ventctl.control.respiraworks import KI_PSOL, PSOL_MAPPING, RespiraWorksPI
 from ventctl.physics.actuators import ExhalePinchValve, VentilatorActuators
 from ventctl.twin.actuators import ValveData, fit_valve
-from ventctl.twin.model import TwinError, identify_lung
+from ventctl.twin.model import Twin, TwinError, identify_lung
 from ventctl.units import PERCENT_PER_FRACTION
 
 #: transport delays scanned for the PSOL, samples
@@ -68,6 +68,11 @@ class PsolTwin:
     lung: object
     controller: RespiraWorksPI
     psol_mae: float
+
+    def to_twin(self):
+        """As a :class:`~ventctl.twin.model.Twin` (this lung, the PSOL and exhale valves, the oxygen
+        mapping), e.g. to write as a design's plant (:func:`~ventctl.twin.model.write_twin`)."""
+        return Twin(lungs=[self.lung], actuators=self.actuators, mapping=PSOL_MAPPING)
 
 
 def psol_twin(replay, others: list, exhale: ExhalePinchValve) -> PsolTwin:

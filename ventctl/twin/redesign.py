@@ -1,23 +1,34 @@
-"""Re-tuning the recorded controller on the twin: the same RespiraWorks PI law (clamps, valve
-mapping, integrator through expiration), other fixed gains, chosen by the twin's closed-loop free runs.
+"""Re-tuning the recorded controller on the twin, through the design factory: the same RespiraWorks
+PI law (clamps, valve mapping, integrator through expiration), other fixed gains, chosen by the
+twin's closed loops.
 
-Every candidate (kp, ki) of a grid runs as one batch per recording through ventctl's closed-loop
-driver (:func:`ventctl.twin.predict.free_run`), each on that recording's lung and valves,
-noise-free; a candidate
-is admissible when on every recording its mean overshoot is at most ``max_overshoot_pct`` and its
-mean ring crossings per breath at most ``max_crossings``; among those, the one with the smallest mean
-10-90 % rise time wins.
+Each recording becomes a design spec (:func:`case_spec`): its twin as the plant
+(``plant: {twin: ..., recording: ...}``), the recording's own breath as the target (PEEP, PIP,
+inspiratory time, rate and the set point's ramp, :func:`recording_target`) and the firmware's law
+(``controller.type: respiraworks_pi``), built by :func:`ventctl.design.build_design` like any other
+design. Every candidate (kp, ki) of a grid runs as one copy of the design's breaths, all candidates
+side by side in one batch of :func:`ventctl.design.simulate` (the one closed-loop driver), noise-free;
+a candidate is admissible when on every design its mean overshoot is at most ``max_overshoot_pct``
+and its mean ring crossings per breath at most ``max_crossings``; among those, the one with the
+smallest mean 10-90 % rise time wins.
+
+Each breath of a design starts in a steady expiration at PEEP (the PEEP-holding valve commands and
+integrator, :func:`ventctl.design.twin_plant`), as a breath of a running ventilator does once its
+expiration has settled; the recording's own breaths are what :mod:`ventctl.twin.predict` replays.
 """
 
 from __future__ import annotations
 
 import itertools
-from dataclasses import dataclass, replace
+from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 
-from ventctl.metrics import replay_metrics
-from ventctl.twin.predict import free_run, score_start
+from ventctl.control.respiraworks import replay_settings
+from ventctl.metrics import closed_loop_metrics
+from ventctl.twin.model import TwinError
+from ventctl.units import CMH2O_PER_KPA, PERCENT_PER_FRACTION, S_PER_MIN
 
 #: gains tried, 1/kPa and 1/(kPa·s) (the firmware's kp 0.04 and ki 10, 20 among them)
 KP_GRID = (0.04, 0.1, 0.2, 0.25, 0.3)
@@ -25,58 +36,98 @@ KI_GRID = (5.0, 10.0, 16.0, 17.0, 18.0, 19.0, 20.0)
 #: admissibility of a re-tuned controller (issue 14: no ringing, overshoot <= 10 %)
 MAX_OVERSHOOT_PCT = 10.0
 MAX_CROSSINGS = 1.0
+#: the metrics of a candidate (ventctl.metrics names; % of the span, s, count per breath, cmH2O)
+METRICS = ("overshoot", "rise_time", "ring_crossings", "ring_ptp")
 
 
-@dataclass(frozen=True)
-class Case:
-    """One recording to design for: its replay (set point and phases), lung, valves and the recorded
-    controller at its settings (a :class:`~ventctl.control.respiraworks.RespiraWorksPI`)."""
-
-    name: str
-    replay: object
-    lung: object
-    actuators: object
-    controller: object
-    breaths_fitted: int = 3
+def spec_gains(kp_per_kpa: float, ki_per_kpa_s: float) -> dict:
+    """The firmware's gains (1/kPa and 1/(kPa·s) on a 0-1 output) as a spec's ``gains`` (%/cmH2O,
+    %/(cmH2O s))."""
+    per = PERCENT_PER_FRACTION / CMH2O_PER_KPA
+    return {"kp": float(kp_per_kpa) * per, "ki": float(ki_per_kpa_s) * per}
 
 
-def predicted_metrics(case: Case, kp, ki) -> dict:
-    """Mean per-breath metrics (overshoot %, rise_time s, ring_crossings, ring_ptp cmH2O) of the twin's
-    free run for each (kp, ki) pair (arrays (n,)), on the breaths after the lung's; noise-free."""
+def recording_target(replay) -> dict:
+    """The breath a recording ran, as a spec's ``target``: PEEP and PIP (cmH2O, the labels, else the
+    set point's range), the set point's inspiratory time and ramp (s, medians over the breaths; in
+    :func:`ventctl.sim.waveform.target_batch`'s convention: the onset sample is at PEEP, the ramp
+    reaches PIP ``ramp`` s later, the target is back at PEEP ``ti`` s after the onset) and the rate
+    (breaths/min, from the median breath period)."""
+    pip, peep = replay_settings(replay)
+    tg = np.asarray(replay.target, float)
+    tol = 1e-6 * max(abs(pip), 1.0)
+    up = np.flatnonzero((tg[1:] > peep + tol) & (tg[:-1] <= peep + tol)) + 1     # first sample above PEEP
+    ti, ramp = [], []
+    for k in up:
+        above = np.flatnonzero(tg[k:] <= peep + tol)
+        at_pip = np.flatnonzero(tg[k:] >= pip - tol)
+        if above.size and at_pip.size:
+            ti.append((above[0] + 0.5) * replay.dt)
+            ramp.append((at_pip[0] + 1) * replay.dt)
+    if not ti:
+        raise TwinError(f"{replay.path or 'replay'}: its set point has no complete breath from PEEP {peep:g} to "
+                        f"PIP {pip:g} cmH2O")
+    period = (np.median(np.diff(up)) if len(up) > 1 else len(replay) - up[0]) * replay.dt
+    return {"peep": peep, "pip": pip, "ti": float(np.median(ti)), "rr": float(S_PER_MIN / period),
+            "ramp": float(np.median(ramp)), "breaths": 1}
+
+
+def case_spec(twin_path, replay, *, gains: tuple | None = None, name: str | None = None) -> dict:
+    """The design spec (a mapping for :func:`ventctl.spec.validate_spec`) of one recording on its twin:
+    ``gains`` (kp 1/kPa, ki 1/(kPa·s)) fixed, else the firmware's kp and scheduled ki."""
+    ctl = {"type": "respiraworks_pi"}
+    if gains is not None:
+        ctl["gains"] = spec_gains(*gains)
+    return {"name": name or Path(replay.path).name, "plant": {"twin": str(Path(twin_path).resolve()),
+                                                              "recording": Path(replay.path).name},
+            "target": recording_target(replay), "controller": ctl}
+
+
+def case_design(twin_path, replay, **kw):
+    """:func:`ventctl.design.build_design` of :func:`case_spec`."""
+    from ventctl.design import build_design
+    from ventctl.spec import validate_spec
+
+    return build_design(validate_spec(case_spec(twin_path, replay, **kw)), diagnose=False)
+
+
+def predicted_metrics(design, kp, ki) -> list[dict]:
+    """Mean per-breath metrics (:data:`METRICS`) of the design's closed loop with the law's gains
+    replaced by each (kp 1/kPa, ki 1/(kPa·s)) pair (arrays (n,)), noise-free; ``inf`` for a run that
+    diverged."""
+    from ventctl.design import simulate
+
     kp, ki = np.atleast_1d(np.asarray(kp, float)), np.atleast_1d(np.asarray(ki, float))
-    ctl = replace(case.controller, kp=kp, ki=ki)
-    r = case.replay
-    res = free_run(None, r, actuators=case.actuators, lung=case.lung, controller=ctl, noise_std=0.0,
-                   n_batch=len(kp))
-    start = score_start(r, case.breaths_fitted)
+    nb = design.targets.pressure.shape[0]
+    ctl = replace(design.controller, kp=np.repeat(kp, nb), ki=np.repeat(ki, nb))
+    res = simulate(design, controller=ctl, copies=len(kp))
+    m = closed_loop_metrics(res)
     out = []
     for j in range(len(kp)):
-        if not res.stable[j]:
-            out.append({"overshoot": np.inf, "rise_time": np.inf, "ring_crossings": np.inf, "ring_ptp": np.inf})
+        rows = slice(j * nb, (j + 1) * nb)
+        if not res.stable[rows].all():
+            out.append({k: np.inf for k in METRICS})
             continue
-        m = replay_metrics(r.with_(pressure=res.pressure[j]))
-        keep = m.onset >= start
-        out.append({k: float(np.nanmean(np.asarray(m.values[k], float)[keep]))
-                    for k in ("overshoot", "rise_time", "ring_crossings", "ring_ptp")})
+        out.append({k: float(np.nanmean(np.asarray(m.values[k], float)[rows])) for k in METRICS})
     return out
 
 
-def retune(cases: list, kp_grid=KP_GRID, ki_grid=KI_GRID, *, max_overshoot_pct: float = MAX_OVERSHOOT_PCT,
+def retune(designs: list, kp_grid=KP_GRID, ki_grid=KI_GRID, *, max_overshoot_pct: float = MAX_OVERSHOOT_PCT,
            max_crossings: float = MAX_CROSSINGS) -> dict:
-    """Grid search of (kp, ki) on the twins of ``cases`` (module docstring).
+    """Grid search of (kp, ki) on twin designs (module docstring; e.g. from :func:`case_design`).
 
     Returns
     -------
     dict
-        ``candidates``: per (kp, ki) the per-case metrics and ``admissible``; ``best``: the chosen
-        ``{kp, ki}`` (None when no candidate is admissible).
+        ``candidates``: per (kp, ki) the per-design metrics (by ``spec.name``) and ``admissible``;
+        ``best``: the chosen ``{kp_per_kpa, ki_per_kpa_s}`` (None when no candidate is admissible).
     """
     pairs = list(itertools.product(kp_grid, ki_grid))
     kp, ki = np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
-    per_case = {c.name: predicted_metrics(c, kp, ki) for c in cases}
+    per_design = {d.spec.name: predicted_metrics(d, kp, ki) for d in designs}
     cands = []
     for j, (a, b) in enumerate(pairs):
-        ms = {name: v[j] for name, v in per_case.items()}
+        ms = {name: v[j] for name, v in per_design.items()}
         ok = all(m["overshoot"] <= max_overshoot_pct and m["ring_crossings"] <= max_crossings for m in ms.values())
         cands.append({"kp_per_kpa": a, "ki_per_kpa_s": b, "admissible": ok, "metrics": ms,
                       "mean_rise_time_s": float(np.mean([m["rise_time"] for m in ms.values()]))})
