@@ -32,6 +32,7 @@ from ventctl.jsonsafe import jsonable
 from ventctl.physics.actuators import VentilatorActuators
 from ventctl.physics.lung import LungModel
 from ventctl.replay import Replay
+from ventctl.units import ML_PER_L
 
 #: version of the twin file layout
 TWIN_FORMAT = 1
@@ -41,6 +42,8 @@ LUNG_BREATHS_DEFAULT = 3
 LEAK_FLOW_TOLERANCE_LPS = 0.05
 #: the part of each expiration whose mean flow is the end-expiratory flow
 END_EXPIRATION_FRACTION = 0.2
+#: a fitted leak may draw at most this much more per breath than the recording's net flow loses, mL
+LEAK_VOLUME_TOLERANCE_ML = 50.0
 #: the firmware the controller was checked against
 FIRMWARE = ("RespiraWorks/Ventilator 8c17f209 (2020-07-01), controller/lib/core/controller.cpp "
             "Controller::Run, controller/lib/pid/pid.cpp PID::Compute")
@@ -160,14 +163,40 @@ def end_expiratory_flow(replay) -> float:
     return float(np.mean(np.concatenate(vals))) if vals else float("nan")
 
 
-def _contradicted_leak(model: LungModel, peep: float, q_end: float) -> str | None:
-    """Why a fitted leak is not what the recording shows (its flow at PEEP differs from the measured
-    end-expiratory flow by more than ``LEAK_FLOW_TOLERANCE_LPS``), else None (also for a model
-    without a leak)."""
+def net_volume_lost(replay) -> float:
+    """Mean over the complete breaths of the net volume that goes in and does not come out,
+    ``∫ q_net dt`` per breath, L: what a leak between the venturis could have taken."""
+    q = replay.flow_or_derived()
+    b = replay.complete_breaths()
+    return float(np.mean([np.sum(q[x.start:x.stop]) * replay.dt for x in b])) if b else float("nan")
+
+
+def leak_volume(model: LungModel, replay) -> float:
+    """Mean volume per complete breath the model's leak draws at the recorded pressure, L."""
+    b = replay.complete_breaths()
+    if not b:
+        return float("nan")
+    q = np.asarray(model.rest_flow(np.asarray(replay.pressure, float)), float)
+    return float(np.mean([np.sum(q[x.start:x.stop]) * replay.dt for x in b]))
+
+
+def _contradicted_leak(model: LungModel, peep: float, q_end: float, replay=None) -> str | None:
+    """Why a fitted leak is not what the recording shows, else None (also for a model without a leak):
+    its flow at PEEP differs from the measured end-expiratory flow by more than
+    ``LEAK_FLOW_TOLERANCE_LPS``, or (with ``replay``) it draws more volume per breath at the recorded
+    pressure than the net flow loses, by more than ``LEAK_VOLUME_TOLERANCE_ML`` (a leak cannot take
+    gas that comes back out)."""
     q_leak = float(model.rest_flow(peep))
-    if q_leak != 0.0 and np.isfinite(q_end) and abs(q_leak - q_end) > LEAK_FLOW_TOLERANCE_LPS:
+    if q_leak == 0.0:
+        return None
+    if np.isfinite(q_end) and abs(q_leak - q_end) > LEAK_FLOW_TOLERANCE_LPS:
         return (f"its flow at PEEP {q_leak:.3f} L/s is not the measured end-expiratory flow {q_end:.3f} L/s "
                 f"(tolerance {LEAK_FLOW_TOLERANCE_LPS} L/s)")
+    if replay is not None:
+        drawn, lost = leak_volume(model, replay) * ML_PER_L, net_volume_lost(replay) * ML_PER_L
+        if np.isfinite(lost) and drawn > lost + LEAK_VOLUME_TOLERANCE_ML:
+            return (f"it draws {drawn:.0f} mL per breath at the recorded pressure, the net flow loses {lost:.0f} mL "
+                    f"(tolerance {LEAK_VOLUME_TOLERANCE_ML:g} mL)")
     return None
 
 
@@ -188,7 +217,7 @@ def identify_lung(replay: Replay, lung_breaths: int = LUNG_BREATHS_DEFAULT) -> L
     for c in d.candidates:
         if not c.earns or c.fit is None:
             continue
-        why = "; ".join(c.fit.warnings) if c.fit.warnings else _contradicted_leak(c.fit.model, peep, q_end)
+        why = "; ".join(c.fit.warnings) if c.fit.warnings else _contradicted_leak(c.fit.model, peep, q_end, part)
         if why:
             notes.append(f"Not adopted: {c.effect} ({why}).")
             continue
