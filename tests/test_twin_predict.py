@@ -155,8 +155,8 @@ def test_free_run_rise_time_target_on_test_7(predictions):
     assert predictions[7].comparison["summary"]["rise_time_error_samples"] <= 2.0
 
 
-@pytest.mark.xfail(strict=True, reason="measured 4.4 samples on test 4 (target 2; 4.7 with the 7-test fold of "
-                                       "docs/twin.md): the twin rises slower than the recording")
+@pytest.mark.xfail(strict=True, reason="measured 6.1 samples on test 4 (target 2; 5.6 with the 7-test fold of "
+                                       "docs/twin.md): the twin rises faster than the recording")
 def test_free_run_rise_time_target_on_test_4(predictions):
     assert predictions[4].comparison["summary"]["rise_time_error_samples"] <= 2.0
 

@@ -485,11 +485,10 @@ def _respiraworks(ctx: _Context):
     """The RespiraWorks firmware's PI law on a twin plant: the spec's gains (%/cmH2O, %/(cmH2O s),
     converted to the firmware's 1/kPa on a 0-1 output), else the firmware's kp and its ki scheduled
     from each target row's PIP and PEEP; the integrator starts on the PEEP-holding output."""
+    from ventctl.control.respiraworks import FIRMWARE_PER_PCT_GAIN as per_kpa
     from ventctl.control.respiraworks import KP_PER_KPA, RespiraWorksPI, scheduled_ki
-    from ventctl.units import CMH2O_PER_KPA, PERCENT_PER_FRACTION
 
     spec, c, lp, tw = ctx.spec, ctx.spec.controller, ctx.linear, ctx.twin
-    per_kpa = CMH2O_PER_KPA / PERCENT_PER_FRACTION         # (1/kPa on 0-1) per (%/cmH2O)
     if c.gains is not None:
         kp, ki, method = c.gains.kp * per_kpa, c.gains.ki * per_kpa, "given"
     else:

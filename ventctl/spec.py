@@ -1,8 +1,9 @@
 """YAML controller design specs (pydantic models).
 
 A design spec holds one whole design: the lung (a model chain with parameters, or ``fit_from`` a
-replay) or a fitted twin of a real ventilator as the plant (``plant: {twin: twin.yaml}``), the valve, the operating points, the target breaths, the controller, the data to compare
-with, and the requirements the design must meet. Every unit is stated in the schema
+replay) or a fitted twin of a real ventilator as the plant (``plant: {twin: twin.yaml}``), the valve,
+the operating points, the target breaths, the controller, the data to compare with, and the
+requirements the design must meet. Every unit is stated in the schema
 (``ventctl spec --schema``).
 
 A spec that is not valid raises :class:`~ventctl.errors.SpecError` with one message per bad field,
@@ -399,14 +400,15 @@ def _with_twin(spec: DesignSpec, path: str, root) -> DesignSpec:
 
     try:
         twin = load_twin(spec.resolve(spec.plant.twin))
-        if not twin.lungs:
-            fail(["plant", "twin"], "the twin has no lungs")
-        twin.lung(spec.plant.recording if spec.plant.recording is not None else twin.lungs[0].file)
-    except SpecError:
-        raise
     except VentctlError as e:
-        fail(["plant", "twin"] if spec.plant.recording is None or "no lung" not in str(e) else ["plant", "recording"],
-             str(e))
+        fail(["plant", "twin"], str(e))
+    if not twin.lungs:
+        fail(["plant", "twin"], "the twin has no lungs")
+    if spec.plant.recording is not None:
+        try:
+            twin.lung(spec.plant.recording)
+        except VentctlError as e:
+            fail(["plant", "recording"], str(e))
     dt = twin.actuators.dt
     if "dt" in spec.model_fields_set and abs(spec.dt - dt) > 1e-12:
         fail(["dt"], f"{spec.dt:g} s is not the twin's sample period {dt:g} s (its valves' lags and delays are "

@@ -39,6 +39,9 @@ KI_OFFSET_CMH2O, KI_MIN, KI_MAX = 5.0, 10.0, 20.0
 KI_PSOL = 20.0
 #: controller loop period, s (controller.cpp ``LOOP_PERIOD``)
 LOOP_PERIOD_S = 0.01
+#: a firmware gain (1/kPa, or 1/(kPa·s), on the 0-1 output) per ventctl PID gain unit (%/cmH2O, or
+#: %/(cmH2O s)): the error is in kPa, the output a fraction
+FIRMWARE_PER_PCT_GAIN = CMH2O_PER_KPA / PERCENT_PER_FRACTION
 
 
 @dataclass(frozen=True)

@@ -25,10 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ventctl.control.respiraworks import replay_settings
+from ventctl.control.respiraworks import FIRMWARE_PER_PCT_GAIN, replay_settings
 from ventctl.metrics import closed_loop_metrics
 from ventctl.twin.model import TwinError
-from ventctl.units import CMH2O_PER_KPA, PERCENT_PER_FRACTION, S_PER_MIN
+from ventctl.units import S_PER_MIN
 
 #: gains tried, 1/kPa and 1/(kPa·s) (the firmware's kp 0.04 and ki 10, 20 among them)
 KP_GRID = (0.04, 0.1, 0.2, 0.25, 0.3)
@@ -43,8 +43,7 @@ METRICS = ("overshoot", "rise_time", "ring_crossings", "ring_ptp")
 def spec_gains(kp_per_kpa: float, ki_per_kpa_s: float) -> dict:
     """The firmware's gains (1/kPa and 1/(kPa·s) on a 0-1 output) as a spec's ``gains`` (%/cmH2O,
     %/(cmH2O s))."""
-    per = PERCENT_PER_FRACTION / CMH2O_PER_KPA
-    return {"kp": float(kp_per_kpa) * per, "ki": float(ki_per_kpa_s) * per}
+    return {"kp": float(kp_per_kpa) / FIRMWARE_PER_PCT_GAIN, "ki": float(ki_per_kpa_s) / FIRMWARE_PER_PCT_GAIN}
 
 
 def recording_target(replay) -> dict:
