@@ -39,6 +39,9 @@ KI_OFFSET_CMH2O, KI_MIN, KI_MAX = 5.0, 10.0, 20.0
 KI_PSOL = 20.0
 #: controller loop period, s (controller.cpp ``LOOP_PERIOD``)
 LOOP_PERIOD_S = 0.01
+#: a firmware gain (1/kPa, or 1/(kPa·s), on the 0-1 output) per ventctl PID gain unit (%/cmH2O, or
+#: %/(cmH2O s)): the error is in kPa, the output a fraction
+FIRMWARE_PER_PCT_GAIN = CMH2O_PER_KPA / PERCENT_PER_FRACTION
 
 
 @dataclass(frozen=True)
@@ -113,6 +116,9 @@ class RespiraWorksPI:
     kp: float | np.ndarray = KP_PER_KPA
     dt: float = LOOP_PERIOD_S
     mapping: ValveMapping = BLOWER_MAPPING
+    #: integrator sum (0-1) a loop starts with when :meth:`init` is given none (0: after a reset;
+    #: a loop that starts in a steady expiration: the PEEP-holding output)
+    integral_start: float = 0.0
 
     name = "respiraworks_pi"
     #: the loop regulates PEEP too: drivers keep it active through expiration
@@ -142,6 +148,7 @@ class RespiraWorksPI:
         ``integral0`` (0-1) it had *after* the first step's integration (the first step then adds none,
         like the first call after a reset)."""
         z = np.zeros(n)
+        integral0 = self.integral_start if integral0 is None and self.integral_start else integral0
         s = z.copy() if integral0 is None else np.clip(np.broadcast_to(np.asarray(integral0, float), (n,)), 0.0, 1.0)
         return RespiraWorksState(integral=s.copy(), fresh=np.ones(n, bool), inhale=z.copy(), exhale=np.ones(n))
 
