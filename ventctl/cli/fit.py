@@ -6,8 +6,9 @@ JSON contracts (stable; scripts depend on them):
 - ``fit``: ``{"model", "mode", "params": {name: value}, "mae", "rmse", "mae_inspiration"}`` (+ stderr,
   aic, bic, warnings);
 - ``diagnose``: ``{"baseline": {"model", "mae"}, "noise_floor", "candidates": [{"effect", "mae",
-  "improvement", "params", "plausible", "evidence"}, ...], "recommended": name | "none"}`` (+ ``added``:
-  the before/after of each ``--add``).
+  "improvement", "params", "plausible", "evidence"}, ...], "recommended": name | "none", "ambiguous_with":
+  [names], "artefacts": [{"kind", "evidence", "size"}]}`` (+ ``added``: the before/after of each
+  ``--add``; ``chain`` and ``steps`` with ``--chain``).
 """
 
 from __future__ import annotations
@@ -77,44 +78,55 @@ def fit_cmd(file: str, model: str, as_json: bool) -> None:
 
 
 def print_diagnosis(d, console: Console) -> None:
-    """Terminal view of a diagnosis: baseline, noise floor, ranked candidates, the recommendation."""
+    """Terminal view of a diagnosis: baseline, noise floor, artefacts, ranked candidates with the one
+    reason each does or does not earn, the recommendation and what it cannot be told from."""
     console.print(f"baseline {d.baseline.model.name}: MAE {d.baseline.mae:.3f} cmH2O "
                   f"({params_text(d.baseline.params)}); noise floor {d.noise_floor:.3f} cmH2O")
+    for a in d.artefacts:
+        console.print(f"[yellow]artefact ({a.kind}):[/yellow] {a.evidence}")
     t = Table(title="candidates (ranked)", title_justify="left")
-    for c in ("effect", "MAE", "improvement", "ΔBIC", "signature", "plausible", "earns", "fitted parameters"):
-        t.add_column(c, justify="left" if c in ("effect", "fitted parameters") else "right")
+    for c in ("effect", "MAE", "improvement", "ΔBIC (eff.)", "signature", "plausible", "earns", "why",
+              "fitted parameters"):
+        t.add_column(c, justify="left" if c in ("effect", "why", "fitted parameters") else "right")
     for c in d.candidates:
         if c.fit is None:
-            t.add_row(c.effect, "-", "-", "-", "-", "no", "no", c.error[:60])
+            t.add_row(c.effect, "-", "-", "-", "-", "no", "no", c.reason[:80], "")
             continue
         own = {n: c.fit.params[n] for n in c.fit.params if n not in d.baseline.params or n in ("R", "C")}
         t.add_row(c.effect, f"{c.mae:.3f}", f"{100 * c.improvement:+.1f} %", f"{c.delta_bic:+.0f}",
                   f"{c.signature:+.2f}", "yes" if c.plausible else "no", "yes" if c.earns else "no",
-                  params_text(own))
+                  c.reason, params_text(own))
     console.print(t)
-    console.print(f"recommended: [bold]{d.recommended}[/bold]")
+    amb = f" (the data cannot separate it from {', '.join(d.ambiguous_with)})" if d.ambiguous_with else ""
+    console.print(f"recommended: [bold]{d.recommended}[/bold]{amb}")
     console.print(d.summary())
 
 
 @cli.command("diagnose")
-@click.argument("file", type=click.Path(dir_okay=False))
+@click.argument("files", nargs=-1, required=True, type=click.Path(dir_okay=False))
 @click.option("--model", "model", default="single_compartment", show_default=True, help=MODEL_HELP)
 @click.option("--add", "add", multiple=True, metavar="NAME",
               help="Adopt this effect first (model + NAME, refit, before/after), then diagnose the new "
                    "model for the next missing effect. Repeatable.")
+@click.option("--chain", "chain", is_flag=True,
+              help="Add effects until none earns its parameters (trying the best two first effects, keeping "
+                   "the chain that ends best) and report every step.")
 @click.option("--report", "report_dir", type=click.Path(file_okay=False), callback=writable_dir("--report"),
               help="Write PNG figures and report.html into this directory.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout and nothing else.")
-def diagnose_cmd(file: str, model: str, add: tuple, report_dir: str | None, as_json: bool) -> None:
+def diagnose_cmd(files: tuple, model: str, add: tuple, chain: bool, report_dir: str | None, as_json: bool) -> None:
     """Find the physical effect the model is missing: try every effect, refit, rank by evidence
-    (error reduction, BIC, plausibility, residual signature); "none" when nothing earns its parameters."""
-    from ventctl.identify.diagnose import adopt, candidate_effects, diagnose
+    (error reduction, BIC, plausibility, residual signature); "none" when nothing earns its parameters.
+
+    Several FILES are recordings of one lung: one fit shared across them."""
+    from ventctl.identify.diagnose import adopt, candidate_effects, chain_effects, combine_replays, diagnose, \
+        diagnose_chain
     from ventctl.physics.effects import effect_class
 
     lung = resolve_model(model)
     for name in add:
         effect_class(name)
-    replay = read_replay(file)
+    replay = combine_replays([read_replay(f) for f in files])
     console, tty = _console()
     adoptions = []
     before = None
@@ -122,20 +134,26 @@ def diagnose_cmd(file: str, model: str, add: tuple, report_dir: str | None, as_j
         a = adopt(lung, replay, name, before=before)
         adoptions.append(a)
         lung, before = a.after.model, a.after
-    n_candidates = len(candidate_effects(lung))
-    if tty and not as_json:
+    steps = None
+    if chain:
+        steps = diagnose_chain(lung, replay)
+        d = steps[0]
+    elif tty and not as_json:
         with Progress(console=console, transient=True) as bar:
-            task = bar.add_task("fitting candidates", total=n_candidates)
+            task = bar.add_task("fitting candidates", total=len(candidate_effects(lung)))
             d = diagnose(lung, replay, progress=lambda name: bar.advance(task))
     else:
         d = diagnose(lung, replay)
     out = d.to_dict()
     if adoptions:
         out["added"] = [a.to_dict() for a in adoptions]
+    if steps is not None:
+        out["chain"] = chain_effects(steps)
+        out["steps"] = [s.to_dict() for s in steps[1:]]
     if report_dir:
         from ventctl.report.diagnosis import write_report
 
-        out["report"] = str(write_report(report_dir, replay, d, adoptions))
+        out["report"] = str(write_report(report_dir, replay, steps[-1] if steps else d, adoptions))
     if as_json:
         click.echo(json.dumps(out, allow_nan=False))
         return
@@ -143,5 +161,12 @@ def diagnose_cmd(file: str, model: str, add: tuple, report_dir: str | None, as_j
         console.print(f"added {a.effect}: {a.before.model.name} MAE {a.before.mae:.3f} -> {a.after.model.name} "
                       f"MAE {a.after.mae:.3f} cmH2O ({100 * a.improvement:+.1f} %); {params_text(a.after.params)}")
     print_diagnosis(d, console)
+    if steps is not None:
+        for s in steps[1:]:
+            console.print(f"\n[bold]then, on {s.baseline.model.name}[/bold]")
+            print_diagnosis(s, console)
+        final = steps[-1].baseline if steps[-1].recommended == "none" else steps[-1].best.fit
+        console.print(f"chain: {' + '.join([lung.name] + chain_effects(steps))}: MAE {d.baseline.mae:.3f} -> "
+                      f"{final.mae:.3f} cmH2O ({100 * (1 - final.mae / d.baseline.mae):+.1f} %)")
     if report_dir:
         console.print(f"report: {out['report']}")

@@ -50,6 +50,20 @@ def noise_sigma(residual: np.ndarray, breath_index: np.ndarray | None = None) ->
     return float(MAD_TO_STD * np.median(np.abs(d2 - np.median(d2))) / SECOND_DIFF_STD)
 
 
+def effective_samples(residual: np.ndarray, breath_index: np.ndarray) -> float:
+    """Effective number of independent samples of a residual: ``n (1 - ρ)/(1 + ρ)`` with ρ its lag-one
+    autocorrelation within breaths (an AR(1) residual), at least one per breath."""
+    r = np.asarray(residual, float)
+    b = np.asarray(breath_index)
+    counts = np.bincount(b).astype(float)
+    r = r - (np.bincount(b, weights=r) / counts)[b]
+    same = b[1:] == b[:-1]
+    den = float(r @ r)
+    rho = float(np.sum(r[1:][same] * r[:-1][same]) / den) if den > 0 else 0.0
+    rho = min(max(rho, 0.0), 0.999)
+    return float(max(len(r) * (1.0 - rho) / (1.0 + rho), len(counts)))
+
+
 def noise_floor(residual: np.ndarray, breath_index: np.ndarray | None = None) -> float:
     """MAE (cmH2O) a model reaches when only white measurement noise is left: ``σ √(2/π)``."""
     return GAUSS_MAE * noise_sigma(residual, breath_index)
@@ -158,3 +172,109 @@ def residual_views(replay: Replay, result, max_lag_s: float = MAX_LAG_S) -> Resi
                          vs_pressure=binned(replay.pressure, r), breath_mae=np.asarray(result.breath_mae),
                          lags_s=lags * dt, autocorrelation=acf, cross_flow=ccf,
                          noise_floor=noise_floor(r, bidx), mae=float(result.mae))
+
+
+# ================================================================================ measurement artefacts
+#: clipping: at least this many samples exactly at the recording's extreme, in a run of at least this many
+CLIP_MIN_SAMPLES, CLIP_MIN_RUN = 10, 5
+#: values within this (cmH2O) of the extreme count as on it (a sensor's saturated reading repeats exactly)
+CLIP_TOL_CMH2O = 1e-6
+#: drift: the end-expiratory pressure trends by more than this (cmH2O) over the record, at a t-statistic above
+DRIFT_MIN_CMH2O, DRIFT_MIN_T = 0.2, 5.0
+#: end-expiratory window: the last share of each breath
+END_EXP_SHARE = 0.2
+#: flow offset: the net volume of a breath exceeds this share of its inspired volume, with the same sign on
+#: at least this share of the breaths
+OFFSET_MIN_SHARE, OFFSET_SIGN_SHARE = 0.1, 0.8
+
+
+@dataclass(frozen=True)
+class Artefact:
+    """A measurement artefact found in a recording (not lung physics).
+
+    Attributes
+    ----------
+    kind : {"clipping", "pressure_drift", "flow_offset"}
+    evidence : str
+        What was found, in numbers and units.
+    size : float
+        Clipped samples; drift over the record, cmH2O; flow offset, L/s.
+    """
+
+    kind: str
+    evidence: str
+    size: float
+
+    def to_dict(self) -> dict:
+        return {"kind": self.kind, "evidence": self.evidence, "size": float(self.size)}
+
+
+def _longest_run(mask: np.ndarray) -> int:
+    if not mask.any():
+        return 0
+    d = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    return int(np.max(np.flatnonzero(d == -1) - np.flatnonzero(d == 1)))
+
+
+def clipping(pressure: np.ndarray) -> list[Artefact]:
+    """Pressure held exactly at the recording's highest (or lowest) value over many samples: a sensor or
+    converter at the end of its range."""
+    p = np.asarray(pressure, float)
+    out = []
+    for side, ext in (("highest", np.max(p)), ("lowest", np.min(p))):
+        on = np.abs(p - ext) <= CLIP_TOL_CMH2O
+        n, run = int(on.sum()), _longest_run(on)
+        if n >= CLIP_MIN_SAMPLES and run >= CLIP_MIN_RUN:
+            out.append(Artefact("clipping", f"pressure sits exactly at its {side} value {ext:.4g} cmH2O on {n} "
+                                f"samples (longest run {run}): the sensor clips there; the fit treats those "
+                                f"samples as measured", n))
+    return out
+
+
+def artefacts(replay: Replay) -> list[Artefact]:
+    """Measurement artefacts of ``replay``: pressure clipping, a pressure-sensor drift (the end-expiratory
+    pressure trends from breath to breath at one rate), a flow offset (every breath's net volume of one
+    sign: a flow-sensor offset, or a leak between the flow sensor and the lung)."""
+    out = clipping(replay.pressure)
+    breaths = [b for b in replay.complete_breaths() if len(b) >= 5]
+    if len(breaths) < 3:
+        return out
+    # a drift moves the end-expiratory pressure from breath to breath at one rate (within a breath it
+    # looks like a leak, and the fit's per-breath offsets take its mean)
+    t_end, p_end = [], []
+    for b in breaths:
+        k = max(2, int(END_EXP_SHARE * len(b)))
+        seg = slice(b.stop - k, b.stop)
+        t_end.append(float(np.mean(replay.time[seg])))
+        p_end.append(float(np.median(replay.pressure[seg])))
+    t_end, p_end = np.array(t_end), np.array(p_end)
+    A = np.column_stack([t_end - t_end.mean(), np.ones_like(t_end)])
+    coef = np.linalg.lstsq(A, p_end, rcond=None)[0]
+    s2 = float(np.sum((p_end - A @ coef) ** 2)) / (len(p_end) - 2)
+    se = np.sqrt(s2 / float(A[:, 0] @ A[:, 0]))
+    total = float(coef[0] * (t_end[-1] - t_end[0]))
+    tstat = abs(coef[0]) / se if se > 0 else np.inf
+    if abs(total) > DRIFT_MIN_CMH2O and tstat > DRIFT_MIN_T:
+        out.append(Artefact("pressure_drift", f"the end-expiratory pressure trends by {total:+.3g} cmH2O over "
+                            f"{t_end[-1] - t_end[0]:.3g} s ({coef[0]:+.3g} cmH2O/s, t = {tstat:.1f} over {len(p_end)} "
+                            f"breaths): a drifting pressure sensor (or PEEP not held); the fit's per-breath "
+                            f"offsets absorb it", total))
+    if replay.mode == "flow":
+        q = replay.flow_or_derived()
+        net, vin, dur = [], [], []
+        for b in breaths:
+            qb = q[b.slice]
+            net.append(float(np.sum(qb)) * replay.dt)
+            vin.append(float(np.sum(np.clip(qb, 0.0, None))) * replay.dt)
+            dur.append(len(b) * replay.dt)
+        net, vin, dur = np.array(net), np.array(vin), np.array(dur)
+        ok = vin > 0
+        if ok.sum() >= 3:
+            share = np.median(net[ok] / vin[ok])
+            same = max(np.mean(net[ok] > 0), np.mean(net[ok] < 0))
+            if abs(share) > OFFSET_MIN_SHARE and same >= OFFSET_SIGN_SHARE:
+                off = float(np.median(net[ok] / dur[ok]))
+                out.append(Artefact("flow_offset", f"every breath's net volume is {100 * share:+.0f} % of its "
+                                    f"inspired volume ({off:+.3g} L/s on average): a flow-sensor offset, or a leak "
+                                    f"between the flow sensor and the lung", off))
+    return out

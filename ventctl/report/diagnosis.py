@@ -145,7 +145,7 @@ def write_report(directory, replay, diagnosis, adoptions=()) -> Path:
                  ", ".join(f"{k}={v:.4g}" for k, v in f.params.items())] for f in fits]
     cand_rows = [[c.effect, "-" if c.fit is None else f"{c.mae:.3f}",
                   "-" if c.fit is None else f"{100 * c.improvement:+.1f} %", "yes" if c.plausible else "no",
-                  "yes" if c.earns else "no", c.meaning, c.evidence] for c in diagnosis.candidates]
+                  "yes" if c.earns else "no", c.reason, c.meaning, c.evidence] for c in diagnosis.candidates]
     name = html.escape(Path(replay.path).name if replay.path else replay.meta.source or "replay")
     page = f"""<!DOCTYPE html>
 <html><head><meta charset="utf-8"><title>ventctl diagnosis - {name}</title>
@@ -153,6 +153,7 @@ def write_report(directory, replay, diagnosis, adoptions=()) -> Path:
 td,th{{border:1px solid #ccc;padding:3px 6px;text-align:left}}</style></head><body>
 <h1>Diagnosis of {name}</h1>
 <p><b>Recommended: {html.escape(diagnosis.recommended)}</b>. {html.escape(diagnosis.summary())}</p>
+{"".join(f"<p><b>Measurement artefact ({html.escape(a.kind)})</b>: {html.escape(a.evidence)}</p>" for a in diagnosis.artefacts)}
 <p>Noise floor (white residual, robust second differences): {diagnosis.noise_floor:.3f} cmH2O.
 Units: pressure and errors cmH2O, R cmH2O/(L/s), C mL/cmH2O.</p>
 <h2>Errors before and after</h2>
@@ -160,7 +161,7 @@ Units: pressure and errors cmH2O, R cmH2O/(L/s), C mL/cmH2O.</p>
 <h2>Measured and modelled pressure</h2>
 {_img(figs[0])}
 <h2>Candidates</h2>
-{_table(cand_rows, ["effect", "MAE", "improvement", "plausible", "earns", "physical meaning", "evidence"])}
+{_table(cand_rows, ["effect", "MAE", "improvement", "plausible", "earns", "why", "physical meaning", "evidence"])}
 {_img(figs[1])}
 <h2>Residual views</h2>
 {"".join(_img(f) for f in figs[2:])}

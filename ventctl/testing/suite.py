@@ -294,6 +294,8 @@ class Measurement:
         Wall time of the fits and of the diagnosis, s.
     error : str
         Why the true model's fit failed, if it did.
+    extra : dict
+        The diagnosis's details (see :func:`measure`).
     """
 
     case: str
@@ -358,9 +360,14 @@ def fit_true_model(case: Case, replay) -> dict:
             "floor": noise_floor(res.residual, replay.breath_index()), "error": ""}
 
 
-def measure(case: Case, recording, *, run_diagnosis: bool = True) -> Measurement:
-    """Fit the true model and the single compartment to ``recording`` and diagnose it (see :class:`Measurement`)."""
-    from ventctl.identify.diagnose import diagnose, same_answer
+def measure(case: Case, recording, *, run_diagnosis: bool = True, run_chain: bool = False) -> Measurement:
+    """Fit the true model and the single compartment to ``recording`` and diagnose it (see :class:`Measurement`).
+
+    ``run_chain``: build the whole chain (:func:`ventctl.identify.diagnose.diagnose_chain`); ``extra`` then
+    holds ``chain`` (the adopted effects) and ``chain_right`` (exactly the true effects). ``extra`` always
+    holds ``ambiguous_with``, ``artefacts`` and, for effect cases, ``ambiguous_right`` (a wrong first
+    recommendation with the truth among the near-equivalent candidates)."""
+    from ventctl.identify.diagnose import chain_effects, diagnose, diagnose_chain, same_answer
     from ventctl.identify.fit import fit
     from ventctl.identify.residuals import noise_floor
     from ventctl.physics.lung import LungModel
@@ -370,11 +377,22 @@ def measure(case: Case, recording, *, run_diagnosis: bool = True) -> Measurement
     sc = fit(LungModel.from_chain("single_compartment"), replay)
     true = fit_true_model(case, replay)
     fit_s = time.perf_counter() - t0
-    recommended, right, diag_s = "", None, 0.0
+    recommended, right, diag_s, extra = "", None, 0.0, {}
     if run_diagnosis:
         t1 = time.perf_counter()
         try:
-            recommended = diagnose(replay).recommended
+            if run_chain:
+                chain = diagnose_chain("single_compartment", replay)
+                d = chain[0]
+                found = chain_effects(chain)
+                extra["chain"] = found
+                extra["chain_right"] = (len(found) == len(case.effects) and
+                                        all(any(same_answer(f, e) for f in found) for e in case.effects))
+            else:
+                d = diagnose("single_compartment", replay)
+            recommended = d.recommended
+            extra["ambiguous_with"] = d.ambiguous_with
+            extra["artefacts"] = [a.kind for a in d.artefacts]
         except VentctlError as e:
             recommended = f"error: {e}"
         diag_s = time.perf_counter() - t1
@@ -382,24 +400,27 @@ def measure(case: Case, recording, *, run_diagnosis: bool = True) -> Measurement
             right = recommended == "none"
         else:
             right = any(same_answer(recommended, e) for e in case.effects)
+            extra["ambiguous_right"] = (not right and any(same_answer(a, e) for a in extra.get("ambiguous_with", [])
+                                                           for e in case.effects))
     return Measurement(case=case.name, kind=case.kind, dt=case.dt, breath_type=case.breath_type, truth=case.chain,
                        modelled=case.modelled, recovery=true["recovery"], true_mae=true["mae"],
                        true_floor=true["floor"], sc_mae=sc.mae, sc_floor=noise_floor(sc.residual, replay.breath_index()),
                        known_floor=_gauss_mae(recording.truth["pressure_noise"]), recommended=recommended,
-                       diagnosis_right=right, fit_s=fit_s, diagnose_s=diag_s, error=true["error"])
+                       diagnosis_right=right, fit_s=fit_s, diagnose_s=diag_s, error=true["error"], extra=extra)
 
 
 def _recovery(case: Case, fitted: dict) -> dict:
     return {n: 100.0 * (fitted[n] - v) / v for n, v in case.true_params().items() if n in fitted and v}
 
 
-def measure_suite(cases=None, *, run_diagnosis: bool = True, cache=True, progress=None) -> list[Measurement]:
+def measure_suite(cases=None, *, run_diagnosis: bool = True, run_chain: bool = False, cache=True,
+                  progress=None) -> list[Measurement]:
     """:func:`measure` on every case (default: the whole suite)."""
     cases = suite_cases() if cases is None else list(cases)
     recs = simulate_cases(cases, cache=cache)
     out = []
     for c in cases:
-        out.append(measure(c, recs[c.name], run_diagnosis=run_diagnosis))
+        out.append(measure(c, recs[c.name], run_diagnosis=run_diagnosis, run_chain=run_chain))
         if progress is not None:
             progress(out[-1])
     return out

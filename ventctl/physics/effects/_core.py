@@ -125,6 +125,44 @@ class FitData:
     shift_s: float = 0.0
     R: float = float("nan")
     C: float = float("nan")
+    #: mean pressure over inspiration, cmH2O, and inspired volume per breath, L (median over breaths):
+    #: the scale of a leak's share of the tidal volume (nan when unknown)
+    p_insp: float = float("nan")
+    v_insp: float = float("nan")
+    t_insp: float = float("nan")
+
+
+@dataclass(frozen=True)
+class NearEquivalence:
+    """A structural near-equivalence between two effects, declared on the effect that contains the other
+    as a limit (or re-parametrisation) of its parameters.
+
+    Attributes
+    ----------
+    other : str
+        The effect it mimics in this regime.
+    regime : str
+        When (in the declaring effect's parameters), one sentence.
+    mapping : str
+        How the declaring effect's parameters map onto the other's.
+    experiment : str
+        The measurement that separates them.
+    test : callable
+        ``test(params, data) -> bool``: True when fitted values (user units, :class:`FitData`) sit in
+        the regime.
+    """
+
+    other: str
+    regime: str
+    mapping: str
+    experiment: str
+    test: object
+
+    def holds(self, params: dict, data: "FitData") -> bool:
+        try:
+            return bool(self.test(params, data))
+        except (KeyError, ZeroDivisionError, ValueError):
+            return False
 
 
 class _ParamNames:
@@ -168,6 +206,9 @@ class Component:
     exact_regression: ClassVar[bool] = False
     #: components that airway-opening data cannot tell from this one (the same answer in a diagnosis)
     equivalent_to: ClassVar[tuple[str, ...]] = ()
+    #: effects that this one reduces to in a regime of its parameters (:class:`NearEquivalence`): the
+    #: diagnosis reports them as ``ambiguous_with`` when the data cannot separate the two
+    near_equivalent: ClassVar[tuple] = ()
     #: longest sensor delay (s) the linear stage scans in whole samples for this component (None: no scan)
     delay_scan_max_s: ClassVar[float | None] = None
 

@@ -7,6 +7,22 @@ import numpy as np
 from ventctl.physics.effects._core import Effect, Param
 
 G = Param("G", "L/s/cmH2O", 0.01, 0.0, 0.2, "leak conductance at the airway opening")
+#: a leak that loses less than this share of the inspired volume is within a flow sensor's calibration
+#: tolerance (ISO 80601-2-12 allows +-(4 mL + 15 %) of the delivered volume): airway-opening data cannot
+#: tell it from a flow-sensor gain error or the integration error of sampled flow
+MIN_LEAK_SHARE = 0.05
+
+
+def leak_share_reasons(leak_flow: float, data, what: str) -> list[str]:
+    """Why a leak of ``leak_flow`` (L/s at the mean inspiratory pressure) is too small to be one (empty:
+    large enough, or the breath's scale unknown)."""
+    if not (np.isfinite(data.p_insp) and np.isfinite(data.v_insp) and np.isfinite(data.t_insp)) or data.v_insp <= 0:
+        return []
+    share = leak_flow * data.t_insp / data.v_insp
+    if share < MIN_LEAK_SHARE:
+        return [f"{what} loses {share:.1%} of the inspired volume (below {MIN_LEAK_SHARE:.0%}): within a flow "
+                f"sensor's calibration tolerance, not a leak the data can show"]
+    return []
 
 
 def pressure_integral(sig, x):
@@ -57,7 +73,9 @@ class Leak(Effect):
 
     @classmethod
     def plausibility(cls, params, model, data):
-        return ["G = 0: no leak"] if params["G"] <= 0.0 else []
+        if params["G"] <= 0.0:
+            return ["G = 0: no leak"]
+        return leak_share_reasons(params["G"] * data.p_insp, data, f"G = {params['G']:.3g} L/s/cmH2O")
 
     @staticmethod
     def signature(sig):

@@ -71,7 +71,12 @@ class OrificeLeak(Effect):
 
     @classmethod
     def plausibility(cls, params, model, data):
-        return ["Go = 0: no leak"] if params["Go"] <= 0.0 else []
+        if params["Go"] <= 0.0:
+            return ["Go = 0: no leak"]
+        from ventctl.physics.effects.leak import leak_share_reasons
+
+        return leak_share_reasons(params["Go"] * np.sqrt(max(data.p_insp, 0.0)), data,
+                                  f"Go = {params['Go']:.3g} L/s/cmH2O^0.5")
 
     @staticmethod
     def signature(sig):

@@ -8,8 +8,10 @@ from ventctl.physics.effects._core import Effect, Param
 
 #: longest sensor delay the start-value scan tries, s
 SCAN_MAX_S = 0.3
-#: a fitted delay below this share of a sample is no delay
-MIN_DELAY_SAMPLES = 0.5
+#: a fitted delay below this share of a sample is no delay (shorter ones are within the jitter of the
+#: sampling instant); above it a sub-sample delay counts when the data determine it (the diagnosis
+#: checks its standard error on the effective number of samples)
+MIN_DELAY_SAMPLES = 0.1
 
 
 class SensorDelay(Effect):
