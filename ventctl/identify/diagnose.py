@@ -367,9 +367,10 @@ def combine_replays(replays) -> Replay:
         if not np.isclose(r.dt, first.dt, rtol=1e-6):
             raise FitError(f"{name}: sample period {r.dt:g} s differs from {names[0]}'s {first.dt:g} s; "
                            f"recordings diagnosed together must share dt")
-        if r.columns != first.columns:
-            raise FitError(f"{name}: columns {', '.join(r.columns)} differ from {names[0]}'s "
-                           f"{', '.join(first.columns)}; recordings diagnosed together must carry the same signals")
+        cols, cols0 = [c for c in r.columns() if c != "breath_id"], [c for c in first.columns() if c != "breath_id"]
+        if cols != cols0:
+            raise FitError(f"{name}: columns {', '.join(cols)} differ from {names[0]}'s {', '.join(cols0)}; "
+                           f"recordings diagnosed together must carry the same signals")
     changes = {}
     offset = 0
     bids = []

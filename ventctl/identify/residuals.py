@@ -175,10 +175,9 @@ def residual_views(replay: Replay, result, max_lag_s: float = MAX_LAG_S) -> Resi
 
 
 # ================================================================================ measurement artefacts
-#: clipping: at least this many samples exactly at the recording's extreme, in a run of at least this many
-CLIP_MIN_SAMPLES, CLIP_MIN_RUN = 10, 5
-#: values within this (cmH2O) of the extreme count as on it (a sensor's saturated reading repeats exactly)
-CLIP_TOL_CMH2O = 1e-6
+#: clipping: at least this many samples within this many noise standard deviations of the recording's
+#: extreme, in runs of at least this many (a saturated sensor reads its limit with less than its noise)
+CLIP_MIN_SAMPLES, CLIP_BAND_SIGMA, CLIP_MIN_RUN = 50, 1.0, 3
 #: drift: the end-expiratory pressure trends by more than this (cmH2O) over the record, at a t-statistic above
 DRIFT_MIN_CMH2O, DRIFT_MIN_T = 0.2, 5.0
 #: end-expiratory window: the last share of each breath
@@ -216,18 +215,21 @@ def _longest_run(mask: np.ndarray) -> int:
     return int(np.max(np.flatnonzero(d == -1) - np.flatnonzero(d == 1)))
 
 
-def clipping(pressure: np.ndarray) -> list[Artefact]:
-    """Pressure held exactly at the recording's highest (or lowest) value over many samples: a sensor or
-    converter at the end of its range."""
+def clipping(pressure: np.ndarray, breath_index: np.ndarray | None = None) -> list[Artefact]:
+    """Pressure piled up at the recording's highest (or lowest) value: many samples within one noise
+    standard deviation (:func:`noise_sigma`) of the extreme, where a signal with that noise would put one
+    or two. A sensor or converter at the end of its range. (On noise-free data a flat plateau counts.)"""
     p = np.asarray(pressure, float)
+    band = CLIP_BAND_SIGMA * noise_sigma(p, breath_index)
+    band = band if np.isfinite(band) else 0.0
     out = []
     for side, ext in (("highest", np.max(p)), ("lowest", np.min(p))):
-        on = np.abs(p - ext) <= CLIP_TOL_CMH2O
+        on = np.abs(p - ext) <= band
         n, run = int(on.sum()), _longest_run(on)
         if n >= CLIP_MIN_SAMPLES and run >= CLIP_MIN_RUN:
-            out.append(Artefact("clipping", f"pressure sits exactly at its {side} value {ext:.4g} cmH2O on {n} "
-                                f"samples (longest run {run}): the sensor clips there; the fit treats those "
-                                f"samples as measured", n))
+            out.append(Artefact("clipping", f"pressure piles up at its {side} value {ext:.4g} cmH2O: {n} samples "
+                                f"within {band:.2g} cmH2O (one noise standard deviation) of it, runs up to {run}: "
+                                f"the sensor saturates there and the fit treats those samples as measured", n))
     return out
 
 
@@ -235,7 +237,7 @@ def artefacts(replay: Replay) -> list[Artefact]:
     """Measurement artefacts of ``replay``: pressure clipping, a pressure-sensor drift (the end-expiratory
     pressure trends from breath to breath at one rate), a flow offset (every breath's net volume of one
     sign: a flow-sensor offset, or a leak between the flow sensor and the lung)."""
-    out = clipping(replay.pressure)
+    out = clipping(replay.pressure, replay.breath_index())
     breaths = [b for b in replay.complete_breaths() if len(b) >= 5]
     if len(breaths) < 3:
         return out
