@@ -6,8 +6,9 @@ nulls) the true model is fitted to the reference recording and to a ``synth.py``
 lung, sample period, noise and length; the figures are the share of cases whose every parameter is
 recovered within 10 %, the share whose true model reaches <= 1.1x the noise floor, and the median
 MAE / floor ratio, for each source. A gap between the two columns is what ventctl's own data cannot show.
-The full run also diagnoses every case of the suite (right first recommendation, issue 13) and times the
-suite's simulation without the cache (target: well under a minute).
+The full run also diagnoses every case of the suite (issue 13: right first recommendation, the truth in
+``ambiguous_with`` counted separately, the ``--chain`` ending on exactly the true effects, "none" on the
+nulls, time per case) and times the suite's simulation without the cache (target: well under a minute).
 """
 
 from __future__ import annotations
@@ -88,11 +89,38 @@ def run(quick: bool = False) -> list[Result]:
         out.append(Result(f"reference suite simulation ({len(all_cases)} replays, no cache)", t_sim, "s",
                           target="< 60 s", met=t_sim < 60.0,
                           extra={"cpu_s": cpu_sim, "load_average": os.getloadavg()}))
-        ms = [measure(c, r, run_diagnosis=True) for c, r in zip(all_cases, simulate_cases(all_cases).values())]
-        right = [m for m in ms if m.diagnosis_right]
-        out.append(Result(f"diagnose: right first recommendation on the reference suite ({len(ms)} cases)",
-                          100.0 * len(right) / len(ms), "% of cases", target=">= 95 %",
-                          met=100.0 * len(right) / len(ms) >= 95.0,
-                          extra={"median_diagnose_s": statistics.median(m.diagnose_s for m in ms),
-                                 "rows": [m.row() for m in ms]}))
+        out += diagnosis_results(all_cases)
+    return out
+
+
+def diagnosis_results(cases, chain: bool = True) -> list[Result]:
+    """Issue 13's figures on ``cases``: right first recommendation (and, counted separately, the truth
+    in ``ambiguous_with`` of a declared near-equivalent pair), the chain ending on exactly the true
+    effects, "none" on the nulls, and the time per case (wall and CPU)."""
+    ms, cpu = [], []
+    for c, r in zip(cases, simulate_cases(cases).values()):
+        c0 = time.process_time()
+        ms.append(measure(c, r, run_diagnosis=True, run_chain=chain))
+        cpu.append(time.process_time() - c0)
+    n = len(ms)
+    right = sum(1 for m in ms if m.diagnosis_right)
+    amb = sum(1 for m in ms if m.extra.get("ambiguous_right"))
+    nulls = [m for m in ms if m.kind == "null"]
+    null_ok = sum(1 for m in nulls if m.diagnosis_right)
+    rows = [dict(m.row(), **{k: m.extra.get(k) for k in ("ambiguous_with", "artefacts", "chain", "chain_right")})
+            for m in ms]
+    timing = {"median_wall_s": statistics.median(m.diagnose_s for m in ms), "median_cpu_s": statistics.median(cpu),
+              "min_wall_s": min(m.diagnose_s for m in ms), "load_average": os.getloadavg()}
+    out = [Result(f"diagnose: right first recommendation on the reference suite ({n} cases)", 100.0 * right / n,
+                  "% of cases", target=">= 95 %", met=100.0 * right / n >= 95.0,
+                  extra={"ambiguous_right": amb, "with_ambiguous_pct": 100.0 * (right + amb) / n, **timing,
+                         "rows": rows}),
+           Result(f"diagnose: 'none' on the nulls ({len(nulls)} cases)", 100.0 * null_ok / max(len(nulls), 1),
+                  "% of nulls", target="100 %", met=null_ok == len(nulls))]
+    if chain:
+        ch = sum(1 for m in ms if m.extra.get("chain_right"))
+        out.append(Result(f"diagnose --chain: ends on exactly the true effects ({n} cases)", 100.0 * ch / n,
+                          "% of cases", target=">= 90 %", met=100.0 * ch / n >= 90.0, extra=timing))
+    out.append(Result("diagnose: time per case (first diagnosis and chain)", timing["median_wall_s"], "s",
+                      extra=timing))
     return out

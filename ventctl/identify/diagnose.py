@@ -25,7 +25,7 @@ the MAE of at least ``BREATH_SHARE`` of the breaths, and either improves the MAE
 ``MIN_IMPROVEMENT`` with the baseline above ``FLOOR_MARGIN`` × the floor, or has **strong evidence**
 (ΔBIC below ``-STRONG_BIC`` and residual signature above ``STRONG_SIGNATURE``: a spiky effect such as
 an inertance changes few samples, so its MAE gain is small). The recommendation is the earning
-candidate with the lowest ΔBIC, or ``"none"`` (``why`` says which gate stopped the best candidate).
+candidate with the lowest BIC (all candidates on the same samples), or ``"none"`` (``why`` says which gate stopped the best candidate).
 
 **Near-equivalence** (:class:`ventctl.physics.effects.NearEquivalence`, declared on the effect that
 contains the other as a limit, e.g. viscoelastic with a tiny static compliance is a circuit
@@ -194,7 +194,7 @@ class Diagnosis:
     noise_floor : float
         MAE a perfect model would reach on these data (white noise only), cmH2O.
     candidates : list of Candidate
-        Ranked: earning candidates first (by ΔBIC), then the rest by MAE.
+        Ranked: earning candidates first (by BIC), then the rest by MAE.
     recommended : str
         Effect name, or ``"none"``.
     ambiguities : list of Ambiguity
@@ -426,7 +426,7 @@ def diagnose(base, replay, *, mode: str | None = None, effects=None, progress=No
     model = as_model(base)
     replay = replay if isinstance(replay, Replay) else combine_replays(replay)
     baseline = fit(model, replay, mode=mode, **fit_kw)
-    names = candidate_effects(model) if effects is None else list(effects)
+    names = candidate_effects(model) if effects is None else [e for e in effects if e in candidate_effects(model)]
     fits = _fit_candidates(model, replay, baseline, names, progress, fit_kw)
     return decide(replay, baseline, fits)
 
@@ -474,7 +474,8 @@ def decide(replay: Replay, baseline: FitResult, fits: dict) -> Diagnosis:
         cands.append(Candidate(name, res, res.mae, improvement, dbic, s, plausible, earns, reasons + why,
                                fx.EFFECTS[name].meaning, n_eff=n_eff, breath_share=share,
                                delta_bic_raw=res.bic - baseline.bic))
-    earning = sorted((c for c in cands if c.earns), key=lambda c: c.delta_bic)
+    # ranked on the same samples for every candidate (their effective samples differ)
+    earning = sorted((c for c in cands if c.earns), key=lambda c: c.fit.bic)
     rest = sorted((c for c in cands if not c.earns), key=lambda c: (np.inf if c.fit is None else c.mae))
     recommended, ambiguities = _resolve(earning, cands, data)
     if recommended is not None:
@@ -520,7 +521,7 @@ def _resolve(earning: list, cands: list, data) -> tuple[Candidate | None, list]:
         return out
     top = earning[0]
     group = [top] + [c for c, _ in pairs(top) if c.earns]
-    rec = min(group, key=lambda c: (len(fx.EFFECTS[c.effect].param_names), c.delta_bic))
+    rec = min(group, key=lambda c: (len(fx.EFFECTS[c.effect].param_names), c.fit.bic))
     return rec, [Ambiguity(c.effect, ne.regime, ne.mapping, ne.experiment, c.evidence) for c, ne in pairs(rec)]
 
 
