@@ -56,6 +56,7 @@ from ventctl.identify.residuals import effective_samples, flow_signal, noise_flo
 from ventctl.physics import effects as fx
 from ventctl.physics.lung import LungModel, flow_derivative
 from ventctl.replay import Replay
+from ventctl.units import ML_PER_L
 
 #: a candidate must lower the ΔBIC (on the effective samples) below minus this (strong evidence on the
 #: Kass-Raftery scale)
@@ -489,7 +490,8 @@ def decide(replay: Replay, baseline: FitResult, fits: dict) -> Diagnosis:
         why = f"no candidate could be fitted; {baseline.model.name} MAE {baseline.mae:.3f} cmH2O"
     return Diagnosis(baseline=baseline, noise_floor=floor, candidates=earning + rest,
                      recommended=recommended.effect if recommended is not None else "none",
-                     ambiguities=ambiguities, artefacts=find_artefacts(replay), why=why)
+                     ambiguities=ambiguities, why=why,
+                     artefacts=find_artefacts(replay, baseline.model.static_compliance() * ML_PER_L))
 
 
 def _near(a: Candidate, b: Candidate, data) -> fx.NearEquivalence | None:

@@ -24,6 +24,7 @@ from ventctl.physics.lung import flow_derivative
 from ventctl.physics.valve import TanhValve, flow_sequence
 from ventctl.replay import Replay
 from ventctl.sim.openloop import R_EXHALE_DEFAULT
+from ventctl.units import ML_PER_L
 
 #: bins of the "where in the breath" view and of the residual-against-signal views
 N_PHASE_BINS, N_SIGNAL_BINS = 40, 20
@@ -185,6 +186,9 @@ END_EXP_SHARE = 0.2
 #: flow offset: the net volume of a breath exceeds this share of its inspired volume, with the same sign on
 #: at least this share of the breaths
 OFFSET_MIN_SHARE, OFFSET_SIGN_SHARE = 0.1, 0.8
+#: ... at a steady rate: the spread of the per-breath offset rate at most this share of its mean (a lung
+#: that does not empty between breaths fills unevenly)
+OFFSET_MAX_CV = 0.5
 
 
 @dataclass(frozen=True)
@@ -233,10 +237,13 @@ def clipping(pressure: np.ndarray, breath_index: np.ndarray | None = None) -> li
     return out
 
 
-def artefacts(replay: Replay) -> list[Artefact]:
+def artefacts(replay: Replay, compliance: float | None = None) -> list[Artefact]:
     """Measurement artefacts of ``replay``: pressure clipping, a pressure-sensor drift (the end-expiratory
     pressure trends from breath to breath at one rate), a flow offset (every breath's net volume of one
-    sign: a flow-sensor offset, or a leak between the flow sensor and the lung)."""
+    sign: a flow-sensor offset, or a leak between the flow sensor and the lung).
+
+    ``compliance`` (mL/cmH2O, the fitted lung's): volume kept in the lung raises its end-expiratory
+    pressure by V/C and is not counted as offset (a slow lung filling over the first breaths)."""
     out = clipping(replay.pressure, replay.breath_index())
     breaths = [b for b in replay.complete_breaths() if len(b) >= 5]
     if len(breaths) < 3:
@@ -262,11 +269,17 @@ def artefacts(replay: Replay) -> list[Artefact]:
                             f"breaths): a drifting pressure sensor (or PEEP not held); the fit's per-breath "
                             f"offsets absorb it", total))
     if replay.mode == "flow":
+        # volume that stays in the lung raises its pressure by V/C; what the flow sensor counts beyond that
+        # did not reach the lung (an offset, or gas lost between the sensor and the lung)
         q = replay.flow_or_derived()
+        p = replay.pressure
+        c_l = (compliance if compliance is not None and np.isfinite(compliance) else np.inf) / ML_PER_L
         net, vin, dur = [], [], []
         for b in breaths:
             qb = q[b.slice]
-            net.append(float(np.sum(qb)) * replay.dt)
+            # end-expiratory pressure after the breath minus before it (the breath starts at inspiration onset)
+            dp = float(np.median(p[b.stop - 3:b.stop]) - np.median(p[b.start - 3:b.start])) if b.start >= 3 else 0.0
+            net.append(float(np.sum(qb)) * replay.dt - (c_l * dp if np.isfinite(c_l) else 0.0))
             vin.append(float(np.sum(np.clip(qb, 0.0, None))) * replay.dt)
             dur.append(len(b) * replay.dt)
         net, vin, dur = np.array(net), np.array(vin), np.array(dur)
@@ -274,9 +287,12 @@ def artefacts(replay: Replay) -> list[Artefact]:
         if ok.sum() >= 3:
             share = np.median(net[ok] / vin[ok])
             same = max(np.mean(net[ok] > 0), np.mean(net[ok] < 0))
-            if abs(share) > OFFSET_MIN_SHARE and same >= OFFSET_SIGN_SHARE:
+            rate = net[ok] / dur[ok]
+            steady = np.std(rate) <= OFFSET_MAX_CV * abs(np.mean(rate))
+            if abs(share) > OFFSET_MIN_SHARE and same >= OFFSET_SIGN_SHARE and steady:
                 off = float(np.median(net[ok] / dur[ok]))
-                out.append(Artefact("flow_offset", f"every breath's net volume is {100 * share:+.0f} % of its "
-                                    f"inspired volume ({off:+.3g} L/s on average): a flow-sensor offset, or a leak "
-                                    f"between the flow sensor and the lung", off))
+                out.append(Artefact("flow_offset", f"every breath's net volume, beyond what the lung's pressure "
+                                    f"shows it kept, is {100 * share:+.0f} % of its inspired volume ({off:+.3g} L/s on "
+                                    f"average): a flow-sensor offset, or a leak between the flow sensor and the lung",
+                                    off))
     return out
