@@ -30,8 +30,8 @@ from __future__ import annotations
 import importlib
 import pkgutil
 
-from ventctl.physics.effects._core import (BASES, EFFECTS, PARAMS, Base, Component, Effect, FitData, NearEquivalence,
-                                           Param, Tissue, base_class, effect_class, parse_chain, q_solve)
+from ventctl.physics.effects._core import (BASES, EFFECTS, PARAMS, Base, Component, Effect, FitData,
+                                           NearEquivalence, Param, Tissue, base_class, effect_class, parse_chain, q_solve)
 
 for _m in pkgutil.iter_modules(__path__):
     if not _m.name.startswith("_"):
@@ -45,6 +45,6 @@ from ventctl.physics.effects.viscoelastic_lung import viscoelastic_impedance_coe
 COMPONENTS = {c.__name__: c for c in (*BASES.values(), *EFFECTS.values())}
 globals().update(COMPONENTS)
 
-__all__ = ["BASES", "EFFECTS", "PARAMS", "COMPONENTS", "Base", "Component", "Effect", "FitData", "NearEquivalence", "Param",
-           "Tissue", "base_class", "effect_class", "parse_chain", "q_solve", "parallel_impedance_coefficients",
+__all__ = ["BASES", "EFFECTS", "PARAMS", "COMPONENTS", "Base", "Component", "Effect", "FitData", "NearEquivalence",
+           "Param", "Tissue", "base_class", "effect_class", "parse_chain", "q_solve", "parallel_impedance_coefficients",
            "parallel_to_viscoelastic", "viscoelastic_impedance_coefficients", *COMPONENTS]

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ventctl.physics.effects._core import Effect, Param
+from ventctl.physics.effects.leak import leak_share_reasons
 from ventctl.lazy import lazy_module
 
 ca = lazy_module("casadi")
@@ -73,8 +74,6 @@ class OrificeLeak(Effect):
     def plausibility(cls, params, model, data):
         if params["Go"] <= 0.0:
             return ["Go = 0: no leak"]
-        from ventctl.physics.effects.leak import leak_share_reasons
-
         return leak_share_reasons(params["Go"] * np.sqrt(max(data.p_insp, 0.0)), data,
                                   f"Go = {params['Go']:.3g} L/s/cmH2O^0.5")
 
