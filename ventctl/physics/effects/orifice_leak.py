@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ventctl.physics.effects._core import Effect, Param
+from ventctl.physics.effects._core import Effect, NearEquivalence, Param
 from ventctl.physics.effects.leak import leak_share_reasons
 from ventctl.lazy import lazy_module
 
@@ -49,6 +49,16 @@ class OrificeLeak(Effect):
     linear_part = "conductance Go/(2√P0) about the rest flow Go·√P0"
     meaning = ("gas escapes through an orifice at the airway opening (Q_leak = Go·√P, a cuff or mask leak): "
                "the lung receives less than the ventilator delivers, relatively more so at low pressure")
+    near_equivalent = (
+        NearEquivalence(
+            "leak",
+            regime="over the recorded pressures (PEEP to PIP) Go·√P is close to a line through the origin: the "
+                   "two leaks differ only by the curvature of the leak flow against pressure",
+            mapping="G = Go/√P at the mean inspiratory pressure P",
+            experiment="breaths at a different PEEP or PIP (or a long pause): a linear leak's flow doubles with "
+                       "the pressure, an orifice's grows by √2",
+            test=lambda p, data: True),
+    )
     vanishing = {"Go": 0.0}
     near_vanishing = {"Go": 1e-4}
 
