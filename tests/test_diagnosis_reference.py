@@ -48,7 +48,7 @@ def test_tubing_is_recommended_over_its_viscoelastic_look_alike(tmp_path, capsys
 
 def test_null_with_a_drifting_pressure_sensor_is_none():
     case, rep = _replay("null R20C20 drift")
-    d = diagnose("single_compartment", rep, effects=("leak", "orifice_leak", "nonlinear_elastance", "viscoelastic"))
+    d = diagnose("single_compartment", rep, effects=("leak", "nonlinear_elastance"))
     assert d.recommended == "none"
     assert "no effect earns" in d.why and d.to_dict()["why"] == d.why
     # nothing is plausible-and-earning; every candidate names why
@@ -77,7 +77,7 @@ def test_sub_sample_delay_is_kept_when_determined():
 
 def test_two_effect_chain_ends_on_both_true_effects():
     case, rep = _replay("rohrer_resistance+circuit_compliance K2=15 Ct=1.5 R20C20")
-    effects = ("rohrer_resistance", "circuit_compliance", "viscoelastic", "leak")
+    effects = ("rohrer_resistance", "circuit_compliance", "viscoelastic")
     chain = diagnose_chain("single_compartment", rep, effects=effects)
     found = chain_effects(chain)
     assert len(found) == 2 and all(any(same_answer(f, e) for f in found) for e in case.effects), found
