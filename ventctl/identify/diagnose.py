@@ -25,7 +25,8 @@ the MAE of at least ``BREATH_SHARE`` of the breaths, and either improves the MAE
 ``MIN_IMPROVEMENT`` with the baseline above ``FLOOR_MARGIN`` × the floor, or has **strong evidence**
 (ΔBIC below ``-STRONG_BIC`` and residual signature above ``STRONG_SIGNATURE``: a spiky effect such as
 an inertance changes few samples, so its MAE gain is small). The recommendation is the earning
-candidate with the lowest BIC (all candidates on the same samples), or ``"none"`` (``why`` says which gate stopped the best candidate).
+candidate with the lowest BIC (all candidates on the same samples), or ``"none"`` (``why`` says which
+gate stopped the best candidate).
 
 **Near-equivalence** (:class:`ventctl.physics.effects.NearEquivalence`, declared on the effect that
 contains the other as a limit, e.g. viscoelastic with a tiny static compliance is a circuit

@@ -31,7 +31,8 @@ import importlib
 import pkgutil
 
 from ventctl.physics.effects._core import (BASES, EFFECTS, PARAMS, Base, Component, Effect, FitData,
-                                           NearEquivalence, Param, Tissue, base_class, effect_class, parse_chain, q_solve)
+                                           NearEquivalence, Param, Tissue, base_class, effect_class, parse_chain,
+                                           q_solve)
 
 for _m in pkgutil.iter_modules(__path__):
     if not _m.name.startswith("_"):
