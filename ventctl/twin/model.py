@@ -203,8 +203,10 @@ def _contradicted_leak(model: LungModel, peep: float, q_end: float, replay=None)
 def identify_lung(replay: Replay, lung_breaths: int = LUNG_BREATHS_DEFAULT) -> LungEntry:
     """Diagnose and fit the lung of one recording on its first ``lung_breaths`` breaths.
 
-    The lung is the first of diagnose's earning candidates (in its ranking) whose fit has no warning
-    and, for a leak, whose leak flow at PEEP is the measured end-expiratory flow; else the baseline.
+    The lung is the best-fitting of diagnose's recommendation and the effects it cannot be told from
+    (``ambiguous_with``), then the other earning candidates (in its ranking): the first whose fit has
+    no warning and, for a leak, whose leak flow at PEEP is the measured end-expiratory flow; else the
+    baseline.
     (A leak the circuit does not have can still lower a flow-driven fit's error by absorbing a
     nonlinear resistance; in closed loop it would then steal the flow that makes the rise.)"""
     from ventctl.identify.diagnose import diagnose
@@ -214,8 +216,13 @@ def identify_lung(replay: Replay, lung_breaths: int = LUNG_BREATHS_DEFAULT) -> L
     pip, peep = replay_settings(replay)
     q_end = end_expiratory_flow(part)
     res, notes = d.baseline, [d.summary()]
-    for c in d.candidates:
-        if not c.earns or c.fit is None:
+    # effects the data cannot tell from the recommendation (``ambiguous_with``, e.g. viscoelastic =
+    # circuit compliance + a series resistance) are re-parametrisations of the same behaviour: a twin is
+    # judged on what it predicts, so the best-fitting of that group goes first, then the other earners
+    group = [d.recommended, *d.ambiguous_with] if d.recommended != "none" else []
+    first = sorted((d.candidate(n) for n in group), key=lambda c: (c.fit is None, c.mae))
+    for c in first + [c for c in d.candidates if c.earns and c.effect not in group]:
+        if c.fit is None:
             continue
         why = "; ".join(c.fit.warnings) if c.fit.warnings else _contradicted_leak(c.fit.model, peep, q_end, part)
         if why:
