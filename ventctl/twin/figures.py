@@ -72,6 +72,18 @@ def plot_actuators(act, data: list, path, held_out: int = 0) -> Path:
     return _save(fig, path)
 
 
+def _grid(n: int, sharex: bool = False):
+    """A figure of ``n`` recording panels, two columns (one for a single recording), unused cells off:
+    ``(fig, panels in reading order, the axes array)``."""
+    cols = 2 if n > 1 else 1
+    rows = int(np.ceil(n / cols))
+    fig, ax = plt.subplots(rows, cols, figsize=(6 * cols, 2.4 * rows), squeeze=False, sharex=sharex)
+    flat = list(ax.ravel())
+    for a in flat[n:]:
+        a.axis("off")
+    return fig, flat[:n], ax
+
+
 def plot_reconstruction(replays: list, recs: list, path) -> Path:
     """Recorded and reconstructed inhale and exhale commands over the first seconds of each recording.
 
@@ -80,12 +92,9 @@ def plot_reconstruction(replays: list, recs: list, path) -> Path:
     replays : list of Replay
     recs : list of ventctl.control.respiraworks.Reconstruction
     """
-    n = len(replays)
-    cols = 2 if n > 1 else 1
-    rows = int(np.ceil(n / cols))
-    fig, ax = plt.subplots(rows, cols, figsize=(6 * cols, 2.4 * rows), squeeze=False, sharex=True)
+    fig, panels, ax = _grid(len(replays), sharex=True)
     for i, (r, rec) in enumerate(zip(replays, recs)):
-        a = ax[i // cols, i % cols]
+        a = panels[i]
         m = min(len(r), int(round(TRACE_S / r.dt)))
         t = r.time[:m] - r.time[0]
         a.plot(t, rec.inhale_recorded[:m], "k", lw=2.0, label="recorded inhale")
@@ -99,8 +108,6 @@ def plot_reconstruction(replays: list, recs: list, path) -> Path:
             a.legend(fontsize=7, loc="upper right")
     for a in ax[-1]:
         a.set_xlabel("time (s)")
-    for j in range(n, rows * cols):
-        ax[j // cols, j % cols].axis("off")
     fig.tight_layout()
     return _save(fig, path)
 
@@ -118,12 +125,9 @@ def plot_free_run(replays: list, predictions: list, path) -> Path:
     replays : list of Replay
     predictions : list of ventctl.twin.predict.Prediction
     """
-    n = len(replays)
-    cols = 2 if n > 1 else 1
-    rows = int(np.ceil(n / cols))
-    fig, ax = plt.subplots(rows, cols, figsize=(6 * cols, 2.4 * rows), squeeze=False)
+    fig, panels, ax = _grid(len(replays))
     for i, (r, pr) in enumerate(zip(replays, predictions)):
-        a = ax[i // cols, i % cols]
+        a = panels[i]
         onsets = [int(round(b["onset_s"] / r.dt)) for b in pr.comparison["breaths"]]
         stop = onsets[FREE_RUN_BREATHS] if len(onsets) > FREE_RUN_BREATHS else len(r)
         s = slice(onsets[0], stop)
@@ -140,8 +144,6 @@ def plot_free_run(replays: list, predictions: list, path) -> Path:
             a.legend(fontsize=7, loc="upper right")
     for a in ax[-1]:
         a.set_xlabel("time from the first scored breath (s)")
-    for j in range(n, rows * cols):
-        ax[j // cols, j % cols].axis("off")
     fig.tight_layout()
     return _save(fig, path)
 
