@@ -20,6 +20,9 @@ from ventctl.sim.waveform import target_batch
 
 DT = 0.03
 TOL = 1e-9
+#: relative part of the tolerance: the compiled loop sums in another order (commands near 100 % differ in
+#: the last 1e-11 of their value)
+RTOL = 1e-10
 ROOT = Path(__file__).resolve().parent.parent
 SIGNALS = ("pressure", "measured", "flow", "u_in", "u_out")
 
@@ -41,7 +44,7 @@ def _assert_same(fast, ref):
         a, b = getattr(fast, k), getattr(ref, k)
         assert a.shape == b.shape
         np.testing.assert_array_equal(np.isnan(a), np.isnan(b), err_msg=k)
-        np.testing.assert_allclose(np.nan_to_num(a), np.nan_to_num(b), rtol=0, atol=TOL, err_msg=k)
+        np.testing.assert_allclose(np.nan_to_num(a), np.nan_to_num(b), rtol=RTOL, atol=TOL, err_msg=k)
     np.testing.assert_array_equal(fast.stable, ref.stable)
 
 

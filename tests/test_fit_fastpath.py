@@ -7,7 +7,7 @@ import pytest
 
 from ventctl.identify import nonlinear
 from ventctl.identify.fit import fit
-from ventctl.physics.lung import LungModel
+from ventctl.physics.lung import LungModel, flow_slope
 from ventctl.sim import rk4
 from ventctl.synth import SynthConfig, synthesize
 
@@ -37,8 +37,8 @@ def batch(model, mode, nb=3, nt=60, seed=0):
     q = (0.6 * np.sin(2 * np.pi * t / 1.5) + 0.05 * rng.standard_normal(t.size)).reshape(nb, nt)
     qd = np.gradient(q, DT, axis=1)
     x0 = np.tile(model.state_at_pressure(5.0), (nb, 1))
-    if mode == "flow":
-        return x0, [q, qd]
+    if mode == "flow":   # the flow joined linearly between samples (the fold carries its ramp)
+        return x0, [q, qd, flow_slope(q, DT, "linear", axis=1)]
     g = np.where(np.arange(nt) > nt // 2, 0.2, 0.0)[None, :].repeat(nb, 0)
     return x0, [np.abs(q), g, np.full_like(q, 5.0), qd]
 
@@ -133,6 +133,6 @@ def test_compiled_function_evaluates_like_the_original(fresh_compile):
     f = nonlinear.sample_step("single_compartment", ("rohrer_resistance",), "flow", DT, 3, False)
     g = rk4.compiled(f)
     assert g is not f and g.class_name() == "External"
-    args = [np.array([0.1]), 0.4, 1.0, LungModel.from_chain("single_compartment+rohrer_resistance").param_vector()]
+    args = [np.array([0.1]), 0.4, 1.0, 2.5, LungModel.from_chain("single_compartment+rohrer_resistance").param_vector()]
     for a, b in zip(f(*args), g(*args)):
         assert np.allclose(np.asarray(a), np.asarray(b), rtol=1e-14, atol=0)

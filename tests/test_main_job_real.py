@@ -16,10 +16,11 @@ from ventctl.io import read_replay
 CO_VENT_4 = BUNDLED_REAL / "2020-06-21-RunForRecord2-AIR" / "covent_pc_4.dat"
 
 
-@pytest.mark.xfail(strict=True, reason="issue 13's diagnosis now finds a 4.9 +- 0.1 ms sensor delay after "
-                   "rohrer_resistance on CoVent 4 (MAE 0.663 -> 0.524 cmH2O); adopting it in designs/default.yaml "
-                   "makes the PI loop linearised at u_in 35 % unstable and the overshoot 15.1 %, so the default "
-                   "keeps rohrer_resistance alone until the delay's linearisation is checked")
+@pytest.mark.xfail(strict=True, reason="the diagnosis chain of CoVent 4 is now circuit_compliance (Ct 0.44 "
+                   "mL/cmH2O) then rohrer_resistance (MAE 0.710 -> 0.648 -> 0.496 cmH2O) with the measured flow joined "
+                   "linearly between samples; adopting the circuit node in designs/default.yaml makes the loop "
+                   "linearise unstable at u_in 40/45 % and overshoot 137 %, so the default keeps rohrer_resistance "
+                   "alone until that closed loop is checked")
 def test_the_default_design_adds_what_the_diagnosis_finds_in_its_real_recording():
     spec = yaml.safe_load(DEFAULT_SPEC.read_text())
     assert spec["lung"]["fit_from"] == "bundled/respiraworks/2020-06-21-RunForRecord2-AIR/covent_pc_4.dat"

@@ -238,10 +238,11 @@ def test_sensor_delay_is_a_sample_shift_and_pade_in_continuous_time():
 
 
 # ------------------------------------------------------------------ discrete-time nesting
-def _raw_run(base: str, effects: tuple, values: dict, q: np.ndarray, x0, n_sub: int = 4) -> np.ndarray:
+def _raw_run(base: str, effects: tuple, values: dict, q: np.ndarray, x0, n_sub: int = 4,
+             sampling: str = "held") -> np.ndarray:
     """Flow-driven RK4 run of a structure at raw parameter values (vanishing limits may lie outside the
     fitting bounds, e.g. I = 0 or R2 = inf), undelayed pressure then the structure's delay."""
-    from ventctl.physics.lung import _components, flow_derivative
+    from ventctl.physics.lung import _components, flow_derivative, flow_slope
     from ventctl.sim.delay import shift_delay
     from ventctl.sim.rk4 import rk4_step
 
@@ -249,7 +250,7 @@ def _raw_run(base: str, effects: tuple, values: dict, q: np.ndarray, x0, n_sub: 
     scale = {p.name: p.scale for c in [fx.BASES[base], *comps] for p in c.params}
     pvec = np.array([values[n] * scale[n] for n in names])
     step = rk4_step(base, effects, "flow", DT, n_sub).mapaccum(q.size)
-    _, y = step(x0, q[None, :], flow_derivative(q, DT)[None, :], pvec)
+    _, y = step(x0, q[None, :], flow_derivative(q, DT)[None, :], flow_slope(q, DT, sampling)[None, :], pvec)
     delay = sum(c.output_delay(values) for c in comps)
     return shift_delay(np.asarray(y).ravel(), delay, DT)
 
@@ -277,6 +278,33 @@ def test_every_effect_at_its_vanishing_limit_is_the_base_model_in_discrete_time(
     y_base = _raw_run("single_compartment", (), dict(base.params), q, base.state_at_pressure(4.0))
     y_eff = _raw_run("single_compartment", (effect,), values, q, rest)
     np.testing.assert_allclose(y_eff, y_base, atol=1e-6)
+
+
+def test_circuit_compliance_tends_to_the_base_model_when_the_flow_is_joined_linearly():
+    """Ct -> 0 converges to the single compartment at the continuous-time rate when the measured flow is
+    joined linearly between samples: the circuit node lags the airway by about R Ct (and stores Ct P), so
+    the difference is first order in Ct and halves with it. Held over each sample, the circuit pressure (a state) sees the flow
+    step at the sample that the base model reads at once: the difference stays at R times that step."""
+    rng = np.random.default_rng(7)
+    q = np.cumsum(rng.normal(0, 0.05, 300))
+    R, C = 12.0, 30.0
+    base = SingleCompartment(R, C, 4.0)
+    y_base = {s: _raw_run("single_compartment", (), dict(base.params), q, base.state_at_pressure(4.0), sampling=s)
+              for s in ("linear", "held")}
+    rest = LungModel("single_compartment", ("circuit_compliance",), {"P0": 4.0}).state_at_pressure(4.0)
+    err = {}
+    for s in ("linear", "held"):
+        for ct in (0.04, 0.02, 0.01):
+            m = LungModel("single_compartment", ("circuit_compliance",), {"R": R, "C": C, "P0": 4.0, "Ct": ct})
+            y = _raw_run("single_compartment", ("circuit_compliance",), dict(m.params), q, rest,
+                         n_sub=m.substeps(DT), sampling=s)
+            err[s, ct] = np.max(np.abs(y[5:] - y_base[s][5:]))
+    # linear: first order in Ct (the node's lag), towards 0
+    assert err["linear", 0.02] == pytest.approx(err["linear", 0.04] / 2, rel=0.05)
+    assert err["linear", 0.01] == pytest.approx(err["linear", 0.02] / 2, rel=0.05)
+    assert err["linear", 0.01] < 0.1
+    # held: no convergence, the step R (Q[k] - Q[k-1]) remains
+    assert err["held", 0.01] > 0.9 * err["held", 0.04] > 0.5 * R * np.max(np.abs(np.diff(q)))
 
 
 # ------------------------------------------------------------------ physical guards

@@ -39,7 +39,8 @@ def synth(model, seed=0, noise=NOISE_CMH2O):
     bid = np.arange(n) // int(BREATH_S / DT)
     r = Replay(time=np.arange(n) * DT, pressure=np.full(n, model.P0), meta=ReplayMeta(dt=DT), flow=q, breath_id=bid)
     idx, valid = batch_breaths(r)
-    y = flow_driven_batch(model, q[idx], np.full(idx.shape[0], model.P0), DT)
+    # the replay's flow samples are instantaneous (its default flow_sampling): joined linearly
+    y = flow_driven_batch(model, q[idx], np.full(idx.shape[0], model.P0), DT, sampling=r.flow_sampling)
     p = np.empty(n)
     p[idx[valid]] = y[valid]
     return r.with_(pressure=p + rng.normal(0, noise, n))

@@ -77,7 +77,8 @@ def recording(R=20.0, C=20.0, noise=0.02, seed=3):
     rep = Replay(time=np.arange(nb * n) * DT, pressure=np.asarray(res.measured).ravel(),
                  flow=np.asarray(res.flow).ravel() + rng.normal(0, 0.002, nb * n),
                  target=tg.ravel(), u_in=np.asarray(res.u_in).ravel(), u_out=uo.ravel(),
-                 breath_id=np.repeat(np.arange(nb), n), meta=ReplayMeta(dt=DT, R=R, C=C, PEEP=PEEP))
+                 breath_id=np.repeat(np.arange(nb), n), meta=ReplayMeta(dt=DT, R=R, C=C, PEEP=PEEP,
+                                                                   extra={"flow_sampling": "held"}))
     return rep, tg, uo
 
 

@@ -51,6 +51,14 @@ class ReplayMeta:
     extra: dict = field(default_factory=dict)
 
 
+#: metadata key of how a recording's flow behaves between its samples, and its values: ``"linear"``
+#: (instantaneous samples of a continuous flow, joined linearly: what a flow sensor records, the
+#: default) or ``"held"`` (constant over each sample period: the zero-order hold of ventctl's own
+#: simulators, which :mod:`ventctl.synth` writes as ``# flow_sampling: held``)
+FLOW_SAMPLING_KEY = "flow_sampling"
+FLOW_SAMPLINGS = ("linear", "held")
+
+
 @dataclass(frozen=True)
 class Breath:
     """One breath of a replay: indices ``start:stop`` into the replay's arrays."""
@@ -142,6 +150,23 @@ class Replay:
     def with_(self, **changes) -> "Replay":
         """A copy with some fields replaced (``meta`` fields may be given as ``meta=...``)."""
         return replace(self, **changes)
+
+    @property
+    def flow_sampling(self) -> str:
+        """How the flow behaves between samples (``meta.extra["flow_sampling"]``): ``"linear"`` (the
+        default: a sensor's instantaneous samples) or ``"held"`` (a zero-order hold, ventctl's own
+        synthetic data). The fit and the flow-driven simulators integrate the flow accordingly
+        (:func:`ventctl.physics.lung.flow_slope`).
+
+        Raises
+        ------
+        ValueError
+            When the metadata names another convention.
+        """
+        v = self.meta.extra.get(FLOW_SAMPLING_KEY, FLOW_SAMPLINGS[0])
+        if v not in FLOW_SAMPLINGS:
+            raise ValueError(f"metadata {FLOW_SAMPLING_KEY} is {v!r}: expected one of {', '.join(FLOW_SAMPLINGS)}")
+        return v
 
     # ------------------------------------------------------------ derived signals
     def flow_or_derived(self) -> np.ndarray:

@@ -22,7 +22,7 @@ import numpy as np
 from ventctl.control.pid import PID
 from ventctl.physics.effects import effect_class
 from ventctl.physics.lung import LungModel, SingleCompartment
-from ventctl.replay import Replay, ReplayMeta
+from ventctl.replay import FLOW_SAMPLING_KEY, Replay, ReplayMeta
 from ventctl.sim.closed_loop import simulate_closed_loop
 from ventctl.sim.openloop import R_EXHALE_DEFAULT
 from ventctl.sim.waveform import BreathTarget, target_batch
@@ -176,7 +176,9 @@ def synthesize(cfg: SynthConfig, lung=None) -> Replay:
     total = nb * n
     meta = ReplayMeta(dt=cfg.dt, R=cfg.R, C=cfg.C, PEEP=cfg.peep, PIP=float(np.mean(cfg.pip_range)),
                       source=f"SYNTHETIC: ventctl synth R={cfg.R:g} C={cfg.C:g} seed={cfg.seed}, not a recording",
-                      extra={"synthetic": "true", "planted_effects": planted_effects_text(cfg)})
+                      extra={"synthetic": "true", "planted_effects": planted_effects_text(cfg),
+                             # the simulator's flow is the valve's, held over each sample period
+                             FLOW_SAMPLING_KEY: "held"})
     return Replay(
         time=np.round(np.arange(total) * cfg.dt, 9),
         pressure=np.round(res.measured, PRESSURE_DECIMALS).ravel(),

@@ -36,7 +36,8 @@ evidence and the experiment that would separate them. Components that airway-ope
 tell apart at all (``equivalent_to``) are the same answer (:func:`same_answer`).
 
 **Search, not greed**: :func:`diagnose_chain` adds effects until none earns, trying the two best first
-effects and keeping the chain that ends best. **Measurement artefacts** (clipping, drift, flow offset;
+effects and keeping the recommendation's chain unless the other's final model earns its place over it
+by the same gates. **Measurement artefacts** (clipping, drift, flow offset;
 :func:`ventctl.identify.residuals.artefacts`) are reported, not explained as lung physics.
 Several recordings of one lung are diagnosed together by :func:`combine_replays` (one shared fit).
 
@@ -533,8 +534,9 @@ def diagnose_chain(base, replay, *, max_effects: int = MAX_CHAIN, branches: int 
                    **kw) -> list[Diagnosis]:
     """Add effects one at a time until none earns its parameters (or ``max_effects`` are added), trying
     the ``branches`` best first effects (the recommendation, the effects ambiguous with it, the next
-    earning candidates) and keeping the chain that ends best: the lowest ΔBIC of its final model
-    against the base on the final residual's effective samples.
+    earning candidates). The recommendation's chain is kept unless another branch's final model earns
+    its place over it by the candidates' own gates (:func:`_beats`): a wrong first pick that dead-ends
+    is replaced, a branch that only adds parameters is not.
 
     Returns the diagnoses along the kept chain, one per step: the first is the diagnosis of ``base``
     (its ``recommended`` is the branch's first effect), the last recommends ``"none"`` unless the chain
@@ -560,10 +562,21 @@ def diagnose_chain(base, replay, *, max_effects: int = MAX_CHAIN, branches: int 
                 break
             m = m + d.recommended
         final = chain[-1].baseline if chain[-1].recommended == "none" else chain[-1].best.fit
-        score = delta_bic(final, first.baseline, effective_samples(final.residual, bidx))
-        if best is None or score < best[0]:
-            best = (score, chain)
+        if best is None or _beats(final, best[0], bidx):
+            best = (final, chain)
     return best[1]
+
+
+def _beats(res: FitResult, ref: FitResult, bidx: np.ndarray) -> bool:
+    """True when the final model of one chain earns its place over another chain's (the recommendation's
+    branch is the reference): the evidence gates of a candidate against its baseline, ΔBIC below
+    ``-BIC_MARGIN`` on the effective samples, the MAE lower by ``MIN_IMPROVEMENT`` and on at least
+    ``BREATH_SHARE`` of the breaths. A chain that only ends on more parameters, or on an effect the data
+    cannot tell from the recommendation's, does not replace it."""
+    dbic = delta_bic(res, ref, effective_samples(res.residual, bidx))
+    share = float(np.mean(np.asarray(res.breath_mae) < np.asarray(ref.breath_mae))) if len(ref.breath_mae) else 0.0
+    improvement = 1.0 - res.mae / ref.mae if ref.mae > 0 else 0.0
+    return dbic < -BIC_MARGIN and improvement >= MIN_IMPROVEMENT and share >= BREATH_SHARE
 
 
 def chain_effects(chain: list) -> list[str]:

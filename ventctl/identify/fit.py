@@ -54,7 +54,7 @@ from ventctl.identify.nonlinear import simulate, simulate_with_jacobian
 from ventctl.lazy import lazy_module
 from ventctl.metrics import prediction_errors
 from ventctl.physics import effects as fx
-from ventctl.physics.lung import LungModel, flow_derivative
+from ventctl.physics.lung import LungModel, flow_derivative, flow_slope
 from ventctl.physics.valve import TanhValve, flow_sequence
 from ventctl.replay import Replay
 from ventctl.sim.delay import delay_indices, shift_delay
@@ -183,15 +183,19 @@ def _finite(x):
 def breath_volume(replay: Replay, flow: np.ndarray | None = None) -> np.ndarray:
     """Volume (L) delivered since the start of each breath, reset at every breath start.
 
-    Sample-and-hold convention (the flow is held over each sample period): ``V[t] = dt * sum(Q[k] for
-    k < t)``, the same as ``control.c2d(..., method="zoh")`` in the simulators.
+    The replay's :attr:`~ventctl.replay.Replay.flow_sampling`, as the simulators integrate it: a
+    sensor's samples joined linearly, ``V[t] = dt * sum((Q[k] + Q[k+1])/2 for k < t)`` (trapezoid), or
+    held over each period, ``V[t] = dt * sum(Q[k] for k < t)`` (``control.c2d(..., method="zoh")``).
     """
     q = replay.flow_or_derived() if flow is None else flow
     return _breath_integral(replay, q)
 
 
 def _breath_integral(replay: Replay, x: np.ndarray) -> np.ndarray:
-    inc = np.concatenate([[0.0], x[:-1] * replay.dt])
+    """Integral (signal × s) of a sampled signal since the start of each breath, by the replay's
+    :attr:`~ventctl.replay.Replay.flow_sampling` (trapezoid when linear, rectangle when held)."""
+    step = 0.5 * (x[:-1] + x[1:]) if replay.flow_sampling == "linear" else x[:-1]
+    inc = np.concatenate([[0.0], step * replay.dt])
     v = np.cumsum(inc)
     return v - v[replay.breath_starts()][replay.breath_index()]
 
@@ -379,7 +383,7 @@ class _Problem:
         if mode == "flow":
             q = replay.flow_or_derived()[self.idx]
             qd = flow_derivative(q, dt, axis=1) if eqs.improper else np.zeros_like(q)
-            self.inputs = [q, qd]
+            self.inputs = [q, qd, flow_slope(q, dt, replay.flow_sampling, axis=1)]
             self.sim_mode = "flow"
             self.g_sub = 0.0
             q_first = q[:, 0]

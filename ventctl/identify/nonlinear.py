@@ -1,7 +1,8 @@
 """Output-error simulation of any lung model over a breath batch, with exact parameter Jacobians.
 
 The model's own CasADi RK4 step (:func:`ventctl.sim.rk4.rk4_step`: the shared sampled-data
-convention, the flow held over each sample) is the only simulator. For the Jacobians the step is
+convention, the measured flow held over each sample or joined linearly to the next) is the only
+simulator. For the Jacobians the step is
 augmented with its forward sensitivities (:func:`sample_step`): with ``θ = (p, x0)`` and
 ``S = dx/dθ``, one sample period maps ``S`` to ``(∂x⁺/∂x) S + [∂x⁺/∂p, 0]`` and the pressure's
 derivative is ``(∂P/∂x) S + [∂P/∂p, 0]``, the partial derivatives taken by CasADi from the step itself
@@ -76,21 +77,36 @@ def sample_step(base: str, effects: tuple, mode: str, dt: float, n_sub: int, sen
     z = ca.MX.sym("z", nz)
     if not sens:
         y, q = head(z, *u, p)[1:3] if mode == "command" else (head(z, *u, p)[1], None)
-        sub_u = [q, u[-1]] if mode == "command" else u
+        sub_u = [q, u[-1], ca.MX(0.0)] if mode == "command" else u   # the solved flow, held
         si = sub.sx_in()
         kernel = ca.Function("kernel", si, sub.call(si)[:1])
         return ca.Function(_unique_name("step", base, effects, mode, dt, n_sub), [z, *u, p],
-                           [kernel.fold(n_sub)(z, *sub_u, p), y])
+                           [_fold(kernel, mode, n_sub, dt / n_sub, z, sub_u, p, []), y])
     y, dy = _tangent(head, 1, nx, npar)(z, *u, p)
     held = mode != "command_continuous"
     if mode == "command":
         q, dq = _tangent(head, 2, nx, npar)(z, *u, p)
-        sub_u, extra = [q, u[-1]], [dq]
+        sub_u, extra = [q, u[-1], ca.MX(0.0)], [dq]
     else:
         sub_u, extra = u, ([ca.MX(1, npar + nx)] if held else [])
     kernel = _tangent(sub, 0, nx, npar, held=held, stacked=True)
     return ca.Function(_unique_name("sens", base, effects, mode, dt, n_sub), [z, *u, p],
-                       [kernel.fold(n_sub)(z, *sub_u, p, *extra), ca.vertcat(y, dy.T)])
+                       [_fold(kernel, mode, n_sub, dt / n_sub, z, sub_u, p, extra), ca.vertcat(y, dy.T)])
+
+
+def _fold(kernel: ca.Function, mode: str, n_sub: int, h: float, z, u: list, p, extra: list):
+    """``n_sub`` sub-steps of ``kernel(z, *u, p, *extra) -> z⁺`` (``Function.fold``). In the flow mode
+    the flow of each sub-step's start rides along with the state, ``Q + j h Qs`` (``u = [Q, Qdot,
+    Qs]``): the same ramp as the unrolled step of :func:`rk4_step`."""
+    if mode != "flow":
+        return kernel.fold(n_sub)(z, *u, p, *extra)
+    nz = z.numel()
+    zq, qd, qs = ca.MX.sym("zq", nz + 1), ca.MX.sym("Qdot"), ca.MX.sym("Qs")
+    rest = [ca.MX.sym(f"e{i}", e.sparsity()) for i, e in enumerate(extra)]
+    pp = ca.MX.sym("p", p.sparsity())
+    ramp = ca.Function("ramp", [zq, qd, qs, pp, *rest],
+                       [ca.vertcat(kernel(zq[:nz], zq[nz], qd, qs, pp, *rest), zq[nz] + h * qs)])
+    return ramp.fold(n_sub)(ca.vertcat(z, u[0]), u[1], u[2], p, *extra)[:nz]
 
 
 @functools.lru_cache(maxsize=256)

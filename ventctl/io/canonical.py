@@ -22,7 +22,7 @@ import numpy as np
 
 from ventctl.errors import InputFileError
 from ventctl.io import _table, _validate
-from ventctl.replay import Replay, ReplayMeta
+from ventctl.replay import FLOW_SAMPLING_KEY, FLOW_SAMPLINGS, Replay, ReplayMeta
 
 FORMAT = "canonical"
 #: ventctl's signal columns, in the order the writer puts them
@@ -100,6 +100,9 @@ def _metadata(path: str, comments: list) -> tuple[dict, dict]:
         elif key == "source":
             known["source"] = value
         else:
+            if key == FLOW_SAMPLING_KEY and value not in FLOW_SAMPLINGS:
+                raise InputFileError(path, f"metadata '{key}' is '{value}': expected one of "
+                                           f"{', '.join(FLOW_SAMPLINGS)}", line=line)
             extra[key] = value
     return known, extra
 

@@ -571,6 +571,23 @@ def flow_derivative(q, dt: float, axis: int = -1) -> np.ndarray:
     return np.concatenate([first, d], axis=axis)
 
 
+def flow_slope(q, dt: float, sampling: str = "held", axis: int = -1) -> np.ndarray:
+    """Slope (L/s²) of the flow within each sample period, as the flow-driven RK4 and exact steps take it.
+
+    ``sampling="linear"`` (instantaneous samples of a continuous flow, :attr:`Replay.flow_sampling`):
+    the forward difference ``(Q_k+1 - Q_k)/dt``, the flow joined linearly between samples (a
+    first-order hold; the last sample's slope is 0: nothing after it is simulated). ``"held"``: zero,
+    the flow constant over the period (the zero-order hold of ventctl's synthetic data).
+    """
+    q = np.asarray(q, dtype=float)
+    if sampling not in ("linear", "held"):
+        raise ValueError(f"sampling must be 'linear' or 'held', not {sampling!r}")
+    if sampling == "held" or q.shape[axis] < 2:
+        return np.zeros_like(q)
+    d = np.diff(q, axis=axis) / dt
+    return np.concatenate([d, np.zeros_like(np.take(d, [0], axis=axis))], axis=axis)
+
+
 def SingleCompartment(R: float, C: float, P0: float = 0.0) -> LungModel:
     """The single-compartment equation of motion ``P = R Q + V / C + P0`` as a :class:`LungModel`.
 

@@ -39,7 +39,7 @@ import numpy as np
 from ventctl.errors import ModelError
 from ventctl.lazy import lazy_module
 from ventctl.metrics import prediction_errors
-from ventctl.physics.lung import LungModel, flow_derivative
+from ventctl.physics.lung import LungModel, flow_derivative, flow_slope
 from ventctl.physics.valve import TanhValve, flow_sequence
 from ventctl.replay import Replay
 from ventctl.sim.actuator import R_EXHALE_DEFAULT, FlowSource, ValveAndLimb
@@ -140,9 +140,12 @@ def _method(method: str) -> str:
 
 
 def flow_driven_batch(lung: LungModel, q: np.ndarray, p_start: np.ndarray, dt: float,
-                      method: str = "auto", n_sub: int | None = None, x0: np.ndarray | None = None) -> np.ndarray:
-    """Measured pressure (cmH2O) of a lung driven by flows ``q`` (n_batch, n_steps, L/s), each held over
-    its sample period (the shared sampled-data convention, :mod:`ventctl.sim.plant`).
+                      method: str = "auto", n_sub: int | None = None, x0: np.ndarray | None = None,
+                      sampling: str = "held") -> np.ndarray:
+    """Measured pressure (cmH2O) of a lung driven by flows ``q`` (n_batch, n_steps, L/s): each held over
+    its sample period (``sampling="held"``, the shared sampled-data convention, :mod:`ventctl.sim.plant`)
+    or joined linearly to the next sample (``"linear"``: a sensor's instantaneous samples,
+    :func:`ventctl.physics.lung.flow_slope`).
 
     Each row starts in the state that reads ``p_start`` (cmH2O, one per row) at its first flow sample
     (:meth:`LungModel.state_at_output`; at rest when that flow is the rest flow). ``method``:
@@ -159,7 +162,8 @@ def flow_driven_batch(lung: LungModel, q: np.ndarray, p_start: np.ndarray, dt: f
     if x0 is None:
         x0 = lung.state_at_output(np.asarray(p_start, dtype=float) * np.ones(nb), q[:, 0])
     x0 = np.broadcast_to(np.asarray(x0, dtype=float), (nb, len(lung.state_names)))
-    y = plant.run(plant.from_lung_states(x0), q, qdot=qdot)
+    qs = flow_slope(q, dt, sampling, axis=1) if sampling != "held" else None
+    y = plant.run(plant.from_lung_states(x0), q, qdot=qdot, q_slope=qs)
     return shift_delay(y, lung.delay, dt)
 
 
@@ -208,13 +212,15 @@ def _score(replay: Replay, y: np.ndarray, idx: np.ndarray, valid: np.ndarray, mo
 def simulate_flow_driven(lung, replay: Replay, reset: str = "breath", method: str = "auto") -> OpenLoopResult:
     """Predict pressure from the measured flow (flow-driven open-loop test), any :class:`LungModel`.
 
-    The flow is held over each sample period (``c2d`` with ``zoh``, the convention of the fit and of
-    the closed-loop simulator; RK4 on the held flow for nonlinear models). Each breath (``reset="breath"``) starts at
+    The flow between samples follows the replay's :attr:`~ventctl.replay.Replay.flow_sampling` (joined
+    linearly for a sensor's samples, held for ventctl's synthetic data), as in the fit: the exact
+    discretisation for linear models, RK4 for nonlinear ones. Each breath (``reset="breath"``) starts at
     its measured initial pressure (:func:`flow_driven_batch`). ``method``: ``"auto"``, ``"exact"`` or ``"rk4"``.
     """
     q = replay.flow_or_derived()
     idx, valid = batch_breaths(replay, reset)
-    y = flow_driven_batch(lung, q[idx], replay.pressure[idx[:, 0]], replay.dt, method)
+    y = flow_driven_batch(lung, q[idx], replay.pressure[idx[:, 0]], replay.dt, method,
+                          sampling=replay.flow_sampling)
     return _score(replay, y, idx, valid, "flow", {"flow": q})
 
 

@@ -45,6 +45,21 @@ HELD_MIN_TAU_SAMPLES = 2.0
 BACKENDS = ("auto", "exact", "rk4")
 
 
+def ramp_input_matrix(A: np.ndarray, B: np.ndarray, dt: float) -> np.ndarray:
+    """``Bs = ∫₀^dt e^{A(dt - t)} B t dt``: what a unit flow slope within a sample adds to the exact step
+    ``x⁺ = Ad x + Bd Q_k + Bs Qs_k`` of ``dx/dt = A x + B Q(t)``, ``Q(t) = Q_k + Qs_k t``.
+
+    Van Loan's block exponential: ``expm([[A, B, 0], [0, 0, 1], [0, 0, 0]] dt)`` holds ``Bs`` in its
+    last column (the first-order-hold term of ``scipy.signal.cont2discrete``'s ``foh``, kept separate
+    so the state stays the lung's)."""
+    from scipy.linalg import expm
+
+    n = A.shape[0]
+    M = np.zeros((n + 2, n + 2))
+    M[:n, :n], M[:n, n], M[n, n + 1] = A, B, 1.0
+    return expm(M * dt)[:n, n + 1]
+
+
 def _fastest_exhale_mode(lung, g: float) -> float:
     """|lambda_max| (1/s) of the lung with an exhale path of conductance ``g`` acting continuously."""
     A, B, Cm, D, _ = lung.jacobians()
@@ -205,6 +220,8 @@ class SampledPlant:
         if self.exhalation == "held":
             sysd = control.c2d(control.ss(A, B, C, D), self.dt, method="zoh")
             self._Ad, self._Bd = np.asarray(sysd.A), np.asarray(sysd.B)[:, 0]
+        if self.flow_driven:
+            self._Bs = ramp_input_matrix(np.asarray(A, dtype=float), np.asarray(B, dtype=float)[:, 0], self.dt)
         self._C = np.asarray(C)[0]
         self.scalar = self._xr.size == 1
         if self.scalar:
@@ -213,6 +230,7 @@ class SampledPlant:
             self._c = float(self._C[0])
 
     def _exact_step(self, x, q_valve, g, p_ref, qdot):
+        """One exact held step (the flow's slope within the sample is added by :meth:`run`)."""
         if self.scalar:
             po = self._c * x + self._p_open0
         else:
@@ -259,8 +277,8 @@ class SampledPlant:
         n = x.shape[1]
         f = self._step_function(n)
         qd = np.zeros(1) if qdot is None else qdot
-        if self.flow_driven:
-            xn, p, q = f(x, self._row(q_valve, n), self._row(qd, n), self._pvec)
+        if self.flow_driven:   # the flow held over the step (a causal step does not know the next sample)
+            xn, p, q = f(x, self._row(q_valve, n), self._row(qd, n), self._row(0.0, n), self._pvec)
         else:
             xn, p, q = f(x, self._row(q_valve, n), self._row(g, n), self._row(p_ref, n), self._row(qd, n),
                          self._pvec)
@@ -307,18 +325,23 @@ class SampledPlant:
             return self._exact_step(x, q_valve, g_exhale, p_ref, qdot)
         return self._rk4_step(x, q_valve, g_exhale, p_ref, qdot)
 
-    def run(self, x0, q_valve, g_exhale=None, p_ref=None, qdot=None) -> np.ndarray:
+    def run(self, x0, q_valve, g_exhale=None, p_ref=None, qdot=None, q_slope=None) -> np.ndarray:
         """Undelayed airway pressure (n_batch, n_steps), cmH2O, over a whole open-loop horizon.
 
         ``q_valve``, ``g_exhale``, ``p_ref``, ``qdot``: (n_batch, n_steps) (or scalars) held over each
-        sample; ``x0`` states in the backend layout. The RK4 backend rolls the horizon out in one CasADi
-        call (:func:`ventctl.sim.rk4.rollout`); the exact one steps time-major.
+        sample; ``x0`` states in the backend layout. A flow-driven plant also takes ``q_slope`` (L/s²,
+        :func:`ventctl.physics.lung.flow_slope`; default 0, the flow held): the flow within each sample
+        ``Q_k + q_slope_k (t - t_k)``. The RK4 backend rolls the horizon out in one CasADi call
+        (:func:`ventctl.sim.rk4.rollout`); the exact one steps time-major.
         """
         qv = np.atleast_2d(np.asarray(q_valve, dtype=float))
         nb, nt = qv.shape
         full = (lambda v: np.broadcast_to(np.asarray(0.0 if v is None else v, dtype=float), (nb, nt)))
+        if q_slope is not None and not self.flow_driven:
+            raise ValueError("q_slope: only a flow-driven plant takes the flow's slope within the sample")
         if self.backend == "rk4":
-            inputs = [qv, full(qdot)] if self.flow_driven else [qv, full(g_exhale), full(p_ref), full(qdot)]
+            inputs = ([qv, full(qdot), full(q_slope)] if self.flow_driven
+                      else [qv, full(g_exhale), full(p_ref), full(qdot)])
             return rollout(self.lung, self.mode, self.dt, self.n_sub, self.lung_states(x0), inputs)
         if self.exhalation == "continuous":
             return self._run_continuous(x0, qv, full(g_exhale), p_ref)
@@ -332,10 +355,13 @@ class SampledPlant:
         qv_t = np.ascontiguousarray(qv.T)
         g_t, pr_t = per_step(g_exhale), per_step(p_ref)
         qd_t = None if qdot is None else np.ascontiguousarray(full(qdot).T)
+        qs_t = None if q_slope is None else np.ascontiguousarray(full(q_slope).T)
         y = np.empty((nt, nb))
         x = x0
         for t in range(nt):
             x, y[t], _ = self._exact_step(x, qv_t[t], g_t[t], pr_t[t], None if qd_t is None else qd_t[t])
+            if qs_t is not None:
+                x = x + (qs_t[t] * self._Bs if self.scalar else qs_t[t][:, None] * self._Bs)
         return y.T
 
     def _run_continuous(self, x0, qv, g, p_ref):

@@ -64,7 +64,10 @@ def rk4_step(base_name: str, effect_names: tuple, mode: str, dt: float, n_sub: i
              with_flow: bool = False) -> ca.Function:
     """One sample period of a model structure as a CasADi function (fixed-step RK4, ``n_sub`` sub-steps).
 
-    - ``mode="flow"``: ``(x, Q_k, Qdot_k, p) -> (x_k+1, P_k)``, the measured flow held over the period.
+    - ``mode="flow"``: ``(x, Q_k, Qdot_k, Qs_k, p) -> (x_k+1, P_k)``, the measured flow ``Q_k + Qs_k (t -
+      t_k)`` over the period: held when the slope ``Qs_k`` (L/s², :func:`ventctl.physics.lung.flow_slope`)
+      is 0, joined linearly to the next sample otherwise (the flow rides along the RK4 stages as a
+      state, so a linear flow is integrated exactly).
     - ``mode="command"``: ``(x, Q_valve, g, P_ref, Qdot, p) -> (x_k+1, P_k)``: the held flow solves the
       exhalation loop at the sample, ``Q_k = Q_valve - g (P(x_k, Q_k) - P_ref)`` (Newton; g the
       exhalation-path conductance, L/s/cmH2O, P_ref the pressure it vents to, cmH2O).
@@ -82,20 +85,25 @@ def rk4_step(base_name: str, effect_names: tuple, mode: str, dt: float, n_sub: i
     x, pv = ca.SX.sym("x", len(eq.state_names)), ca.SX.sym("p", len(eq.param_names))
     qd = ca.SX.sym("Qdot")
     if mode == "flow":
-        qk = ca.SX.sym("Q")
-        ins, y = [x, qk, qd, pv], eq.h(x, qk, qd, pv)
+        qk, qs = ca.SX.sym("Q"), ca.SX.sym("Qs")
+        ins, y = [x, qk, qd, qs, pv], eq.h(x, qk, qd, pv)
     else:
         qv, g, pref = ca.SX.sym("Qv"), ca.SX.sym("g"), ca.SX.sym("P_ref")
         ins, y = [x, qv, g, pref, qd, pv], eq.h_cmd(x, qv, g, pref, qd, pv)
         qk = eq.q_cmd(x, qv, g, pref, qd, pv)
+    nx = x.numel()
     if mode == "command_continuous":
         def rhs(xx):
             return eq.f_cmd(xx, qv, g, pref, qd, pv), eq.q_cmd(xx, qv, g, pref, qd, pv)
+    elif mode == "flow":
+        def rhs(xq):    # the state and the flow along its ramp
+            return ca.vertcat(eq.f(xq[:nx], xq[nx], qd, pv), qs), xq[nx]
     else:
         def rhs(xx):
             return eq.f(xx, qk, qd, pv), qk
-    xk, area = integrate(rhs, x, dt / max(n_sub, 1), n_sub)
-    outs = [xk, y] + ([area / dt if mode == "command_continuous" else qk] if with_flow else [])
+    xk, area = integrate(rhs, ca.vertcat(x, qk) if mode == "flow" else x, dt / max(n_sub, 1), n_sub)
+    xk = xk[:nx]
+    outs = [xk, y] + ([area / dt if mode != "command" and n_sub > 0 else qk] if with_flow else [])
     return ca.Function(f"{mode}_step", ins, outs)
 
 
@@ -110,7 +118,7 @@ def rollout(lung, mode: str, dt: float, n_sub: int, x0: np.ndarray, inputs: list
     """Undelayed pressure (nb, nt), cmH2O, of ``lung`` over a batch in one CasADi call.
 
     ``x0`` (nb, nx) initial states; ``inputs`` each (nb, nt), the step's inputs in order (flow mode:
-    ``Q``, ``Qdot``; command modes: ``Q_valve``, ``g``, ``P_ref``, ``Qdot``), each held over its sample.
+    ``Q``, ``Qdot``, ``Qs``; command modes: ``Q_valve``, ``g``, ``P_ref``, ``Qdot``), each held over its sample.
     """
     nb, nt = inputs[0].shape
     sim = _rollout_function(lung.base.name, lung.effect_names, mode, float(dt), int(n_sub), nb, nt)

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import os
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +31,7 @@ from ventctl.errors import VentctlError
 from ventctl.jsonsafe import jsonable
 from ventctl.physics.actuators import VentilatorActuators
 from ventctl.physics.lung import LungModel
-from ventctl.replay import Replay
+from ventctl.replay import FLOW_SAMPLING_KEY, Replay
 from ventctl.units import ML_PER_L
 
 #: version of the twin file layout
@@ -211,7 +211,12 @@ def identify_lung(replay: Replay, lung_breaths: int = LUNG_BREATHS_DEFAULT) -> L
     nonlinear resistance; in closed loop it would then steal the flow that makes the rise.)"""
     from ventctl.identify.diagnose import diagnose
 
+    # identified in the convention of the closed loop that will run it: the twin's simulator holds the
+    # actuator's flow over each sample, so its lung is the discrete-time model of a held flow (a
+    # sensor's linear-in-time flow would give the continuous-time lung, whose circuit node the held
+    # simulation then drives with flow steps it never sees in the recording)
     part = head(replay, lung_breaths)
+    part = part.with_(meta=replace(part.meta, extra={**part.meta.extra, FLOW_SAMPLING_KEY: "held"}))
     d = diagnose("single_compartment", part)
     pip, peep = replay_settings(replay)
     q_end = end_expiratory_flow(part)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import numpy as np
+
 from ventctl.physics.effects._core import ML, Effect, Param
 from ventctl.units import ML_PER_L
 
@@ -9,6 +11,9 @@ from ventctl.units import ML_PER_L
 START_CT = 1.0
 #: a circuit compliance larger than this share of the lung's is not tubing
 CT_MAX_SHARE = 0.5
+#: a circuit node whose time constant R·Ct·C/(C + Ct) is below this share of the sample period fills
+#: and empties within a sample: the samples cannot resolve it (its fit is RK4 round-off, not tubing)
+MIN_TAU_SAMPLES = 0.1
 
 
 class CircuitCompliance(Effect):
@@ -43,10 +48,16 @@ class CircuitCompliance(Effect):
     @classmethod
     def plausibility(cls, params, model, data):
         c_lung = model.C_L * ML_PER_L
+        out = []
         if params["Ct"] > CT_MAX_SHARE * c_lung:
-            return [f"Ct = {params['Ct']:.3g} mL/cmH2O is not tubing (more than {CT_MAX_SHARE:.0%} of the "
-                    f"lung's {c_lung:.3g} mL/cmH2O)"]
-        return []
+            out.append(f"Ct = {params['Ct']:.3g} mL/cmH2O is not tubing (more than {CT_MAX_SHARE:.0%} of the "
+                       f"lung's {c_lung:.3g} mL/cmH2O)")
+        r_aw = params.get("R", params.get("K1", np.nan))       # cmH2O/(L/s), at zero flow
+        tau = r_aw * params["Ct"] * c_lung / (c_lung + params["Ct"]) / ML_PER_L
+        if np.isfinite(tau) and tau < MIN_TAU_SAMPLES * data.dt:
+            out.append(f"the circuit node's time constant {1e3 * tau:.2g} ms is below {MIN_TAU_SAMPLES:g} of the "
+                       f"sample period {1e3 * data.dt:g} ms: the samples cannot resolve it")
+        return out
 
     @staticmethod
     def signature(sig):
