@@ -17,8 +17,10 @@ delay, valve dead time). The feed-through path reacts within the sample, so the 
 nothing to it.
 
 Every design is then checked on the **exact sampled loop** ``L(z) = K(z) z^-1 P(z)`` with
-``P(z) = c2d(sys, dt, zoh)`` of the whole linearised plant and ``K(z)`` the discrete PID exactly as :class:`~ventctl.control.pid.PID`
-implements it (integral of past errors, derivative of the filtered measurement): margins (gain,
+``P(z)`` the whole linearised plant as the simulators sample it (``Plant.linearize(..., dt=dt)``: zoh
+of the delay-free plant, the delays exact on the sample grid -- not the zoh of their Padé
+approximations, which is wrong for a delay shorter than a sample) and ``K(z)`` the discrete PID exactly as
+:class:`~ventctl.control.pid.PID` implements it (integral of past errors, derivative of the filtered measurement): margins (gain,
 phase, delay via ``control.stability_margins``; disk margins via ``control.disk_margins``), the
 sensitivity peak ``Ms = max |1/(1+L)|``, closed-loop poles, and the predicted set-point step (via
 ``control.step_info``). A design whose sampled loop is unstable is reported as such
@@ -123,7 +125,10 @@ class LinearPlant:
     Attributes
     ----------
     sys : control.StateSpace
-        Continuous plant, u_in deviation (%) -> P deviation (cmH2O), delays as Padé.
+        Continuous plant, u_in deviation (%) -> P deviation (cmH2O), delays as Padé (Bode plots).
+    sysd : control.StateSpace
+        The same plant sampled at ``dt`` as the simulators sample it (zoh, delays exact on the sample
+        grid): what the loop analysis uses.
     dt : float
         Sample period, s.
     op : OperatingPoint
@@ -139,6 +144,7 @@ class LinearPlant:
     """
 
     sys: control.StateSpace
+    sysd: control.StateSpace
     dt: float
     op: OperatingPoint
     delay: float
@@ -185,7 +191,7 @@ class LinearPlant:
         if not k_I > 0:
             raise TuningError(f"plant with {plant.lung.name} at u0={op.u0:g} %: no integrating action "
                               f"(k_I = {k_I:.3g}); the analytic rules need a filling lung")
-        return cls(sys=plant.linearize(op), dt=float(dt), op=op, delay=float(delay), k_R=float(max(k_R, 0.0)),
+        return cls(sys=plant.linearize(op), sysd=plant.linearize(op, dt=float(dt)), dt=float(dt), op=op, delay=float(delay), k_R=float(max(k_R, 0.0)),
                    k_I=float(k_I), w_ref=float(w))
 
     @property
@@ -223,12 +229,13 @@ class LinearPlant:
         return control.tf(self.sys)
 
     def discrete(self) -> control.TransferFunction:
-        """Sampled plant from u[t] to p[t] (zoh) as a transfer function in z (computed once)."""
+        """Sampled plant from u[t] to the measured p[t] (``sysd``) as a transfer function in z (computed
+        once)."""
         return self._discrete
 
     @functools.cached_property
     def _discrete(self) -> control.TransferFunction:
-        return control.ss2tf(control.c2d(self.sys, self.dt, method="zoh"))
+        return control.ss2tf(self.sysd)
 
 
 def _integrator_split(sys: control.StateSpace):
@@ -523,6 +530,12 @@ def margins(L: control.TransferFunction) -> Margins:
         warnings.filterwarnings("ignore", message="stability_margins: Falling back", category=UserWarning)
         gms, pms, _sms, _wpcs, wgcs, _wms = control.stability_margins(L, returnall=True)
         gms, pms, wgcs = (np.atleast_1d(np.asarray(a, float)) for a in (gms, pms, wgcs))
+        # at the Nyquist frequency (z = -1) a real-coefficient L is real; on the negative real axis it
+        # is a phase crossover that stability_margins does not report (the band edge): a sampled loop
+        # with a resistive feed-through (kp k_R) reaches -180 deg exactly there
+        l_nyq = complex(np.asarray(L(-1.0)).ravel()[0])
+        if np.isfinite(l_nyq) and l_nyq.real < 0.0:
+            gms = np.append(gms, 1.0 / abs(l_nyq.real))
         up = gms[gms > 1.0]
         low = gms[(gms < 1.0) & (gms > 0.0)]
         gm = float(np.min(up)) if len(up) else np.inf

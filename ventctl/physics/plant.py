@@ -25,8 +25,15 @@ the plant is linearised where it operates:
   asks for an explicit flow — e.g. the **mid-rise flow** :meth:`Plant.rise_flow` that carries the lung
   from PEEP to P in a given rise time.
 
-Delays (``sensor_delay``, valve dead time) are not ODEs: :meth:`Plant.nlsys` leaves them out,
-:meth:`Plant.linearize` appends their Padé approximations.
+Delays (``sensor_delay``, valve dead time) are not ODEs: :meth:`Plant.nlsys` leaves them out.
+:meth:`Plant.linearize` appends their Padé approximations in continuous time; sampled (``dt`` given)
+it appends them **exactly** on the sample grid, as the simulators apply them (the delay line of
+:mod:`ventctl.sim.delay`, :func:`ventctl.physics.lung.delay_tf`): ``delay/dt = n + f`` samples give
+``z^-n ((1 - f) + f z^-1)``. The zoh-sampled Padé is no substitute for a delay shorter than a sample:
+its poles (about ``2 N / delay``, ~1000 rad/s for 5 ms) settle within the sample, so the sampled
+model keeps the all-pass's instantaneous jump ``D = (-1)^N`` -- at the sample instant the plant's
+resistive feed-through appears with the wrong sign (on the default lung with a 4.9 ms sensor delay
+at dt 30 ms, ``P(z = -1)`` is -2.44 cmH2O/% from the Padé against +0.52 on the simulator's grid).
 """
 
 from __future__ import annotations
@@ -37,7 +44,7 @@ import numpy as np
 
 from ventctl.errors import ModelError
 from ventctl.lazy import lazy_module
-from ventctl.physics.lung import PADE_ORDER_DEFAULT, LungModel
+from ventctl.physics.lung import PADE_ORDER_DEFAULT, LungModel, delay_tf
 from ventctl.physics.valve import TanhValve, ValveDynamics
 
 ca = lazy_module("casadi")
@@ -270,24 +277,44 @@ class Plant:
         return tuple(np.atleast_2d(np.asarray(m, dtype=float)) for m in self._J(op.state, op.u0))
 
     def linearize(self, u0, pressure: float | None = None, delays: bool = True,
-                  pade_order: int = PADE_ORDER_DEFAULT) -> control.StateSpace:
+                  pade_order: int = PADE_ORDER_DEFAULT, dt: float | None = None) -> control.StateSpace:
         """Linear plant (``control.StateSpace``, input u_in deviation %, output P deviation cmH2O) at an
         :class:`OperatingPoint` or at command ``u0`` (see :meth:`operating_point`), from the exact CasADi
-        Jacobian; with ``delays`` the valve dead time and the sensor delay as Padé approximations."""
+        Jacobian.
+
+        Parameters
+        ----------
+        delays : bool
+            Include the valve dead time (on the input) and the sensor delay (on the output).
+        pade_order : int
+            Order of their Padé approximations in continuous time.
+        dt : float, optional
+            Sample period, s. None (default): the continuous plant, delays as Padé approximations.
+            Given: the plant as the simulators sample it -- ``control.c2d`` (zoh) of the delay-free
+            plant, each delay exact on the sample grid (:func:`ventctl.physics.lung.delay_tf`, the
+            delay line's linear interpolation for a fractional sample; see the module docstring).
+        """
         op = u0 if isinstance(u0, OperatingPoint) else self.operating_point(u0, pressure)
         A, B, C, D = self.jacobians(op)
         sys = control.ss(A, B, C, D)
         names = list(self.state_names)
+        if dt is not None:
+            sys = control.c2d(sys, dt, method="zoh")
+
+        def delay_ss(delay):
+            return control.ss(delay_tf(delay, dt) if dt is not None
+                              else control.tf(*control.pade(delay, pade_order)))
+
         if delays and self.dynamic and self.valve.dead_time > 0:
-            pade = control.ss(control.tf(*control.pade(self.valve.dead_time, pade_order)))
-            sys = control.series(pade, sys)          # series(first, second): first's states come first
-            names = [f"dead_time{i}" for i in range(pade.nstates)] + names
+            d = delay_ss(self.valve.dead_time)
+            sys = control.series(d, sys)          # series(first, second): first's states come first
+            names = [f"dead_time{i}" for i in range(d.nstates)] + names
         if delays and self.lung.delay > 0:
-            pade = control.ss(control.tf(*control.pade(self.lung.delay, pade_order)))
-            sys = control.series(sys, pade)
-            names = names + [f"sensor_delay{i}" for i in range(pade.nstates)]
-        return control.ss(sys.A, sys.B, sys.C, sys.D, inputs=["u_in"], outputs=["P"], states=names,
-                          name=f"plant_at_u{op.u0:.4g}".replace(".", "p"))
+            d = delay_ss(self.lung.delay)
+            sys = control.series(sys, d)
+            names = names + [f"sensor_delay{i}" for i in range(d.nstates)]
+        return control.ss(sys.A, sys.B, sys.C, sys.D, *(() if dt is None else (dt,)), inputs=["u_in"],
+                          outputs=["P"], states=names, name=f"plant_at_u{op.u0:.4g}".replace(".", "p"))
 
     def linear_family(self, u_grid, pressure: float | None = None, delays: bool = True) -> list[LinearizedPlant]:
         """Linear models over a grid of commands (%), each with its operating point (and valve gain)."""
