@@ -161,10 +161,11 @@ def test_the_linear_plant_matches_the_nonlinear_simulators_small_signal_step(del
     assert np.all(small[:k0] == 0.0)
 
 
-@pytest.mark.parametrize("delay_samples", [0.1623, 1.5])
+@pytest.mark.parametrize("delay_samples", [0.0, 0.1623, 1.5])
 def test_the_margins_verdict_agrees_with_the_closed_loop_simulation(delay_samples):
     # a linear lung fed by the PID's flow demand (no valve, no clamp): the loop is exactly linear, so
-    # it must be stable below the gain margin and diverge above it
+    # it must be stable below the gain margin and diverge above it (below a sample of delay the gain
+    # margin sits at the Nyquist frequency, where the resistive feed-through kp R meets -180 deg)
     lung = LungModel.from_chain("single_compartment+sensor_delay", {"R": 20.0, "C": 20.0, "P0": PEEP,
                                                                     "delay": delay_samples * DT})
     plant = Plant(lung)

@@ -102,6 +102,9 @@ POLE_MS_MAX = 1.8
 FREQ_DECADES_BELOW = 4
 #: number of frequency points
 FREQ_POINTS = 2000
+#: loop gain at the Nyquist frequency below which it is no phase crossover (a delay of half a sample
+#: interpolates it to 0), dimensionless
+NYQUIST_GAIN_FLOOR = 1e-9
 #: time a predicted step response is simulated for, s
 STEP_HORIZON_S = 1.0
 
@@ -534,7 +537,7 @@ def margins(L: control.TransferFunction) -> Margins:
         # is a phase crossover that stability_margins does not report (the band edge): a sampled loop
         # with a resistive feed-through (kp k_R) reaches -180 deg exactly there
         l_nyq = complex(np.asarray(L(-1.0)).ravel()[0])
-        if np.isfinite(l_nyq) and l_nyq.real < 0.0:
+        if np.isfinite(l_nyq) and l_nyq.real < -NYQUIST_GAIN_FLOOR:
             gms = np.append(gms, 1.0 / abs(l_nyq.real))
         up = gms[gms > 1.0]
         low = gms[(gms < 1.0) & (gms > 0.0)]
