@@ -16,10 +16,14 @@ from ventctl.io import read_replay
 CO_VENT_4 = BUNDLED_REAL / "2020-06-21-RunForRecord2-AIR" / "covent_pc_4.dat"
 
 
-@pytest.mark.xfail(strict=True, reason="issue 13's diagnosis now finds a 4.9 +- 0.1 ms sensor delay after "
-                   "rohrer_resistance on CoVent 4 (MAE 0.663 -> 0.524 cmH2O); adopting it in designs/default.yaml "
-                   "makes the PI loop linearised at u_in 35 % unstable and the overshoot 15.1 %, so the default "
-                   "keeps rohrer_resistance alone until the delay's linearisation is checked")
+@pytest.mark.xfail(strict=True, reason="the diagnosis finds a 4.9 ms sensor delay after rohrer_resistance on CoVent 4 "
+                   "(MAE 0.663 -> 0.524 cmH2O). Its linearisation is fixed (delays exact on the sample grid: the loop "
+                   "with it is stable, PM 65.9 / 60.1 / 45.2 deg at u_in 35 / 40 / 45 %), but adopting it fails two of "
+                   "the default design's requirements: PIP-35 overshoot 15.1 % > 10 % (the lung identified with the "
+                   "delay has K2 7.09 vs 3.75 cmH2O/(L/s)^2; at the u_in 50 % the PIP-35 rise reaches, its loop has "
+                   "PM 28 deg, Ms 6.2; the delay itself lowers the overshoot) and open-loop MAE 5.29 > 5 cmH2O on UFlow "
+                   "test 7 (its refitted 12.3 ms delay lowers the fit MAE 2.63 -> 1.89 but raises the free-run MAE "
+                   "4.04 -> 5.29), so the default keeps rohrer_resistance alone")
 def test_the_default_design_adds_what_the_diagnosis_finds_in_its_real_recording():
     spec = yaml.safe_load(DEFAULT_SPEC.read_text())
     assert spec["lung"]["fit_from"] == "bundled/respiraworks/2020-06-21-RunForRecord2-AIR/covent_pc_4.dat"
@@ -31,6 +35,35 @@ def test_the_default_design_adds_what_the_diagnosis_finds_in_its_real_recording(
         added.append(d.recommended)
         d = diagnose("+".join([spec["lung"]["model"], *added]), replay)
     assert added == spec["lung"]["add"]
+
+
+def test_the_default_design_with_the_diagnosed_sensor_delay_has_a_stable_sampled_loop(tmp_path):
+    # the symptom the xfail above once had: the zoh of the delay's Padé approximation called this loop
+    # unstable. On the sample grid the delay of f = delay/dt < 1/2 sample scales the loop at the
+    # Nyquist frequency by (1 - 2 f) (the delay line's interpolation) and costs the phase lag
+    # omega_c * delay at crossover; the loop is stable and its closed loop does not diverge
+    import numpy as np
+
+    from ventctl.design import analyse_operating_points, build_design, simulate
+
+    spec = yaml.safe_load(DEFAULT_SPEC.read_text())
+    spec["lung"]["add"] = ["rohrer_resistance", "sensor_delay"]
+    path = tmp_path / "default_with_delay.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    d = build_design(path, diagnose=False)
+    delay = d.lung.delay
+    assert delay == pytest.approx(0.0049, abs=0.0005)       # what the diagnosis finds, s
+    f = delay / d.spec.dt
+    ops0 = analyse_operating_points(d.spec, type(d.plant)(d.lung.with_params(delay=0.0), d.valve), d.controller,
+                                    d.info)
+    for op, op0 in zip(d.operating_points, ops0):
+        m, m0 = op.margins, op0.margins
+        assert m.stable, op.u_in
+        assert complex(op.loop()(-1.0)) == pytest.approx((1 - 2 * f) * complex(op0.loop()(-1.0)), rel=1e-6)
+        if m0.stable:
+            lag = np.degrees(m.crossover_rad_s * delay)
+            assert 0.5 * lag < m0.phase_margin_deg - m.phase_margin_deg < 1.5 * lag, op.u_in
+    assert simulate(d).stable.all()
 
 
 @pytest.fixture(scope="module")
