@@ -98,10 +98,11 @@ def fig_bode(design):
                 # phase crossover: where the loop's phase passes -180 deg; GM marked as the gap to 0 dB
                 ph_l = np.degrees(np.unwrap(pl))
                 k = np.flatnonzero(np.diff(np.sign(ph_l + 180.0)))
-                if len(k):
-                    wp = wl[k[-1]]
-                    am.vlines(wp, 20 * np.log10(ml[k[-1]]), 0.0, color=c, lw=1.5)
-                    am.plot([wp], [20 * np.log10(ml[k[-1]])], "s", color=c, ms=4)
+                # no crossing inside the band: the loop meets -180 deg at the Nyquist frequency (the
+                # resistive feed-through of a sampled loop), where its gain is 1/GM
+                wp, gdb = (wl[k[-1]], 20 * np.log10(ml[k[-1]])) if len(k) else (np.pi / spec.dt, -m.gain_margin_db)
+                am.vlines(wp, gdb, 0.0, color=c, lw=1.5)
+                am.plot([wp], [gdb], "s", color=c, ms=4)
     am.axhline(0, color="0.5", lw=0.6)
     ap.axhline(-180, color="0.5", lw=0.6)
     am.set_ylabel("magnitude (dB)")
