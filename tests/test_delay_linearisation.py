@@ -55,21 +55,18 @@ def test_sampled_delays_shift_and_interpolate_the_delay_free_impulse_response(de
     op = plant.operating_point(U0, P_RISE)
     h0 = impulse(plant.linearize(op, delays=False, dt=DT), 40)
     hd = impulse(plant.linearize(op, dt=DT), 40)
-    total = delay_samples + dead_samples
-    expect = np.zeros(40)
-    # the two delays in series: each interpolates; their composition is the convolution of the kernels
-    kernel = np.zeros(8)
-    for d in (delay_samples, dead_samples):
+
+    def kernel(d):      # the delay line's weights of d samples: (1 - f) at n, f at n + 1
         n = int(np.floor(d + 1e-9))
         f = d - n if d - n > 1e-9 else 0.0
-        k = np.zeros(8)
-        k[n] += 1.0 - f
-        k[n + 1] += f
-        kernel = k if not kernel.any() else np.convolve(kernel, k)[:8]
-    for j, c in enumerate(kernel):
-        expect[j:] += c * h0[:40 - j]
+        k = np.zeros(n + 2)
+        k[n], k[n + 1] = 1.0 - f, f
+        return k
+
+    # the two delays in series (input and output of a linear plant): the convolution of their kernels
+    expect = np.convolve(np.convolve(kernel(delay_samples), kernel(dead_samples)), h0)[:40]
     scale = np.max(np.abs(h0))
-    np.testing.assert_allclose(hd, expect, atol=1e-9 * scale, err_msg=f"{total:.3f} samples")
+    np.testing.assert_allclose(hd, expect, atol=1e-9 * scale, err_msg=f"{delay_samples:.3f} + {dead_samples:.3f} samples")
 
 
 def test_the_sampled_feed_through_keeps_its_sign_with_a_sub_sample_delay():
