@@ -141,21 +141,24 @@ class CommandSequence:
 def test_the_linear_plant_matches_the_nonlinear_simulators_small_signal_step(delay_samples):
     # the Rohrer lung filling at constant valve flow is on its quasi-static rise from the first
     # sample; a small command step on top of it, divided by its size, is the linear step response
-    delay = delay_samples * DT
-    plant = rohrer_plant(delay)
-    n, k0, du = 60, 10, 1e-3
-    u = np.full((2, n), U0)
-    u[1, k0:] += du
-    tgt = np.full((2, n), PEEP)
-    res = simulate_closed_loop(plant.lung, CommandSequence(u), tgt, np.zeros((2, n)), DT, peep=PEEP)
-    small = (res.measured[1] - res.measured[0]) / du
+    plant = rohrer_plant(delay_samples * DT)
+    n, k0 = 60, 10
     op = plant.operating_point(U0, P_RISE)   # a linear compliance: the same at every pressure of the rise
     step = np.zeros(n)
     step[k0:] = 1.0
     lin = np.asarray(control.forced_response(plant.linearize(op, dt=DT), T=np.arange(n) * DT, U=step).outputs).ravel()
-    # second order in du (K2 du g^2) and nothing else: the Rohrer lung's rise is exact in RK4
-    np.testing.assert_allclose(small, lin, atol=1e-4 * np.max(np.abs(lin)))
-    assert np.all(small[:k0] == 0.0)
+    err = {}
+    for du in (1e-3, 1e-4):
+        u = np.full((2, n), U0)
+        u[1, k0:] += du
+        res = simulate_closed_loop(plant.lung, CommandSequence(u), np.full((2, n), PEEP), np.zeros((2, n)), DT,
+                                   peep=PEEP)
+        small = (res.measured[1] - res.measured[0]) / du
+        assert np.all(small[:k0] == 0.0)
+        err[du] = np.max(np.abs(small - lin)) / np.max(np.abs(lin))
+    # what is left is second order in du (the valve's curvature, K2 Q^2): it shrinks tenfold with du
+    assert err[1e-4] < 1e-5
+    assert err[1e-3] / err[1e-4] == pytest.approx(10.0, rel=0.1)
 
 
 @pytest.mark.parametrize("delay_samples", [0.0, 0.1623, 1.5])
@@ -177,8 +180,7 @@ def test_the_margins_verdict_agrees_with_the_closed_loop_simulation(delay_sample
         k = scale * m.gain_margin
         mk = margins(loop(k * KP, k * KI, 0.0, lp))
         assert mk.stable == (scale < 1)
-        pid = PID(kp=k * KP * g, ki=k * KI * g, kd=0.0, dt=DT,
-                  u_min=-1e9, u_max=1e9)
+        pid = PID(kp=k * KP * g, ki=k * KI * g, kd=0.0, dt=DT, u_min=-1e9, u_max=1e9)
         res = simulate_closed_loop(lung, pid, tgt, np.zeros((1, n)), DT, peep=PEEP, actuator=FlowSource())
         assert bool(res.stable.all()) == mk.stable, (delay_samples, scale, mk.max_pole_radius)
         if mk.stable:

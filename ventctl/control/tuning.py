@@ -19,10 +19,11 @@ nothing to it.
 Every design is then checked on the **exact sampled loop** ``L(z) = K(z) z^-1 P(z)`` with
 ``P(z)`` the whole linearised plant as the simulators sample it (``Plant.linearize(..., dt=dt)``: zoh
 of the delay-free plant, the delays exact on the sample grid -- not the zoh of their Padé
-approximations, which is wrong for a delay shorter than a sample) and ``K(z)`` the discrete PID exactly as
-:class:`~ventctl.control.pid.PID` implements it (integral of past errors, derivative of the filtered measurement): margins (gain,
-phase, delay via ``control.stability_margins``; disk margins via ``control.disk_margins``), the
-sensitivity peak ``Ms = max |1/(1+L)|``, closed-loop poles, and the predicted set-point step (via
+approximations, which is wrong for a delay shorter than a sample) and ``K(z)`` the discrete PID
+exactly as :class:`~ventctl.control.pid.PID` implements it (integral of past errors, derivative of the
+filtered measurement): margins (gain, phase, delay via ``control.stability_margins``, plus the gain
+margin at the Nyquist frequency, where a loop with a resistive feed-through meets -180 deg; disk
+margins via ``control.disk_margins``), the sensitivity peak ``Ms = max |1/(1+L)|``, closed-loop poles, and the predicted set-point step (via
 ``control.step_info``). A design whose sampled loop is unstable is reported as such
 (``Margins.stable`` False), never as NaN.
 
@@ -194,8 +195,8 @@ class LinearPlant:
         if not k_I > 0:
             raise TuningError(f"plant with {plant.lung.name} at u0={op.u0:g} %: no integrating action "
                               f"(k_I = {k_I:.3g}); the analytic rules need a filling lung")
-        return cls(sys=plant.linearize(op), sysd=plant.linearize(op, dt=float(dt)), dt=float(dt), op=op, delay=float(delay), k_R=float(max(k_R, 0.0)),
-                   k_I=float(k_I), w_ref=float(w))
+        return cls(sys=plant.linearize(op), sysd=plant.linearize(op, dt=float(dt)), dt=float(dt), op=op,
+                   delay=float(delay), k_R=float(max(k_R, 0.0)), k_I=float(k_I), w_ref=float(w))
 
     @property
     def u0(self) -> float:
