@@ -18,8 +18,9 @@ CO_VENT_4 = BUNDLED_REAL / "2020-06-21-RunForRecord2-AIR" / "covent_pc_4.dat"
 
 @pytest.mark.xfail(strict=True, reason="with the measured flow joined linearly between samples the diagnosis chain of "
                    "CoVent 4 is circuit_compliance (Ct 0.44 mL/cmH2O) then rohrer_resistance (MAE 0.710 -> 0.648 -> "
-                   "0.496 cmH2O); the design with that circuit node FAILs (CC_DESIGN below), so the default keeps "
-                   "rohrer_resistance alone. (Held, the chain was rohrer_resistance then a 4.9 ms sensor delay, whose "
+                   "0.496 cmH2O); the design with that circuit node FAILs (PI loop PM 19.9 deg at u_in 35 %, unstable at "
+                   "40 / 45 % with the delays exact on the grid; closed-loop overshoot 137 %; open-loop MAE 19.9 cmH2O on "
+                   "UFlow test 7), so the default keeps rohrer_resistance alone. (Held, the chain was rohrer_resistance then a 4.9 ms sensor delay, whose "
                    "loop is stable once the delay is exact on the sample grid, PM 65.9 / 60.1 / 45.2 deg, but which fails "
                    "PIP-35 overshoot 15.1 % and UFlow test 7's open-loop MAE 5.29 cmH2O)")
 def test_the_default_design_adds_what_the_diagnosis_finds_in_its_real_recording():
