@@ -76,6 +76,12 @@ XTOL = 1e-8
 #: most RK4 sub-steps per sample: sub-steps follow the current parameters at every evaluation; a start
 #: stiffer than this is refused (not crawled through), and a trial step beyond it is integrated with it
 MAX_SUBSTEPS = 256
+#: ridge of each breath's start estimate (offset and initial state, columns of unit norm): a state whose
+#: response is the offset's adds nothing instead of a singular system
+START_RIDGE = 1e-8
+#: a start direction counts as a parameter (in the BIC) when its singular value exceeds this share of
+#: the largest of its breath
+START_RANK_TOL = 1e-3
 #: below this the pressure (cmH2O) or flow (L/s) range counts as no excitation at all
 MIN_PRESSURE_RANGE, MIN_FLOW_RANGE = 1e-3, 1e-4
 #: what a fit minimises: ``"offsets"`` (every breath from rest with its own pressure offset) or
@@ -429,18 +435,17 @@ class _Problem:
 
     def evaluate(self, theta, jac: bool = True):
         """``(y, residual, J)`` at ``theta`` (J None when ``jac`` is False); the last one is cached."""
+        jac = jac or self.offsets      # the breath starts are estimated from the initial-state sensitivities
         key = (tuple(np.asarray(theta, float)), jac)
         if self._key is not None and (key == self._key or (not jac and key[0] == self._key[0])):
             return self._out
         m = self.model_at(theta)
         x0 = self._x0(m)
         n_sub = substeps(m, self.dt, self.g_sub)    # from the current parameters, at every evaluation
-        if not jac:
+        if not jac and not self.offsets:
             y = simulate(m, self.sim_mode, self.dt, n_sub, x0, self.inputs)
             y = _shift(y, m.delay, self.dt)
             r = y - self.meas
-            if self.offsets:
-                r = self._demean(r)
             self._key, self._out = key, (y, r[self.valid], None)
             return self._out
         y, jp, jx = simulate_with_jacobian(m, self.sim_mode, self.dt, n_sub, x0, self.inputs)
@@ -463,15 +468,33 @@ class _Problem:
             J = _shift(J, m.delay, self.dt)
         r = y - self.meas
         if self.offsets:
-            r = self._demean(r)
-            J = self._demean(J)
+            basis = self._start_basis(jx)
+            r, J = self._project(r, basis), self._project(J, basis)
+            self._basis = basis
         self._key, self._out = key, (y, r[self.valid], J[self.valid])
         return self._out
 
-    def _demean(self, a):
-        w = self.valid.reshape(self.valid.shape + (1,) * (a.ndim - 2))
-        mean = (a * w).sum(axis=1, keepdims=True) / self.counts.reshape((-1, 1) + (1,) * (a.ndim - 2))
-        return a - mean
+    def _start_basis(self, jx):
+        """Per breath, the pressure shapes its start can add: a constant (the offset) and the response to
+        each initial state (``dy/dx0``, (nb, nt, nx)), on the valid samples, columns scaled to unit norm."""
+        A = np.concatenate([np.ones(jx.shape[:2] + (1,)), jx], axis=2) * self.valid[..., None]
+        return A / np.maximum(np.linalg.norm(A, axis=1, keepdims=True), 1e-300)
+
+    def _project(self, a, A):
+        """``a`` (nb, nt[, m]) less, per breath, its least-squares fit on the start basis ``A``: the
+        breath's offset and initial state are estimated, not assumed at rest (ridge ``START_RIDGE``: a
+        state whose response is the offset's, as the single compartment's volume, adds nothing)."""
+        a3 = (a[..., None] if a.ndim == 2 else a) * self.valid[..., None]
+        G = np.einsum("btk,btl->bkl", A, A) + START_RIDGE * np.eye(A.shape[2])
+        coef = np.linalg.solve(G, np.einsum("btk,btm->bkm", A, a3))
+        out = a3 - np.einsum("btk,bkm->btm", A, coef)
+        return out[..., 0] if a.ndim == 2 else out
+
+    def start_parameters(self) -> int:
+        """Parameters the breath starts cost: per breath the rank of the start basis (1: the offset
+        alone; one more per initial state whose response the samples tell from the offset's)."""
+        s = np.linalg.svd(self._basis, compute_uv=False)
+        return int((s > START_RANK_TOL * s[:, :1]).sum())
 
     def fun(self, theta):
         return self.evaluate(theta, jac=False)[1]
@@ -612,11 +635,12 @@ def _nonlinear(model, replay, mode, free, lin, data, valve, r_exhale, max_nfev, 
     pred_b = y
     if prob.offsets:
         off = ((prob.meas - y) * prob.valid).sum(axis=1) / prob.counts
-        pred_b = y + off[:, None]
+        # the prediction with each breath's estimated start (offset and initial state)
+        pred_b = np.where(prob.valid, prob.meas - prob._project(prob.meas - y, prob._basis), y)
         p0 = float(fitted.P0 + np.median(off))
     prediction = np.empty(len(replay))
     prediction[prob.idx[prob.valid]] = pred_b[prob.valid]
-    n_offsets = prob.idx.shape[0] if prob.offsets else 0
+    n_offsets = prob.start_parameters() if prob.offsets else 0
     n = r.size
     k = len(free)
     sigma2 = float(r @ r) / max(n - k - n_offsets, 1)
