@@ -33,7 +33,10 @@ class NonlinearElastance(Effect):
     slot = "elastance"
     applies_to = ("single_compartment", "viscoelastic")
     linear = False
-    exact_regression = True
+    # not exact: the regression assumes every breath starts at its rest volume, and with a volume-dependent
+    # elastance a breath that starts elsewhere reads differently (the nonlinear stage estimates each
+    # breath's start; reference suite E2=60 at dt 10 ms: E2 51.8 regressed, 60.5 fitted)
+    exact_regression = False
     physics = "P_el = E1·V + E2·V·|V|, E1 = 1/C"
     linear_part = "E1 = 1/C (at V = 0); E1 + 2 E2 |V0| at volume V0"
     meaning = "the lung stiffens (or recruits) with volume, E(V) = E1 + E2·V: overdistension at high volume"
