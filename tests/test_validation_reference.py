@@ -20,38 +20,24 @@ from ventctl.testing.suite import FLOOR_RATIO_TARGET, RECOVERY_TARGET_PCT, measu
 
 TARGETS = target_cases()
 
-#: misses measured today (the measured flow joined linearly between samples, main after 09ac5d4): worst
+#: misses measured today (flow joined linearly between samples, each breath's start estimated): worst
 #: parameter error of the true model's fit
 RECOVERY_MISSES = {
-    "nonlinear_elastance E2=60 R20C20 dt10": "E2 -13.6 %",
-    "nonlinear_elastance E2=60 R20C20 dt33": "E2 +12.0 %",
-    "viscoelastic R2=30 C2=15 R20C20 dt5": "R2 -14.3 %",
-    "viscoelastic R2=30 C2=15 R20C20 dt10": "R2 -16.4 %",
+    "nonlinear_elastance E2=60 R20C20 dt33": "C -21.3 %",
     "inertance I=0.03 R10C20 dt5": "I -21.0 %",
     "inertance I=0.03 R10C20 dt10": "I -42.0 %",
     "inertance I=0.03 R10C20 dt33": "I -83.9 %",
-    "circuit_compliance Ct=3 R50C10 dt33": "Ct -27.0 %",
-    "leak G=0.01 R20C20 dt10": "G -21.0 %",
-    "leak G=0.01 R20C20 dt33": "G -16.5 %",
+    "circuit_compliance Ct=3 R50C10 dt33": "Ct -27.2 %",
     "sensor_delay delay=0.005 R20C20 dt10": "delay -43.5 %",
     "sensor_delay delay=0.005 R20C20 dt33": "delay -84.9 %",
 }
 #: true model's MAE / noise floor (inertance at dt 5 and 10 ms now reaches it: one flow-derivative convention)
 TRUE_FLOOR_MISSES = {
     "rohrer_resistance K2=15 R20C20 dt33": "1.25x",
-    "nonlinear_elastance E2=60 R20C20 dt5": "2.31x",
-    "nonlinear_elastance E2=60 R20C20 dt10": "2.35x",
-    "nonlinear_elastance E2=60 R20C20 dt33": "2.42x",
-    "viscoelastic R2=30 C2=15 R20C20 dt5": "2.34x",
-    "viscoelastic R2=30 C2=15 R20C20 dt10": "2.46x",
-    "viscoelastic R2=30 C2=15 R20C20 dt33": "1.65x",
+    "nonlinear_elastance E2=60 R20C20 dt33": "1.54x",
     "inertance I=0.03 R10C20 dt33": "1.96x",
-    "circuit_compliance Ct=3 R50C10 dt5": "2.55x",
-    "circuit_compliance Ct=3 R50C10 dt10": "2.17x",
-    "circuit_compliance Ct=3 R50C10 dt33": "4.15x",
-    "leak G=0.01 R20C20 dt5": "3.95x",
-    "leak G=0.01 R20C20 dt10": "3.59x",
-    "leak G=0.01 R20C20 dt33": "2.88x",
+    "circuit_compliance Ct=3 R50C10 dt10": "1.21x",
+    "circuit_compliance Ct=3 R50C10 dt33": "3.72x",
     "sensor_delay delay=0.005 R20C20 dt10": "1.23x",
     "sensor_delay delay=0.005 R20C20 dt33": "1.20x",
 }
