@@ -141,7 +141,7 @@ class Lung:
                              "(without one the leak flow's inertia makes the circuit node implicit)")
 
     def effects(self) -> tuple[str, ...]:
-        """Names of the effects present, in ventctl's vocabulary (``orifice_leak`` has no ventctl model)."""
+        """Names of the effects present, in ventctl's vocabulary."""
         present = [("rohrer_resistance", self.K2 > 0), ("nonlinear_elastance", self.E2 > 0),
                    ("viscoelastic", self.C2 > 0), ("inertance", self.I > 0), ("circuit_compliance", self.Ct > 0),
                    ("leak", self.G > 0), ("orifice_leak", self.G_orifice > 0), ("sensor_delay", self.delay > 0)]

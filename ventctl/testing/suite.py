@@ -41,7 +41,10 @@ RECOVERY_TARGET_PCT, FLOOR_RATIO_TARGET = 10.0, 1.1
 
 #: truth parameter names (ventctl's) per reference-lung field, for the effects ventctl can model
 _EFFECT_PARAMS = {"rohrer_resistance": ("K2",), "nonlinear_elastance": ("E2",), "viscoelastic": ("R2", "C2"),
-                  "inertance": ("I",), "circuit_compliance": ("Ct",), "leak": ("G",), "sensor_delay": ("delay",)}
+                  "inertance": ("I",), "circuit_compliance": ("Ct",), "leak": ("G",), "orifice_leak": ("Go",),
+                  "sensor_delay": ("delay",)}
+#: the reference simulator's name of a ventctl parameter, where they differ
+_REFERENCE_NAMES = {"Go": "G_orifice"}
 
 
 @dataclass(frozen=True)
@@ -68,13 +71,14 @@ class Case:
 
     @property
     def effects(self) -> tuple[str, ...]:
-        """True effects in ventctl's vocabulary (an orifice leak counts as ``leak``, its nearest model)."""
-        return tuple("leak" if e == "orifice_leak" else e for e in self.lung.effects())
+        """True effects in ventctl's vocabulary (the reference's orifice leak, ``G_orifice sqrt(P)``, is
+        ventctl's ``orifice_leak``, ``Go sqrt(P)``)."""
+        return tuple(self.lung.effects())
 
     @property
     def modelled(self) -> bool:
-        """True when ventctl's catalogue holds the exact true model (not for an orifice leak)."""
-        return "orifice_leak" not in self.lung.effects()
+        """True when ventctl's catalogue holds the exact true model (every effect of the reference)."""
+        return all(e in _EFFECT_PARAMS for e in self.effects)
 
     @property
     def chain(self) -> str:
@@ -90,15 +94,15 @@ class Case:
         return self.config.protocol.breath_type
 
     def true_params(self) -> dict:
-        """True parameters in ventctl's names and user units (R is K1 with a Rohrer resistance);
-        the orifice leak's coefficient has no ventctl counterpart and is not listed."""
+        """True parameters in ventctl's names and user units (R is K1 with a Rohrer resistance, the
+        orifice coefficient G_orifice is Go)."""
         L = self.lung
         out = {("K1" if "rohrer_resistance" in self.effects else "R"): L.R, "C": L.C}
         for e in self.effects:
             if e == "leak" and not L.G:
                 continue
             for n in _EFFECT_PARAMS[e]:
-                out[n] = getattr(L, n)
+                out[n] = getattr(L, _REFERENCE_NAMES.get(n, n))
         return out
 
 
