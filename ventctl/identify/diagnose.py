@@ -547,7 +547,10 @@ def diagnose_chain(base, replay, *, max_effects: int = MAX_CHAIN, branches: int 
     first = diagnose(model, replay, **kw)
     if first.recommended == "none" or max_effects < 1:
         return [first]
-    starts = [first.recommended] + first.ambiguous_with + \
+    # branches start from effects that earn their parameters (an ambiguous alternative the first
+    # diagnosis found implausible, e.g. a "tissue" of tubing size, is the recommendation's behaviour
+    # in another parametrisation, not a different path)
+    starts = [first.recommended] + [a for a in first.ambiguous_with if first.candidate(a).earns] + \
         [c.effect for c in first.candidates if c.earns and c.effect != first.recommended]
     starts = list(dict.fromkeys(starts))[:max(1, branches)]
     bidx = replay.breath_index()
