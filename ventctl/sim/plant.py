@@ -3,7 +3,8 @@
 :class:`SampledPlant` is the one simulator of ventctl's plant, used by the closed loop
 (:mod:`ventctl.sim.closed_loop`) and the open-loop replay (:mod:`ventctl.sim.openloop`). Two backends:
 
-- ``"exact"`` (linear lungs): the lung discretised exactly (``control.c2d``, zoh) for the flow held
+- ``"exact"`` (linear lungs): the lung discretised exactly (:func:`ventctl.sim.exact.zoh`, what
+  ``control.c2d`` computes with method zoh) for the flow held
   over the sample; the exhale path's algebraic loop solved in closed form, any conductance per loop.
 - ``"rk4"`` (every other lung: Rohrer, nonlinear elastance, inertance without circuit compliance,
   a circuit compliance emptying within a sample): the model's CasADi equations
@@ -32,6 +33,7 @@ from __future__ import annotations
 import numpy as np
 
 from ventctl.errors import ModelError
+from ventctl.sim.exact import zoh
 from ventctl.sim.actuator import PEEP_DEFAULT_CMH2O, R_EXHALE_DEFAULT, ValveAndLimb
 from ventctl.sim.rk4 import MAP_THREADS, rk4_step, rollout
 from ventctl.lazy import lazy_module
@@ -203,8 +205,8 @@ class SampledPlant:
         self._D, self._Dq = float(D[0, 0]), float(Dq[0, 0])
         self._p_open0 = float(lung.P0) - self._D * self._qr   # pressure at zero flow, less C dx
         if self.exhalation == "held":
-            sysd = control.c2d(control.ss(A, B, C, D), self.dt, method="zoh")
-            self._Ad, self._Bd = np.asarray(sysd.A), np.asarray(sysd.B)[:, 0]
+            Ad, Bd = zoh(A, B, self.dt)
+            self._Ad, self._Bd = Ad, Bd[:, 0]
         self._C = np.asarray(C)[0]
         self.scalar = self._xr.size == 1
         if self.scalar:

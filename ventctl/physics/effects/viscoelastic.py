@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from ventctl.lazy import lazy_module
 from ventctl.physics.effects._core import Effect, NearEquivalence, Tissue
 from ventctl.physics.effects.two_compartment import C2, R2
 from ventctl.physics.effects.viscoelastic_lung import (ViscoelasticLung, maxwell_guess, maxwell_plausibility,
                                                       maxwell_tau)
+
+scipy_linalg = lazy_module("scipy.linalg")
 
 #: low-pass time constant of the residual signature (flow filtered like a Maxwell branch), s
 SIGNATURE_TAU_S = 0.3
@@ -106,10 +109,6 @@ class Viscoelastic(Effect, Tissue):
     def signature(sig):
         a = np.exp(-sig["dt"] / SIGNATURE_TAU_S)
         q, bidx = sig["Q"], sig["breath_index"]
-        y = np.empty_like(q)
-        for b in np.unique(bidx):
-            m = bidx == b
-            from scipy.signal import lfilter
-
-            y[m] = lfilter([1 - a], [1, -a], q[m])
-        return y
+        # the first-order lag y[n] = a y[n-1] + (1 - a) q[n], restarted at every breath: one bidiagonal solve
+        sub = np.append(np.where(bidx[1:] == bidx[:-1], -a, 0.0), 0.0)
+        return scipy_linalg.solve_banded((1, 0), np.vstack([np.ones_like(q), sub]), (1 - a) * q)

@@ -1,0 +1,78 @@
+"""Exact sampled-data simulation of a linear (affine) model with its input held over each sample.
+
+:func:`zoh` is the zero-order-hold discretisation (``e^{A dt}`` and ``∫ e^{A s} ds B`` from one matrix
+exponential of the block matrix ``[[A, B], [0, 0]] dt``, the same numbers as
+``control.c2d(sys, dt, method="zoh")``, without importing python-control). :func:`lti_response` runs the
+discrete system ``z⁺ = F z + G u``, ``y = H z + D u`` over a batch of rows at once: the powers
+``F^k`` by repeated doubling (a few batched matrix products instead of a loop over the samples) and the
+forced part as a convolution of the Markov parameters with the input (FFT, numpy's). Both are exact up
+to rounding; the fit's exact path (:mod:`ventctl.identify.nonlinear`) and the exact backend of
+:class:`ventctl.sim.plant.SampledPlant` use them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ventctl.lazy import lazy_module
+
+scipy_linalg = lazy_module("scipy.linalg")
+
+
+def zoh(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-order-hold discretisation of ``dx/dt = A x + B u`` over ``dt`` (s).
+
+    Returns ``(Ad, Bd)`` with ``x[k+1] = Ad x[k] + Bd u[k]`` exactly for ``u`` held over the period.
+    """
+    A = np.atleast_2d(np.asarray(A, dtype=float))
+    B = np.asarray(B, dtype=float).reshape(A.shape[0], -1)
+    n, m = B.shape
+    M = np.zeros((n + m, n + m))
+    M[:n, :n], M[:n, n:] = A, B
+    E = scipy_linalg.expm(M * float(dt))
+    return E[:n, :n], E[:n, n:]
+
+
+def matrix_powers(F: np.ndarray, n: int) -> np.ndarray:
+    """``F^k`` for ``k = 0 .. n-1``, shape (n, nz, nz), by doubling (``ceil(log2 n)`` batched products)."""
+    nz = F.shape[0]
+    P = np.empty((n, nz, nz))
+    P[0] = np.eye(nz)
+    m = 1
+    while m < n:
+        k = min(m, n - m)
+        Fm = P[m - 1] @ F                       # F^m
+        P[m:m + k] = P[:k] @ Fm
+        m += k
+    return P
+
+
+def lti_response(F: np.ndarray, G: np.ndarray, H: np.ndarray, D: np.ndarray, z0: np.ndarray,
+                 u: np.ndarray) -> np.ndarray:
+    """Output of ``z[k+1] = F z[k] + G u[k]``, ``y[k] = H z[k] + D u[k]`` for a batch of rows.
+
+    Parameters
+    ----------
+    F, G, H, D : ndarray
+        (nz, nz), (nz, nu), (ny, nz), (ny, nu).
+    z0 : ndarray (nb, nz)
+        Initial state of every row.
+    u : ndarray (nb, nt, nu)
+        Inputs, held over each sample.
+
+    Returns
+    -------
+    ndarray (nb, nt, ny)
+        ``y[k] = H F^k z0 + Σ_{j<k} H F^(k-1-j) G u[j] + D u[k]``.
+    """
+    nb, nt, nu = u.shape
+    O = H @ matrix_powers(F, nt)                       # (nt, ny, nz): H F^k
+    y = np.einsum("kyz,bz->bky", O, z0) + u @ D.T
+    if nt > 1:
+        markov = O[:-1] @ G                            # (nt-1, ny, nu): H F^k G, the response k+1 samples later
+        n_fft = 1 << int(np.ceil(np.log2(2 * nt - 1)))
+        mf = np.fft.rfft(markov, n=n_fft, axis=0)      # (nf, ny, nu)
+        uf = np.fft.rfft(u, n=n_fft, axis=1)           # (nb, nf, nu)
+        conv = np.fft.irfft(np.einsum("fyu,bfu->bfy", mf, uf), n=n_fft, axis=1)
+        y[:, 1:] += conv[:, :nt - 1]
+    return y
