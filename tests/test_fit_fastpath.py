@@ -61,10 +61,10 @@ def test_sensitivities_equal_ad_of_the_rollout(chain, mode, n_sub):
     m = LungModel.from_chain(chain)
     x0, inputs = batch(m, mode)
     y0, jp0, jx0 = reference_rollout(m, mode, n_sub, x0, inputs)
-    y, jp, jx = nonlinear.simulate_with_jacobian(m, mode, DT, n_sub, x0, inputs)
+    y, jp, jx = nonlinear.simulate_with_jacobian(m, mode, DT, n_sub, x0, inputs, exact=False)
     assert _rel(y, y0) < 1e-12
     assert _rel(jp, jp0) < 1e-9 and _rel(jx, jx0) < 1e-9
-    assert _rel(nonlinear.simulate(m, mode, DT, n_sub, x0, inputs), y0) < 1e-12
+    assert _rel(nonlinear.simulate(m, mode, DT, n_sub, x0, inputs, exact=False), y0) < 1e-12
 
 
 def test_sensitivities_match_finite_differences():
@@ -102,7 +102,7 @@ def test_compiled_fit_equals_the_vm_fit(fresh_compile, monkeypatch):
     relative; the warm run loads the library without compiling again."""
     r = synthesize(SynthConfig(R=15, C=25, dt=0.01, rr=20, breaths=3, seed=3, effects=("rohrer_resistance",),
                                flow_noise=0.002))
-    model = "single_compartment+leak"
+    model = "single_compartment+rohrer_resistance+leak"     # not affine: the compiled RK4 path
     fast = fit(model, r)
     libs = sorted(fresh_compile.glob("*.so"))
     assert libs, "the cold run compiled nothing"

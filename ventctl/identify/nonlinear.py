@@ -10,6 +10,14 @@ cost of one augmented step per sample). The step is compiled to machine code onc
 sample period (:func:`ventctl.sim.rk4.compiled`, cached on disk), accumulated over the steps of a
 breath (``Function.mapaccum``) and mapped over the breaths (``Function.map``). This is what the
 nonlinear stage of :func:`ventctl.identify.fit.fit` hands to ``scipy.optimize.least_squares``.
+
+**Exact path.** A flow-driven structure whose equations are affine in the state and the held flow
+(leak, circuit compliance, viscoelastic tissue, sensor delay, ...: checked symbolically,
+:func:`affine_system`) needs no RK4: its forward-sensitivity system is itself affine, so the sample
+step is its zero-order-hold discretisation (:func:`ventctl.sim.exact.zoh`, one matrix exponential per
+evaluation) and the rollout is an exact linear response (:func:`ventctl.sim.exact.lti_response`). It is
+the limit of the RK4 rollout as the sub-steps go to zero (the same convention, no truncation error), at
+a cost that does not grow with the stiffness of the parameters; ``n_sub`` is then ignored.
 """
 
 from __future__ import annotations
@@ -20,6 +28,8 @@ import hashlib
 import numpy as np
 
 from ventctl.lazy import lazy_module
+from ventctl.physics.lung import equations
+from ventctl.sim.exact import lti_response, zoh
 from ventctl.sim.rk4 import compiled, rk4_step
 
 ca = lazy_module("casadi")
@@ -114,22 +124,79 @@ def rollout(base: str, effects: tuple, mode: str, dt: float, n_sub: int, nb: int
     return acc.map(nb, "serial") if nb > 1 else acc
 
 
+@functools.lru_cache(maxsize=256)
+def affine_system(base: str, effects: tuple) -> ca.Function | None:
+    """The continuous forward-sensitivity system of a flow-driven structure, or None when its equations
+    are not affine in the state and the flow.
+
+    ``p -> (F, G, H, D)`` of ``dz/dt = F z + G u``, ``[P; dP/dθ] = H z + D u``, with
+    ``z = [x; vec(S)]`` (column-major), ``S = dx/dθ`` (nx, np + nx), ``θ = (p, x0)``, and
+    ``u = [Q, Qdot, 1]`` (the last column carries the affine terms). For an affine model ``dS/dt =
+    (∂f/∂x) S + [∂f/∂p, 0]`` is affine in ``(z, u)`` too, so the matrices are exact Jacobians of the
+    augmented equations (CasADi), not a linearisation.
+    """
+    eq = equations(base, effects)
+    nx, npar = len(eq.state_names), len(eq.param_names)
+    x, S, p = ca.SX.sym("x", nx), ca.SX.sym("S", nx, npar + nx), ca.SX.sym("p", npar)
+    q, qd = ca.SX.sym("Q"), ca.SX.sym("Qdot")
+    f, h = eq.f(x, q, qd, p), eq.h(x, q, qd, p)
+    sens = ca.vertcat(f, ca.vec(ca.mtimes(ca.jacobian(f, x), S) + ca.horzcat(ca.jacobian(f, p), ca.SX(nx, nx))))
+    out = ca.vertcat(h, (ca.mtimes(ca.jacobian(h, x), S) + ca.horzcat(ca.jacobian(h, p), ca.SX(1, nx))).T)
+    z, u = ca.vertcat(x, ca.vec(S)), ca.vertcat(q, qd)
+    if ca.depends_on(ca.jacobian(ca.vertcat(sens, out), ca.vertcat(z, u)), ca.vertcat(z, u)):
+        return None
+    zu = ca.vertcat(z, u)
+    const = [ca.substitute(e, zu, ca.SX.zeros(zu.shape)) for e in (sens, out)]
+    mats = [ca.jacobian(sens, z), ca.horzcat(ca.jacobian(sens, u), const[0]),
+            ca.jacobian(out, z), ca.horzcat(ca.jacobian(out, u), const[1])]
+    return ca.Function(_unique_name("affine", base, effects), [p], [ca.densify(m) for m in mats])
+
+
+def _exact(model, mode: str, exact: bool):
+    """The structure's :func:`affine_system` when the exact path applies (asked for, flow-driven, affine)."""
+    return affine_system(model.base.name, model.effect_names) if exact and mode == "flow" else None
+
+
+def _exact_response(fn, model, dt: float, x0: np.ndarray, inputs: list[np.ndarray], sens: bool) -> np.ndarray:
+    """(nb, nt, 1 [+ np + nx]) outputs of the exact path (pressure, then its derivatives)."""
+    pv = model.param_vector()
+    F, G, H, D = (np.asarray(m, dtype=float) for m in fn(pv))
+    nb, nx = x0.shape
+    if sens:
+        npar = len(pv)
+        s0 = np.hstack([np.zeros((nx, npar)), np.eye(nx)]).reshape(-1, order="F")
+        z0 = np.hstack([x0, np.broadcast_to(s0, (nb, s0.size))])
+    else:                                       # the state block alone: x does not depend on S
+        F, G, H, D, z0 = F[:nx, :nx], G[:nx], H[:1, :nx], D[:1], x0
+    Fd, Gd = zoh(F, G, dt)
+    u = np.stack([inputs[0], inputs[1], np.ones_like(inputs[0])], axis=-1)
+    return lti_response(Fd, Gd, H, D, z0, u)
+
+
 def _args(x0: np.ndarray, inputs: list[np.ndarray]) -> list[np.ndarray]:
     nb, nt = inputs[0].shape
     return [np.ascontiguousarray(x0.T)] + [np.reshape(u, (1, nb * nt)) for u in inputs]
 
 
-def simulate(model, mode: str, dt: float, n_sub: int, x0: np.ndarray, inputs: list[np.ndarray]) -> np.ndarray:
+def simulate(model, mode: str, dt: float, n_sub: int, x0: np.ndarray, inputs: list[np.ndarray],
+             exact: bool = True) -> np.ndarray:
     """Undelayed pressure (nb, nt), cmH2O, of ``model`` over a padded batch (the compiled RK4 rollout;
-    the same convention as :func:`ventctl.sim.rk4.rollout`)."""
+    the same convention as :func:`ventctl.sim.rk4.rollout`); with ``exact``, the exact path for an
+    affine flow-driven structure."""
     nb, nt = inputs[0].shape
+    fn = _exact(model, mode, exact)
+    if fn is not None:
+        return _exact_response(fn, model, dt, np.asarray(x0, dtype=float), inputs, False)[..., 0]
     F = rollout(model.base.name, model.effect_names, mode, float(dt), int(n_sub), nb, nt, sens=False)
     _, y = F(*_args(np.asarray(x0, dtype=float), inputs), model.param_vector())
     return np.asarray(y).reshape(nb, nt)
 
 
-def simulate_with_jacobian(model, mode: str, dt: float, n_sub: int, x0: np.ndarray, inputs: list[np.ndarray]):
-    """Simulate ``model`` over a padded batch and return ``(y, dy/dp, dy/dx0)``.
+def simulate_with_jacobian(model, mode: str, dt: float, n_sub: int, x0: np.ndarray, inputs: list[np.ndarray],
+                           exact: bool = True):
+    """Simulate ``model`` over a padded batch and return ``(y, dy/dp, dy/dx0)`` (the compiled RK4
+    rollout with its forward sensitivities; with ``exact``, the exact path for an affine flow-driven
+    structure).
 
     Parameters
     ----------
@@ -152,6 +219,10 @@ def simulate_with_jacobian(model, mode: str, dt: float, n_sub: int, x0: np.ndarr
     nx = x0.shape[1]
     pv = model.param_vector()
     npar = len(pv)
+    fn = _exact(model, mode, exact)
+    if fn is not None:
+        out = _exact_response(fn, model, dt, x0, inputs, True)
+        return out[..., 0], out[..., 1:1 + npar], out[..., 1 + npar:]
     F = rollout(model.base.name, model.effect_names, mode, float(dt), int(n_sub), nb, nt)
     s0 = np.hstack([np.zeros((nx, npar)), np.eye(nx)]).reshape(-1, order="F")
     z0 = np.hstack([x0, np.broadcast_to(s0, (nb, s0.size))])
