@@ -6,6 +6,7 @@ traceback, nothing written).
 
 from __future__ import annotations
 
+import os
 import sys
 
 import click
@@ -14,8 +15,16 @@ from ventctl.cli.app import cli
 from ventctl.errors import VentctlError
 
 
+#: OpenBLAS threads of a ventctl process unless the environment says otherwise: its linear algebra is
+#: on matrices of a few states and parameters, where waking a second BLAS thread costs milliseconds
+#: per call on a loaded machine and never pays (set before numpy loads: no command imports it up front)
+BLAS_THREADS = {"OPENBLAS_NUM_THREADS": "1"}
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the ``ventctl`` console script."""
+    for k, v in BLAS_THREADS.items():
+        os.environ.setdefault(k, v)
     try:
         rv = cli.main(args=argv, prog_name="ventctl", standalone_mode=False)
     except click.exceptions.Abort:

@@ -17,7 +17,8 @@ Two stages:
    :meth:`Component.guess`. The simulation is the model's own CasADi RK4 over the breath batch, its
    sub-steps chosen from the current parameters at every evaluation (:func:`substeps`); the step's
    forward sensitivities give the exact Jacobian, and the step runs compiled
-   (:mod:`ventctl.identify.nonlinear`).
+   (:mod:`ventctl.identify.nonlinear`). A flow-driven structure that is affine in its state and flow
+   takes the exact path instead (its zero-order-hold discretisation: no sub-steps).
 
 The fit names no effect: it loops over the model's components (:mod:`ventctl.physics.effects`).
 
@@ -50,7 +51,7 @@ import numpy as np
 
 from ventctl.errors import FitError, ModelError
 from ventctl.identify.linear import linear_fit
-from ventctl.identify.nonlinear import simulate, simulate_with_jacobian
+from ventctl.identify.nonlinear import has_exact_path, simulate, simulate_with_jacobian
 from ventctl.lazy import lazy_module
 from ventctl.metrics import prediction_errors
 from ventctl.physics import effects as fx
@@ -407,6 +408,7 @@ class _Problem:
         # the parameter of the component that delays the measured pressure (shifted, not simulated)
         self.delay = next((n for c in _components(model) if c.output_delay is not fx.Component.output_delay
                            for n in c.param_names), None)
+        self.exact = has_exact_path(model, self.sim_mode)
         names = list(model.params)
         self.cols = [names.index(n) for n in free if n != self.delay]
         self.scale = np.array([self.info[n].scale for n in free if n != self.delay])
@@ -430,7 +432,8 @@ class _Problem:
             return self._out
         m = self.model_at(theta)
         x0 = self._x0(m)
-        n_sub = substeps(m, self.dt, self.g_sub)    # from the current parameters, at every evaluation
+        # from the current parameters, at every evaluation (the exact path has no sub-steps)
+        n_sub = 1 if self.exact else substeps(m, self.dt, self.g_sub)
         if not jac:
             y = simulate(m, self.sim_mode, self.dt, n_sub, x0, self.inputs)
             y = _shift(y, m.delay, self.dt)
@@ -470,7 +473,10 @@ class _Problem:
         return a - mean
 
     def fun(self, theta):
-        return self.evaluate(theta, jac=False)[1]
+        # the RK4 path evaluates the residual with its sensitivities: least_squares asks for the Jacobian
+        # next wherever it accepts the step, and the rollout with sensitivities costs less than a second
+        # rollout (the same pressure, bit for bit); the exact path's plain response is the cheaper one
+        return self.evaluate(theta, jac=not self.exact)[1]
 
     def jac(self, theta):
         return self.evaluate(theta)[2]

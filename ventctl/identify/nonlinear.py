@@ -152,6 +152,12 @@ def affine_system(base: str, effects: tuple) -> ca.Function | None:
     return ca.Function(_unique_name("affine", base, effects), [p], [ca.densify(m) for m in mats])
 
 
+def has_exact_path(model, mode: str) -> bool:
+    """True when :func:`simulate` and :func:`simulate_with_jacobian` take the exact path for ``model`` in
+    ``mode`` (flow-driven and affine; ``n_sub`` is then ignored)."""
+    return _exact(model, mode, True) is not None
+
+
 def _exact(model, mode: str, exact: bool):
     """The structure's :func:`affine_system` when the exact path applies (asked for, flow-driven, affine)."""
     return affine_system(model.base.name, model.effect_names) if exact and mode == "flow" else None
