@@ -15,7 +15,7 @@ from ventctl.cli.app import cli
 from ventctl.cli.commands import COMMANDS
 
 ROOT = Path(__file__).resolve().parent.parent
-HEAVY = ("control", "casadi", "matplotlib", "scipy", "osqp", "pydantic", "yaml")
+HEAVY = ("control", "casadi", "matplotlib", "scipy", "osqp", "pydantic", "yaml", "scipy.signal", "scipy.stats")
 
 _PROBE = """
 import sys
@@ -50,6 +50,16 @@ def test_info_imports_no_heavy_library():
     assert code == 0
     assert not heavy & {"control", "casadi", "matplotlib", "scipy", "osqp"}, heavy
     assert cmds == {"ventctl.cli.info"}
+
+
+def test_diagnose_imports_neither_python_control_nor_scipy_signal():
+    """The diagnosis needs numpy, scipy's least squares and CasADi: not python-control (which pulls
+    matplotlib), scipy.signal or scipy.stats (the exact discretisation is scipy.linalg's expm)."""
+    code, heavy, cmds = _imports("diagnose", str(ROOT / "data" / "synthetic" / "synth_R20_C20.csv"), "--json")
+    assert code == 0
+    assert {"casadi", "scipy"} <= heavy
+    assert not heavy & {"control", "matplotlib", "scipy.signal", "scipy.stats", "osqp"}, heavy
+    assert "ventctl.cli.fit" in cmds
 
 
 def test_help_output_names_every_command_with_its_short_help():

@@ -67,12 +67,12 @@ def lti_response(F: np.ndarray, G: np.ndarray, H: np.ndarray, D: np.ndarray, z0:
     """
     nb, nt, nu = u.shape
     O = H @ matrix_powers(F, nt)                       # (nt, ny, nz): H F^k
-    y = np.einsum("kyz,bz->bky", O, z0) + u @ D.T
+    ut = np.ascontiguousarray(u.transpose(1, 2, 0))    # (nt, nu, nb): time first, rows last
+    y = O @ z0.T + D @ ut                              # (nt, ny, nb)
     if nt > 1:
         markov = O[:-1] @ G                            # (nt-1, ny, nu): H F^k G, the response k+1 samples later
         n_fft = 1 << int(np.ceil(np.log2(2 * nt - 1)))
-        mf = np.fft.rfft(markov, n=n_fft, axis=0)      # (nf, ny, nu)
-        uf = np.fft.rfft(u, n=n_fft, axis=1)           # (nb, nf, nu)
-        conv = np.fft.irfft(np.einsum("fyu,bfu->bfy", mf, uf), n=n_fft, axis=1)
-        y[:, 1:] += conv[:, :nt - 1]
-    return y
+        conv = np.fft.irfft(np.fft.rfft(markov, n=n_fft, axis=0) @ np.fft.rfft(ut, n=n_fft, axis=0),
+                            n=n_fft, axis=0)
+        y[1:] += conv[:nt - 1]
+    return y.transpose(2, 0, 1)
