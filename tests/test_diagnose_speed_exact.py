@@ -82,3 +82,31 @@ def test_lti_response_equals_the_recursion():
     assert _rel(lti_response(F, G, H, D, z0, u), ref) < 1e-12
     P = matrix_powers(F, 11)
     assert np.allclose(P[10], np.linalg.matrix_power(F, 10), rtol=1e-12, atol=1e-14)
+
+
+def test_zoh_ramp_is_the_first_order_hold():
+    """A flow joined linearly to the next sample: the slope's input matrix is ∫ e^{a(dt-t)} b t dt =
+    b (e^{a dt} - 1 - a dt)/a² for a scalar lung, and a ramped input sampled finely converges to it."""
+    a, b, dt = -2.5, 0.8, 0.05
+    Ad, Bd = zoh([[a]], [[b], [0.3]][:1], dt, ramp=(0,))
+    assert Bd.shape == (1, 2)
+    assert Ad[0, 0] == pytest.approx(np.exp(a * dt), rel=1e-14)
+    assert Bd[0, 0] == pytest.approx(b * (np.exp(a * dt) - 1) / a, rel=1e-13)
+    assert Bd[0, 1] == pytest.approx(b * (np.exp(a * dt) - 1 - a * dt) / a ** 2, rel=1e-12)
+
+
+def test_exact_path_with_a_flow_slope_equals_fine_held_steps():
+    """The exact path's third input (the flow's slope within each sample) equals the exact held path on
+    the flow sampled k times finer along the same ramps, to O(1/k) of what the slope changes."""
+    m = LungModel.from_chain("single_compartment+viscoelastic")
+    x0, (q, qd) = _batch(m, nb=2, nt=60)
+    qs = np.concatenate([np.diff(q, axis=1) / DT, np.zeros((q.shape[0], 1))], axis=1)
+    y = nonlinear.simulate(m, "flow", DT, 1, x0, [q, np.zeros_like(q), qs])
+    held = nonlinear.simulate(m, "flow", DT, 1, x0, [q, np.zeros_like(q)])
+    effect = np.max(np.abs(y - held))
+    assert effect > 1e-3 * np.max(np.abs(y))                        # the slope matters
+    for k in (32, 128):
+        t = np.arange(k) / k * DT
+        qf = (q[:, :, None] + qs[:, :, None] * t).reshape(q.shape[0], -1)
+        yf = nonlinear.simulate(m, "flow", DT / k, 1, x0, [qf, np.zeros_like(qf)])[:, ::k]
+        assert np.max(np.abs(y - yf)) < 2.0 / k * effect, k

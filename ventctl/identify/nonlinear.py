@@ -131,7 +131,8 @@ def affine_system(base: str, effects: tuple) -> ca.Function | None:
 
     ``p -> (F, G, H, D)`` of ``dz/dt = F z + G u``, ``[P; dP/dθ] = H z + D u``, with
     ``z = [x; vec(S)]`` (column-major), ``S = dx/dθ`` (nx, np + nx), ``θ = (p, x0)``, and
-    ``u = [Q, Qdot, 1]`` (the last column carries the affine terms). For an affine model ``dS/dt =
+    ``u = [Q, Qdot, 1]`` (the last column carries the affine terms; a flow slope within the sample, a third
+    input of the batch, ramps the ``Q`` column: :func:`ventctl.sim.exact.zoh` with ``ramp``). For an affine model ``dS/dt =
     (∂f/∂x) S + [∂f/∂p, 0]`` is affine in ``(z, u)`` too, so the matrices are exact Jacobians of the
     augmented equations (CasADi), not a linearisation.
     """
@@ -174,9 +175,12 @@ def _exact_response(fn, model, dt: float, x0: np.ndarray, inputs: list[np.ndarra
         z0 = np.hstack([x0, np.broadcast_to(s0, (nb, s0.size))])
     else:                                       # the state block alone: x does not depend on S
         F, G, H, D, z0 = F[:nx, :nx], G[:nx], H[:1, :nx], D[:1], x0
-    Fd, Gd = zoh(F, G, dt)
-    u = np.stack([inputs[0], inputs[1], np.ones_like(inputs[0])], axis=-1)
-    return lti_response(Fd, Gd, H, D, z0, u)
+    u = [inputs[0], inputs[1], np.ones_like(inputs[0])]
+    if len(inputs) > 2:             # the flow's slope within each sample (the flow joined linearly)
+        u.append(inputs[2])
+        D = np.hstack([D, np.zeros((D.shape[0], 1))])    # the pressure at the sample does not see it
+    Fd, Gd = zoh(F, G, dt, ramp=(0,) if len(inputs) > 2 else ())
+    return lti_response(Fd, Gd, H, D, z0, np.stack(u, axis=-1))
 
 
 def _args(x0: np.ndarray, inputs: list[np.ndarray]) -> list[np.ndarray]:

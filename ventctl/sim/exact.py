@@ -19,16 +19,24 @@ from ventctl.lazy import lazy_module
 scipy_linalg = lazy_module("scipy.linalg")
 
 
-def zoh(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+def zoh(A: np.ndarray, B: np.ndarray, dt: float, ramp: tuple = ()) -> tuple[np.ndarray, np.ndarray]:
     """Zero-order-hold discretisation of ``dx/dt = A x + B u`` over ``dt`` (s).
 
     Returns ``(Ad, Bd)`` with ``x[k+1] = Ad x[k] + Bd u[k]`` exactly for ``u`` held over the period.
+    ``ramp``: indices of input columns that also ramp within the period, ``u_j(t) = u_j[k] + s_j[k] (t -
+    t_k)`` (a flow joined linearly to the next sample, a first-order hold); ``Bd`` then has one more
+    column per ramp, ``∫₀^dt e^{A(dt - t)} B_j t dt``, the input matrix of the slopes ``s_j[k]``
+    (Van Loan's block exponential ``expm([[A, B, 0], [0, 0, E], [0, 0, 0]] dt)``, ``E`` selecting the
+    ramped columns).
     """
     A = np.atleast_2d(np.asarray(A, dtype=float))
     B = np.asarray(B, dtype=float).reshape(A.shape[0], -1)
     n, m = B.shape
-    M = np.zeros((n + m, n + m))
-    M[:n, :n], M[:n, n:] = A, B
+    r = len(ramp)
+    M = np.zeros((n + m + r, n + m + r))
+    M[:n, :n], M[:n, n:n + m] = A, B
+    for i, j in enumerate(ramp):
+        M[n + j, n + m + i] = 1.0
     E = scipy_linalg.expm(M * float(dt))
     return E[:n, :n], E[:n, n:]
 
