@@ -19,8 +19,6 @@ from pathlib import Path
 
 import click
 from rich.console import Console
-from rich.progress import Progress
-from rich.table import Table
 
 from ventctl.cli.app import cli
 from ventctl.cli.fmt import params_text
@@ -70,6 +68,7 @@ def fit_cmd(file: str, model: str, criterion: str, as_json: bool) -> None:
         click.echo(json.dumps(res.to_dict(), allow_nan=False))
         return
     console, _ = _console()
+    from rich.table import Table
     t = Table(title=f"{res.model.name} fitted to {Path(file).name} ({res.mode}-driven, criterion {criterion})",
               title_justify="left")
     for c in ("parameter", "value", "± stderr", "unit"):
@@ -93,6 +92,7 @@ def print_diagnosis(d, console: Console) -> None:
                   f"{d.noise_floor:.3f} cmH2O")
     for a in d.artefacts:
         console.print(f"[yellow]artefact ({a.kind}):[/yellow] {a.evidence}")
+    from rich.table import Table
     t = Table(title="candidates (ranked)", title_justify="left")
     for c in ("effect", "MAE", "improvement", "ΔBIC (eff.)", "signature", "plausible", "earns", "why",
               "fitted parameters"):
@@ -150,6 +150,8 @@ def diagnose_cmd(files: tuple, model: str, add: tuple, chain: bool, report_dir: 
         steps = diagnose_chain(lung, replay, criterion=criterion)
         d = steps[0]
     elif tty and not as_json:
+        from rich.progress import Progress
+
         with Progress(console=console, transient=True) as bar:
             task = bar.add_task("fitting candidates", total=len(candidate_effects(lung)))
             d = diagnose(lung, replay, progress=lambda name: bar.advance(task), criterion=criterion)
