@@ -136,3 +136,24 @@ def test_compiled_function_evaluates_like_the_original(fresh_compile):
     args = [np.array([0.1]), 0.4, 1.0, LungModel.from_chain("single_compartment+rohrer_resistance").param_vector()]
     for a, b in zip(f(*args), g(*args)):
         assert np.allclose(np.asarray(a), np.asarray(b), rtol=1e-14, atol=0)
+
+
+def test_cached_step_loads_without_being_built(fresh_compile, monkeypatch):
+    """Once compiled, a step is found by what it is built from: a process that has not built it loads the
+    library without tracing its sensitivities (sample_step is not called) and evaluates the same."""
+    m = LungModel.from_chain("single_compartment+rohrer_resistance+leak")
+    x0, inputs = batch(m, "flow")
+    first = nonlinear.simulate_with_jacobian(m, "flow", DT, 2, x0, inputs)
+    assert len(list(fresh_compile.glob("*.so"))) == 1
+    nonlinear._step.cache_clear()
+    nonlinear.rollout.cache_clear()
+
+    def no_build(*a, **k):
+        raise AssertionError("the step was built again")
+    monkeypatch.setattr(nonlinear, "sample_step", no_build)
+    again = nonlinear.simulate_with_jacobian(m, "flow", DT, 2, x0, inputs)
+    for a, b in zip(first, again):
+        assert np.array_equal(a, b)
+    # another period is another function: built (and refused here)
+    with pytest.raises(AssertionError, match="built again"):
+        nonlinear.simulate_with_jacobian(m, "flow", 2 * DT, 2, x0, inputs)

@@ -24,13 +24,14 @@ from __future__ import annotations
 
 import functools
 import hashlib
+from pathlib import Path
 
 import numpy as np
 
 from ventctl.lazy import lazy_module
 from ventctl.physics.lung import equations
 from ventctl.sim.exact import lti_response, zoh
-from ventctl.sim.rk4 import compiled, rk4_step
+from ventctl.sim.rk4 import compiled_by_key, rk4_step
 
 ca = lazy_module("casadi")
 
@@ -105,8 +106,22 @@ def sample_step(base: str, effects: tuple, mode: str, dt: float, n_sub: int, sen
 
 @functools.lru_cache(maxsize=256)
 def _step(base: str, effects: tuple, mode: str, dt: float, n_sub: int, sens: bool) -> ca.Function:
-    """The compiled :func:`sample_step` of one structure, mode, period and sub-steps."""
-    return compiled(sample_step(base, effects, mode, float(dt), int(n_sub), bool(sens)))
+    """The compiled :func:`sample_step` of one structure, mode, period and sub-steps, found in the compile
+    cache by what it is built from: the serialised model steps of :func:`rk4_step` it composes and this
+    module's source (:func:`ventctl.sim.rk4.compiled_by_key`; a fresh process loads the library without
+    tracing the sensitivities)."""
+    dt, n_sub, sens = float(dt), int(n_sub), bool(sens)
+    head = rk4_step(base, effects, mode, dt, 0, with_flow=mode == "command")
+    sub = rk4_step(base, effects, "command_continuous" if mode == "command_continuous" else "flow", dt / n_sub, 1)
+    key = "\0".join([head.serialize(), sub.serialize(), _module_source(), repr((mode, dt, n_sub, sens))])
+    return compiled_by_key(_unique_name("sens" if sens else "step", base, effects, mode, dt, n_sub), key,
+                           lambda: sample_step(base, effects, mode, dt, n_sub, sens))
+
+
+@functools.lru_cache(maxsize=1)
+def _module_source() -> str:
+    """This module's source: part of the compile-cache key of the steps it composes."""
+    return Path(__file__).read_text()
 
 
 @functools.lru_cache(maxsize=128)

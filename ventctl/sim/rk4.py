@@ -8,7 +8,9 @@ a whole replay. The fit's Jacobian rollout (:mod:`ventctl.identify.nonlinear`) b
 :func:`compiled` turns such a CasADi function into C (CasADi's code generator), compiles it with the
 system C compiler and loads it back (``casadi.external``): the same expression graph, evaluated as
 machine code instead of by CasADi's virtual machine. The libraries are cached on disk, keyed by a hash
-of the generated source, so only the first use of a structure pays for the compiler.
+of the generated source, so only the first use of a structure pays for the compiler
+(:func:`compiled_by_key`: found by a key of what the function is built from, so that a fresh process
+does not even build it).
 """
 
 from __future__ import annotations
@@ -147,14 +149,49 @@ def compiled(fn: ca.Function) -> ca.Function:
     cc = _compiler()
     if os.environ.get(COMPILE_ENV, "1") == "0" or cc is None:
         return fn
+    src = _source(fn)
+    if src is None:
+        return fn
+    key = _key(src, cc)
+    return _load_or_compile(fn, compile_cache_dir() / f"{fn.name()}_{key}.so", src, cc)
+
+
+def compiled_by_key(name: str, key: str, build) -> ca.Function:
+    """:func:`compiled` of the function ``build()`` (named ``name``) found in the cache by ``key`` alone:
+    when its library exists, the function is neither built nor generated (what a fresh process would
+    otherwise spend tracing, differentiating and generating a large graph), else it is built, compiled
+    and stored under ``key``. ``key`` must determine the function: the caller hashes what it is built
+    from (the serialised model step and the code that composes it); the CasADi version, the compiler and
+    its flags are added here.
+    """
+    cc = _compiler()
+    if os.environ.get(COMPILE_ENV, "1") == "0" or cc is None:
+        return build()
+    lib = compile_cache_dir() / f"{name}_{_key(key, cc)}.so"
+    if lib.exists():
+        try:
+            return ca.external(name, str(lib))
+        except RuntimeError:
+            pass
+    fn = build()
+    src = _source(fn)
+    return fn if src is None else _load_or_compile(fn, lib, src, cc)
+
+
+def _source(fn: ca.Function) -> str | None:
+    """CasADi's generated C of ``fn`` (None when larger than ``COMPILE_MAX_SOURCE``)."""
     cg = ca.CodeGenerator(f"{fn.name()}.c")
     cg.add(fn)
     src = cg.dump()
-    if len(src) > COMPILE_MAX_SOURCE:
-        return fn
-    key = hashlib.sha256("\0".join([src, ca.__version__, cc, *COMPILER_FLAGS]).encode()).hexdigest()[:20]
-    folder = compile_cache_dir()
-    lib = folder / f"{fn.name()}_{key}.so"
+    return None if len(src) > COMPILE_MAX_SOURCE else src
+
+
+def _key(text: str, cc: str) -> str:
+    return hashlib.sha256("\0".join([text, ca.__version__, cc, *COMPILER_FLAGS]).encode()).hexdigest()[:20]
+
+
+def _load_or_compile(fn: ca.Function, lib: Path, src: str, cc: str) -> ca.Function:
+    folder = lib.parent
     try:
         if not lib.exists():
             folder.mkdir(parents=True, exist_ok=True)
