@@ -11,7 +11,7 @@ sample period (:func:`ventctl.sim.rk4.compiled`, cached on disk), accumulated ov
 breath (``Function.mapaccum``) and mapped over the breaths (``Function.map``). This is what the
 nonlinear stage of :func:`ventctl.identify.fit.fit` hands to ``scipy.optimize.least_squares``.
 
-**Exact path.** A flow-driven structure whose equations are affine in the state and the held flow
+**Exact path.** A flow-driven structure whose equations are affine in the state and the flow
 (leak, circuit compliance, viscoelastic tissue, sensor delay, ...: checked symbolically,
 :func:`affine_system`) needs no RK4: its forward-sensitivity system is itself affine, so the sample
 step is its zero-order-hold discretisation (:func:`ventctl.sim.exact.zoh`, one matrix exponential per
@@ -146,10 +146,10 @@ def affine_system(base: str, effects: tuple) -> ca.Function | None:
 
     ``p -> (F, G, H, D)`` of ``dz/dt = F z + G u``, ``[P; dP/dθ] = H z + D u``, with
     ``z = [x; vec(S)]`` (column-major), ``S = dx/dθ`` (nx, np + nx), ``θ = (p, x0)``, and
-    ``u = [Q, Qdot, 1]`` (the last column carries the affine terms; a flow slope within the sample, a third
-    input of the batch, ramps the ``Q`` column: :func:`ventctl.sim.exact.zoh` with ``ramp``). For an affine model ``dS/dt =
-    (∂f/∂x) S + [∂f/∂p, 0]`` is affine in ``(z, u)`` too, so the matrices are exact Jacobians of the
-    augmented equations (CasADi), not a linearisation.
+    ``u = [Q, Qdot, 1]`` (the last column carries the affine terms; a flow slope within the sample, a
+    third input of the batch, ramps the ``Q`` column: :func:`ventctl.sim.exact.zoh` with ``ramp``). For
+    an affine model ``dS/dt = (∂f/∂x) S + [∂f/∂p, 0]`` is affine in ``(z, u)`` too, so the matrices are
+    exact Jacobians of the augmented equations (CasADi), not a linearisation.
     """
     eq = equations(base, effects)
     nx, npar = len(eq.state_names), len(eq.param_names)
@@ -185,9 +185,7 @@ def _exact_response(fn, model, dt: float, x0: np.ndarray, inputs: list[np.ndarra
     F, G, H, D = (np.asarray(m, dtype=float) for m in fn(pv))
     nb, nx = x0.shape
     if sens:
-        npar = len(pv)
-        s0 = np.hstack([np.zeros((nx, npar)), np.eye(nx)]).reshape(-1, order="F")
-        z0 = np.hstack([x0, np.broadcast_to(s0, (nb, s0.size))])
+        z0 = _augmented_start(x0, len(pv))
     else:                                       # the state block alone: x does not depend on S
         F, G, H, D, z0 = F[:nx, :nx], G[:nx], H[:1, :nx], D[:1], x0
     u = [inputs[0], inputs[1], np.ones_like(inputs[0])]
@@ -196,6 +194,13 @@ def _exact_response(fn, model, dt: float, x0: np.ndarray, inputs: list[np.ndarra
         D = np.hstack([D, np.zeros((D.shape[0], 1))])    # the pressure at the sample does not see it
     Fd, Gd = zoh(F, G, dt, ramp=(0,) if len(inputs) > 2 else ())
     return lti_response(Fd, Gd, H, D, z0, np.stack(u, axis=-1))
+
+
+def _augmented_start(x0: np.ndarray, npar: int) -> np.ndarray:
+    """``z0 = [x0; vec(S0)]`` of every breath (nb, nx (1 + npar + nx)), ``S0 = [0, I]``."""
+    nb, nx = x0.shape
+    s0 = np.hstack([np.zeros((nx, npar)), np.eye(nx)]).reshape(-1, order="F")
+    return np.hstack([x0, np.broadcast_to(s0, (nb, s0.size))])
 
 
 def _args(x0: np.ndarray, inputs: list[np.ndarray]) -> list[np.ndarray]:
@@ -249,9 +254,7 @@ def simulate_with_jacobian(model, mode: str, dt: float, n_sub: int, x0: np.ndarr
         out = _exact_response(fn, model, dt, x0, inputs, True)
         return out[..., 0], out[..., 1:1 + npar], out[..., 1 + npar:]
     F = rollout(model.base.name, model.effect_names, mode, float(dt), int(n_sub), nb, nt)
-    s0 = np.hstack([np.zeros((nx, npar)), np.eye(nx)]).reshape(-1, order="F")
-    z0 = np.hstack([x0, np.broadcast_to(s0, (nb, s0.size))])
-    _, out = F(*_args(z0, inputs), pv)
+    _, out = F(*_args(_augmented_start(x0, npar), inputs), pv)
     out = np.asarray(out)                          # (1 + npar + nx, nb*nt)
     d = out[1:].T.reshape(nb, nt, npar + nx)
     return out[0].reshape(nb, nt), d[..., :npar], d[..., npar:]
