@@ -157,3 +157,26 @@ def test_cached_step_loads_without_being_built(fresh_compile, monkeypatch):
     # another period is another function: built (and refused here)
     with pytest.raises(AssertionError, match="built again"):
         nonlinear.simulate_with_jacobian(m, "flow", 2 * DT, 2, x0, inputs)
+
+
+def test_fit_runs_blas_on_one_thread_and_restores_it(monkeypatch):
+    """A fit's linear algebra is a few states wide: BLAS runs on FIT_BLAS_THREADS threads inside it
+    (numpy's and scipy's OpenBLAS both), and the caller's setting is back afterwards."""
+    threadpoolctl = pytest.importorskip("threadpoolctl")
+    import ventctl.identify.fit as fitmod
+
+    def blas():
+        return {i["filepath"]: i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"}
+    seen = []
+    orig = fitmod.simulate_with_jacobian
+
+    def spy(*a, **k):
+        seen.append(blas())
+        return orig(*a, **k)
+    monkeypatch.setattr(fitmod, "simulate_with_jacobian", spy)
+    r = synthesize(SynthConfig(R=15, C=25, dt=0.01, rr=20, breaths=3, seed=3, flow_noise=0.002))
+    before = blas()
+    fit("single_compartment+leak", r)
+    assert seen and all(set(d.values()) == {fitmod.FIT_BLAS_THREADS} for d in seen), seen
+    assert len(seen[0]) == len(before) >= 1
+    assert blas() == before

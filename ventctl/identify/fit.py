@@ -44,6 +44,7 @@ cannot determine at all raise :class:`FitError`.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 from dataclasses import dataclass, field
 
@@ -63,6 +64,8 @@ from ventctl.sim.openloop import (R_EXHALE_DEFAULT, batch_breaths, exhalation_co
                                   simulate_flow_driven)
 
 scipy_optimize = lazy_module("scipy.optimize")
+scipy_linalg = lazy_module("scipy.linalg")
+threadpoolctl = lazy_module("threadpoolctl")
 
 #: fewest breaths a fit accepts
 MIN_BREATHS = 2
@@ -86,6 +89,10 @@ CRITERIA = ("offsets", "thesis")
 THESIS_LOSS = "soft_l1"
 #: the soft-L1 loss is quadratic below this fraction of stage 1's MAE (cmH2O) and linear above it
 THESIS_F_SCALE = 0.2
+#: BLAS threads while a fit runs: its matrices are a few states and parameters wide, and numpy's and
+#: scipy's two OpenBLAS copies waking their threads for them cost milliseconds per call (scipy's expm,
+#: 104 calls in the bench diagnosis, took 6 ms each instead of 0.02 ms)
+FIT_BLAS_THREADS = 1
 
 
 @dataclass(frozen=True)
@@ -496,6 +503,27 @@ def _delay(y, J, delay, dt):
 
 
 # ================================================================================ the fit
+@functools.lru_cache(maxsize=1)
+def _blas_controller():
+    """threadpoolctl's controller of the BLAS libraries numpy and scipy loaded (None without it)."""
+    scipy_linalg.expm                       # scipy's own OpenBLAS is loaded before the controller looks
+    try:
+        return threadpoolctl.ThreadpoolController()
+    except ImportError:
+        return None
+
+
+def _few_blas_threads(fn):
+    """Run ``fn`` with BLAS limited to ``FIT_BLAS_THREADS`` threads (threadpoolctl; unlimited without it)."""
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        ctl = _blas_controller()
+        with ctl.limit(limits=FIT_BLAS_THREADS, user_api="blas") if ctl is not None else contextlib.nullcontext():
+            return fn(*args, **kwargs)
+    return wrapper
+
+
+@_few_blas_threads
 def fit(model, replay: Replay, *, mode: str | None = None, free=None, valve=None,
         r_exhale: float = R_EXHALE_DEFAULT, max_nfev: int = MAX_NFEV, start: dict | None = None,
         criterion: str = "offsets") -> FitResult:
