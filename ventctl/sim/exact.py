@@ -1,4 +1,5 @@
-"""Exact sampled-data simulation of a linear (affine) model with its input held over each sample.
+"""Exact sampled-data simulation of a linear (affine) model with its input held over each sample (or
+ramping to the next: a first-order hold, :func:`zoh` with ``ramp``).
 
 :func:`zoh` is the zero-order-hold discretisation (``e^{A dt}`` and ``∫ e^{A s} ds B`` from one matrix
 exponential of the block matrix ``[[A, B], [0, 0]] dt``, the same numbers as
@@ -66,7 +67,7 @@ def lti_response(F: np.ndarray, G: np.ndarray, H: np.ndarray, D: np.ndarray, z0:
     z0 : ndarray (nb, nz)
         Initial state of every row.
     u : ndarray (nb, nt, nu)
-        Inputs, held over each sample.
+        Inputs of each sample (what ``G`` maps: held values, or the slopes of ramped ones).
 
     Returns
     -------
