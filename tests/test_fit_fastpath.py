@@ -61,10 +61,10 @@ def test_sensitivities_equal_ad_of_the_rollout(chain, mode, n_sub):
     m = LungModel.from_chain(chain)
     x0, inputs = batch(m, mode)
     y0, jp0, jx0 = reference_rollout(m, mode, n_sub, x0, inputs)
-    y, jp, jx = nonlinear.simulate_with_jacobian(m, mode, DT, n_sub, x0, inputs)
+    y, jp, jx = nonlinear.simulate_with_jacobian(m, mode, DT, n_sub, x0, inputs, exact=False)
     assert _rel(y, y0) < 1e-12
     assert _rel(jp, jp0) < 1e-9 and _rel(jx, jx0) < 1e-9
-    assert _rel(nonlinear.simulate(m, mode, DT, n_sub, x0, inputs), y0) < 1e-12
+    assert _rel(nonlinear.simulate(m, mode, DT, n_sub, x0, inputs, exact=False), y0) < 1e-12
 
 
 def test_sensitivities_match_finite_differences():
@@ -102,7 +102,7 @@ def test_compiled_fit_equals_the_vm_fit(fresh_compile, monkeypatch):
     relative; the warm run loads the library without compiling again."""
     r = synthesize(SynthConfig(R=15, C=25, dt=0.01, rr=20, breaths=3, seed=3, effects=("rohrer_resistance",),
                                flow_noise=0.002))
-    model = "single_compartment+leak"
+    model = "single_compartment+rohrer_resistance+leak"     # not affine: the compiled RK4 path
     fast = fit(model, r)
     libs = sorted(fresh_compile.glob("*.so"))
     assert libs, "the cold run compiled nothing"
@@ -136,3 +136,47 @@ def test_compiled_function_evaluates_like_the_original(fresh_compile):
     args = [np.array([0.1]), 0.4, 1.0, 2.5, LungModel.from_chain("single_compartment+rohrer_resistance").param_vector()]
     for a, b in zip(f(*args), g(*args)):
         assert np.allclose(np.asarray(a), np.asarray(b), rtol=1e-14, atol=0)
+
+
+def test_cached_step_loads_without_being_built(fresh_compile, monkeypatch):
+    """Once compiled, a step is found by what it is built from: a process that has not built it loads the
+    library without tracing its sensitivities (sample_step is not called) and evaluates the same."""
+    m = LungModel.from_chain("single_compartment+rohrer_resistance+leak")
+    x0, inputs = batch(m, "flow")
+    first = nonlinear.simulate_with_jacobian(m, "flow", DT, 2, x0, inputs)
+    assert len(list(fresh_compile.glob("*.so"))) == 1
+    nonlinear._step.cache_clear()
+    nonlinear.rollout.cache_clear()
+
+    def no_build(*a, **k):
+        raise AssertionError("the step was built again")
+    monkeypatch.setattr(nonlinear, "sample_step", no_build)
+    again = nonlinear.simulate_with_jacobian(m, "flow", DT, 2, x0, inputs)
+    for a, b in zip(first, again):
+        assert np.array_equal(a, b)
+    # another period is another function: built (and refused here)
+    with pytest.raises(AssertionError, match="built again"):
+        nonlinear.simulate_with_jacobian(m, "flow", 2 * DT, 2, x0, inputs)
+
+
+def test_fit_runs_blas_on_one_thread_and_restores_it(monkeypatch):
+    """A fit's linear algebra is a few states wide: BLAS runs on FIT_BLAS_THREADS threads inside it
+    (numpy's and scipy's OpenBLAS both), and the caller's setting is back afterwards."""
+    threadpoolctl = pytest.importorskip("threadpoolctl")
+    import ventctl.identify.fit as fitmod
+
+    def blas():
+        return {i["filepath"]: i["num_threads"] for i in threadpoolctl.threadpool_info() if i["user_api"] == "blas"}
+    seen = []
+    orig = fitmod.simulate_with_jacobian
+
+    def spy(*a, **k):
+        seen.append(blas())
+        return orig(*a, **k)
+    monkeypatch.setattr(fitmod, "simulate_with_jacobian", spy)
+    r = synthesize(SynthConfig(R=15, C=25, dt=0.01, rr=20, breaths=3, seed=3, flow_noise=0.002))
+    before = blas()
+    fit("single_compartment+leak", r)
+    assert seen and all(set(d.values()) == {fitmod.FIT_BLAS_THREADS} for d in seen), seen
+    assert len(seen[0]) == len(before) >= 1
+    assert blas() == before

@@ -17,7 +17,8 @@ Two stages:
    :meth:`Component.guess`. The simulation is the model's own CasADi RK4 over the breath batch, its
    sub-steps chosen from the current parameters at every evaluation (:func:`substeps`); the step's
    forward sensitivities give the exact Jacobian, and the step runs compiled
-   (:mod:`ventctl.identify.nonlinear`).
+   (:mod:`ventctl.identify.nonlinear`). A flow-driven structure that is affine in its state and flow
+   takes the exact path instead (its zero-order-hold discretisation: no sub-steps).
 
 The fit names no effect: it loops over the model's components (:mod:`ventctl.physics.effects`).
 
@@ -43,6 +44,7 @@ cannot determine at all raise :class:`FitError`.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 from dataclasses import dataclass, field
 
@@ -50,7 +52,7 @@ import numpy as np
 
 from ventctl.errors import FitError, ModelError
 from ventctl.identify.linear import linear_fit
-from ventctl.identify.nonlinear import simulate, simulate_with_jacobian
+from ventctl.identify.nonlinear import has_exact_path, simulate, simulate_with_jacobian
 from ventctl.lazy import lazy_module
 from ventctl.metrics import prediction_errors
 from ventctl.physics import effects as fx
@@ -62,6 +64,8 @@ from ventctl.sim.openloop import (R_EXHALE_DEFAULT, batch_breaths, exhalation_co
                                   simulate_flow_driven)
 
 scipy_optimize = lazy_module("scipy.optimize")
+scipy_linalg = lazy_module("scipy.linalg")
+threadpoolctl = lazy_module("threadpoolctl")
 
 #: fewest breaths a fit accepts
 MIN_BREATHS = 2
@@ -91,6 +95,10 @@ CRITERIA = ("offsets", "thesis")
 THESIS_LOSS = "soft_l1"
 #: the soft-L1 loss is quadratic below this fraction of stage 1's MAE (cmH2O) and linear above it
 THESIS_F_SCALE = 0.2
+#: BLAS threads while a fit runs: its matrices are a few states and parameters wide, and numpy's and
+#: scipy's two OpenBLAS copies waking their threads for them cost milliseconds per call (scipy's expm,
+#: 104 calls in the bench diagnosis, took 6 ms each instead of 0.02 ms)
+FIT_BLAS_THREADS = 1
 
 
 @dataclass(frozen=True)
@@ -417,6 +425,7 @@ class _Problem:
         # the parameter of the component that delays the measured pressure (shifted, not simulated)
         self.delay = next((n for c in _components(model) if c.output_delay is not fx.Component.output_delay
                            for n in c.param_names), None)
+        self.exact = has_exact_path(model, self.sim_mode)
         names = list(model.params)
         self.cols = [names.index(n) for n in free if n != self.delay]
         self.scale = np.array([self.info[n].scale for n in free if n != self.delay])
@@ -441,8 +450,9 @@ class _Problem:
             return self._out
         m = self.model_at(theta)
         x0 = self._x0(m)
-        n_sub = substeps(m, self.dt, self.g_sub)    # from the current parameters, at every evaluation
-        if not jac and not self.offsets:
+        # from the current parameters, at every evaluation (the exact path has no sub-steps)
+        n_sub = 1 if self.exact else substeps(m, self.dt, self.g_sub)
+        if not jac:
             y = simulate(m, self.sim_mode, self.dt, n_sub, x0, self.inputs)
             y = _shift(y, m.delay, self.dt)
             r = y - self.meas
@@ -497,7 +507,11 @@ class _Problem:
         return int((s > START_RANK_TOL * s[:, :1]).sum())
 
     def fun(self, theta):
-        return self.evaluate(theta, jac=False)[1]
+        # the RK4 path evaluates the residual with its sensitivities: least_squares asks for the Jacobian
+        # next wherever it accepts the step, and the rollout with sensitivities costs less than a second
+        # rollout (the same pressure, bit for bit); the exact path's plain response is the cheaper one,
+        # unless the breath starts are estimated (they need the initial-state sensitivities)
+        return self.evaluate(theta, jac=not self.exact or self.offsets)[1]
 
     def jac(self, theta):
         return self.evaluate(theta)[2]
@@ -517,6 +531,27 @@ def _delay(y, J, delay, dt):
 
 
 # ================================================================================ the fit
+@functools.lru_cache(maxsize=1)
+def _blas_controller():
+    """threadpoolctl's controller of the BLAS libraries numpy and scipy loaded (None without it)."""
+    scipy_linalg.expm                       # scipy's own OpenBLAS is loaded before the controller looks
+    try:
+        return threadpoolctl.ThreadpoolController()
+    except ImportError:
+        return None
+
+
+def _few_blas_threads(fn):
+    """Run ``fn`` with BLAS limited to ``FIT_BLAS_THREADS`` threads (threadpoolctl; unlimited without it)."""
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        ctl = _blas_controller()
+        with ctl.limit(limits=FIT_BLAS_THREADS, user_api="blas") if ctl is not None else contextlib.nullcontext():
+            return fn(*args, **kwargs)
+    return wrapper
+
+
+@_few_blas_threads
 def fit(model, replay: Replay, *, mode: str | None = None, free=None, valve=None,
         r_exhale: float = R_EXHALE_DEFAULT, max_nfev: int = MAX_NFEV, start: dict | None = None,
         criterion: str = "offsets") -> FitResult:

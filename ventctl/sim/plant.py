@@ -3,7 +3,8 @@
 :class:`SampledPlant` is the one simulator of ventctl's plant, used by the closed loop
 (:mod:`ventctl.sim.closed_loop`) and the open-loop replay (:mod:`ventctl.sim.openloop`). Two backends:
 
-- ``"exact"`` (linear lungs): the lung discretised exactly (``control.c2d``, zoh) for the flow held
+- ``"exact"`` (linear lungs): the lung discretised exactly (:func:`ventctl.sim.exact.zoh`, what
+  ``control.c2d`` computes with method zoh) for the flow held
   over the sample; the exhale path's algebraic loop solved in closed form, any conductance per loop.
 - ``"rk4"`` (every other lung: Rohrer, nonlinear elastance, inertance without circuit compliance,
   a circuit compliance emptying within a sample): the model's CasADi equations
@@ -32,6 +33,7 @@ from __future__ import annotations
 import numpy as np
 
 from ventctl.errors import ModelError
+from ventctl.sim.exact import zoh
 from ventctl.sim.actuator import PEEP_DEFAULT_CMH2O, R_EXHALE_DEFAULT, ValveAndLimb
 from ventctl.sim.rk4 import MAP_THREADS, rk4_step, rollout
 from ventctl.lazy import lazy_module
@@ -43,21 +45,6 @@ control = lazy_module("control")
 HELD_MIN_TAU_SAMPLES = 2.0
 #: backends of :class:`SampledPlant`
 BACKENDS = ("auto", "exact", "rk4")
-
-
-def ramp_input_matrix(A: np.ndarray, B: np.ndarray, dt: float) -> np.ndarray:
-    """``Bs = ∫₀^dt e^{A(dt - t)} B t dt``: what a unit flow slope within a sample adds to the exact step
-    ``x⁺ = Ad x + Bd Q_k + Bs Qs_k`` of ``dx/dt = A x + B Q(t)``, ``Q(t) = Q_k + Qs_k t``.
-
-    Van Loan's block exponential: ``expm([[A, B, 0], [0, 0, 1], [0, 0, 0]] dt)`` holds ``Bs`` in its
-    last column (the first-order-hold term of ``scipy.signal.cont2discrete``'s ``foh``, kept separate
-    so the state stays the lung's)."""
-    from scipy.linalg import expm
-
-    n = A.shape[0]
-    M = np.zeros((n + 2, n + 2))
-    M[:n, :n], M[:n, n], M[n, n + 1] = A, B, 1.0
-    return expm(M * dt)[:n, n + 1]
 
 
 def _fastest_exhale_mode(lung, g: float) -> float:
@@ -218,10 +205,10 @@ class SampledPlant:
         self._D, self._Dq = float(D[0, 0]), float(Dq[0, 0])
         self._p_open0 = float(lung.P0) - self._D * self._qr   # pressure at zero flow, less C dx
         if self.exhalation == "held":
-            sysd = control.c2d(control.ss(A, B, C, D), self.dt, method="zoh")
-            self._Ad, self._Bd = np.asarray(sysd.A), np.asarray(sysd.B)[:, 0]
-        if self.flow_driven:
-            self._Bs = ramp_input_matrix(np.asarray(A, dtype=float), np.asarray(B, dtype=float)[:, 0], self.dt)
+            Ad, Bd = zoh(A, B, self.dt, ramp=(0,) if self.flow_driven else ())
+            self._Ad, self._Bd = Ad, Bd[:, 0]
+            if self.flow_driven:   # what a unit flow slope within the sample adds (first-order hold)
+                self._Bs = Bd[:, 1]
         self._C = np.asarray(C)[0]
         self.scalar = self._xr.size == 1
         if self.scalar:
