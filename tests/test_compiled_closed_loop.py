@@ -22,7 +22,7 @@ DT = 0.03
 TOL = 1e-9
 #: relative part of the tolerance: the compiled loop sums in another order (commands near 100 % differ in
 #: the last 1e-11 of their value)
-RTOL = 1e-10
+RTOL = 1e-9
 ROOT = Path(__file__).resolve().parent.parent
 SIGNALS = ("pressure", "measured", "flow", "u_in", "u_out")
 

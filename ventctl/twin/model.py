@@ -214,10 +214,12 @@ def identify_lung(replay: Replay, lung_breaths: int = LUNG_BREATHS_DEFAULT) -> L
     # identified in the convention of the closed loop that will run it: the twin's simulator holds the
     # actuator's flow over each sample, so its lung is the discrete-time model of a held flow (a
     # sensor's linear-in-time flow would give the continuous-time lung, whose circuit node the held
-    # simulation then drives with flow steps it never sees in the recording)
+    # simulation then drives with flow steps it never sees in the recording); and it is judged on a
+    # free run, so it is identified by the free-run (thesis) criterion, every breath from its first
+    # measured sample
     part = head(replay, lung_breaths)
     part = part.with_(meta=replace(part.meta, extra={**part.meta.extra, FLOW_SAMPLING_KEY: "held"}))
-    d = diagnose("single_compartment", part)
+    d = diagnose("single_compartment", part, criterion="thesis")
     pip, peep = replay_settings(replay)
     q_end = end_expiratory_flow(part)
     res, notes = d.baseline, [d.summary()]
