@@ -36,7 +36,7 @@ import numpy as np
 
 from bench import diagnose_peers
 from bench.common import Result, peak_memory_mb, timed
-from ventctl.identify.diagnose import diagnose, same_answer
+from ventctl.identify.diagnose import chain_effects, diagnose, diagnose_chain, same_answer
 from ventctl.identify.fit import fit
 from ventctl.physics.lung import SingleCompartment
 from ventctl.sim.openloop import batch_breaths, flow_driven_batch, simulate_flow_driven
@@ -177,20 +177,35 @@ def suite_accuracy(peers: list[str], quick: bool) -> dict:
         for n in ["ventctl", *peers]:
             t0 = time.perf_counter()
             try:
-                found = (diagnose("single_compartment", replay).recommended if n == "ventctl"
-                         else diagnose_peers.recommend(n, replay)["recommended"])
+                if n == "ventctl":
+                    ch = diagnose_chain("single_compartment", replay)
+                    found, chain = ch[0].recommended, chain_effects(ch)
+                else:
+                    ans = diagnose_peers.recommend(n, replay)
+                    found, chain = ans["recommended"], ans["chain"]
             except Exception as e:  # a failure is a wrong answer, with its reason
-                found = f"error: {e}"
+                found, chain = f"error: {e}", None
             right = found == "none" if c.kind == "null" else any(same_answer(found, e) for e in c.effects)
-            row[n] = {"recommended": found, "right": right, "s": time.perf_counter() - t0}
+            chain_right = chain is not None and len(chain) == len(c.effects) and all(
+                any(same_answer(f, e) for f in chain) for e in c.effects)
+            row[n] = {"recommended": found, "right": right, "chain": chain, "chain_right": chain_right,
+                      "s": time.perf_counter() - t0}
         rows.append(row)
     out = {}
     for n in ["ventctl", *peers]:
         out[n] = {"right_pct": 100.0 * sum(r[n]["right"] for r in rows) / len(rows),
+                  "chain_pct": 100.0 * sum(r[n]["chain_right"] for r in rows) / len(rows),
                   "median_s": statistics.median(r[n]["s"] for r in rows), "total_s": sum(r[n]["s"] for r in rows)}
     out["rows"] = rows
     out["cases"] = len(rows)
     return out
+
+
+def _share_ratio(v: float, b: float) -> float:
+    """ventctl's share over the peer's (> 1: ventctl ahead; a peer with none right: inf, or 1 when neither)."""
+    if b > 0:
+        return v / b
+    return float("inf") if v > 0 else 1.0
 
 
 def diagnosis_results(quick: bool) -> list[Result]:
@@ -234,11 +249,18 @@ def diagnosis_results(quick: bool) -> list[Result]:
             extra={"ventctl": v, "peer": b, "peer_peak_mem_mb": mem.get(p), "load_average": load, **skip}))
         v, b = suite["ventctl"], suite.get(p)
         out.append(Result(
+            f"diagnose --chain: ends on exactly the true effects on the reference suite ({suite['cases']} cases) "
+            f"vs {p}", v["chain_pct"], "% of cases", target="ahead of the peer",
+            met=None if quick or b is None else bool(v["chain_pct"] > b["chain_pct"]),
+            baseline=None if b is None else b["chain_pct"], baseline_name=f"{p}: selected effects (same gate)",
+            ratio=None if b is None else _share_ratio(v["chain_pct"], b["chain_pct"]),
+            extra={"ventctl_median_s_per_case": v["median_s"], "load_average": load, **skip}))
+        out.append(Result(
             f"diagnose: right first recommendation on the reference suite ({suite['cases']} cases) vs {p}",
             v["right_pct"], "% of cases", target="ahead of the peer",
             met=None if quick or b is None else bool(v["right_pct"] > b["right_pct"]),
             baseline=None if b is None else b["right_pct"], baseline_name=f"{p}: right first recommendation",
-            ratio=None if b is None or b["right_pct"] == 0 else v["right_pct"] / b["right_pct"],
+            ratio=None if b is None else _share_ratio(v["right_pct"], b["right_pct"]),
             extra={"ventctl_median_s_per_case": v["median_s"], "peer_median_s_per_case": None if b is None else b["median_s"],
                    "load_average": load, **skip,
                    **({"rows": suite["rows"]} if p == next(iter(diagnose_peers.PEERS)) else {})}))

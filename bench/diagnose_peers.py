@@ -171,21 +171,40 @@ def order_frols(r: np.ndarray, T: np.ndarray) -> list[tuple[int, float]]:
 ORDER = {"pysindy": order_stlsq, "sysidentpy": order_frols}
 
 
+#: most effects a peer's chain selects (as ventctl's ``diagnose_chain``)
+MAX_CHAIN = 3
+
+
 def recommend(peer: str, replay, base: str = "single_compartment") -> dict:
-    """The peer's answer on ``replay``: ``{"recommended": effect or "none", "improvement", "term"}``."""
+    """The peer's answer on ``replay``: ``{"recommended": effect or "none", "improvement", "term",
+    "chain"}``. ``chain``: the effects the peer selects, in its term order, each kept when adding its
+    terms lowers the MAE by the same gate (``MIN_IMPROVEMENT``) against the effects already kept (at
+    most ``MAX_CHAIN``), the sparse-regression counterpart of ``ventctl diagnose --chain``."""
     lib = library(replay, base)
     r, T = _project(lib)
     base_mae = float(np.mean(np.abs(r)))
+
+    def mae_with(effects):
+        sel = [k for k, o in enumerate(lib.owners) if set(o.values()) & set(effects)]
+        res = r - T[:, sel] @ np.linalg.lstsq(T[:, sel], r, rcond=None)[0] if sel else r
+        return float(np.mean(np.abs(res)))
+    first, chain, current = None, [], base_mae
     for j, c in ORDER[peer](r, T):
         effect = lib.owners[j].get(int(np.sign(c)))
-        if effect is None:
+        if effect is None or effect in chain:
             continue
-        sel = [k for k, o in enumerate(lib.owners) if effect in o.values()]
-        res = r - T[:, sel] @ np.linalg.lstsq(T[:, sel], r, rcond=None)[0]
-        improvement = 1.0 - float(np.mean(np.abs(res))) / base_mae if base_mae > 0 else 0.0
-        return {"recommended": effect if improvement >= MIN_IMPROVEMENT else "none",
-                "improvement": improvement, "term": lib.names[j]}
-    return {"recommended": "none", "improvement": 0.0, "term": ""}
+        m = mae_with(chain + [effect])
+        improvement = 1.0 - m / current if current > 0 else 0.0
+        if first is None:
+            first = {"recommended": effect if improvement >= MIN_IMPROVEMENT else "none",
+                     "improvement": improvement, "term": lib.names[j]}
+        if improvement >= MIN_IMPROVEMENT:
+            chain.append(effect)
+            current = m
+            if len(chain) == MAX_CHAIN:
+                break
+    out = first or {"recommended": "none", "improvement": 0.0, "term": ""}
+    return {**out, "chain": chain if out["recommended"] != "none" else []}
 
 
 def main(argv=None) -> int:
