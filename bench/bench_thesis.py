@@ -22,7 +22,7 @@ import numpy as np
 from bench.bench_identify import GRID_C, GRID_R
 from bench.common import Result
 from ventctl.datapaths import BUNDLED_REAL, respiraworks_dir
-from ventctl.identify.diagnose import diagnose
+from ventctl.identify.diagnose import diagnose, fit_nested
 from ventctl.identify.fit import fit, thesis_mae
 from ventctl.io import read_replays
 from ventctl.io.describe import flow_derived
@@ -74,7 +74,7 @@ def one(replay, quick: bool) -> dict:
     if not quick:
         rec = diagnose("single_compartment", replay).recommended
         chain = "single_compartment" if rec == "none" else f"single_compartment+{rec}"
-        ch = sc if rec == "none" else fit(chain, replay, criterion="thesis")
+        ch = sc if rec == "none" else fit_nested("single_compartment", rec, replay, sc, criterion="thesis")
         out.update(chain=chain, chain_mae=ch.mae_thesis, chain_over_grid=ch.mae_thesis / g_mae,
                    chain_params={k: float(v) for k, v in ch.params.items()})
     return out

@@ -389,17 +389,24 @@ def combine_replays(replays) -> Replay:
     return first.with_(**changes)
 
 
+def fit_nested(model, effect: str, replay: Replay, baseline: FitResult, **fit_kw) -> FitResult:
+    """Fit ``model + effect`` (model first, data second, as :func:`~ventctl.identify.fit.fit`); a nested
+    model cannot be worse than its base, so a nonlinear fit that ends above ``baseline`` (the fit of
+    ``model``, same criterion) is restarted from the base at the effect's near-vanishing point and the
+    better of the two is returned."""
+    model = as_model(model)
+    res = fit(model + effect, replay, mode=baseline.mode, **fit_kw)
+    if res.stage == "nonlinear" and res.mae > baseline.mae:
+        res2 = fit(model + effect, replay, mode=baseline.mode, start=_restart(model, effect, baseline), **fit_kw)
+        res = res2 if res2.mae < res.mae else res
+    return res
+
+
 def _fit_candidates(model, replay, baseline, names, progress, fit_kw) -> dict:
     fits: dict[str, FitResult | str] = {}
     for name in names:
         try:
-            res = fit(model + name, replay, mode=baseline.mode, **fit_kw)
-            if res.stage == "nonlinear" and res.mae > baseline.mae:
-                # a nested model cannot be worse than its base: restart from the base at the effect's
-                # vanishing limit
-                res2 = fit(model + name, replay, mode=baseline.mode, start=_restart(model, name, baseline), **fit_kw)
-                res = res2 if res2.mae < res.mae else res
-            fits[name] = res
+            fits[name] = fit_nested(model, name, replay, baseline, **fit_kw)
         except VentctlError as e:
             fits[name] = str(e)
         if progress is not None:
@@ -637,6 +644,6 @@ def same_answer(found: str, truth: str) -> bool:
     return found in _equivalents(truth) or truth in _equivalents(found)
 
 
-__all__ = ["diagnose", "decide", "diagnose_chain", "chain_effects", "combine_replays", "adopt", "Diagnosis",
+__all__ = ["diagnose", "decide", "diagnose_chain", "fit_nested", "chain_effects", "combine_replays", "adopt", "Diagnosis",
            "Candidate", "Ambiguity", "Adoption", "candidate_effects", "signatures", "effective_samples",
            "delta_bic", "same_answer", "FitError"]
