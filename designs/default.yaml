@@ -2,30 +2,26 @@
 # The lung is identified from a REAL recording bundled with ventctl: RespiraWorks ventilator on an
 # IngMar QuickLung, CoVent test 4 (labelled R20 / C20, PIP 35 / PEEP 10 cmH2O, dt 0.01 s, flow
 # measured; data/respiraworks/, Apache-2.0, source and commit in data/respiraworks/NOTICE). On it
-# `ventctl diagnose` recommends the orifice resistor rohrer_resistance (MAE 0.710 -> 0.662 cmH2O, noise
-# floor 0.227 cmH2O); with it added it recommends a 4.9 ms sensor_delay (MAE 0.663 -> 0.524 cmH2O), after
-# which no further effect earns its parameters. The model here is single_compartment + rohrer_resistance
-# (C 20.1 mL/cmH2O, K1 11.7 cmH2O/(L/s), K2 3.75 cmH2O/(L/s)^2) because adding the delay fails two of the
-# requirements below (tests/test_main_job_real.py, strict xfail): the lung refitted with it (K1 9.81,
-# K2 7.09) overshoots 15.1 % at PIP 35 with this PI (its loop at u_in 50 %, where that rise runs: PM
-# 28 deg, Ms 6.2; the delay itself lowers it: 9.2 -> 6.3 % on the lung above), and the open-loop
-# MAE on UFlow test 7 rises to 5.29 cmH2O (its refitted 12.3 ms delay). The delay's linearisation is
-# exact on the sample grid (a 4.9 ms delay is 0.16 of the 30 ms sample): PM 65.9 / 60.1 / 45.2 deg.
+# `ventctl diagnose` recommends a circuit compliance (Ct 0.44 mL/cmH2O; MAE 0.710 -> 0.619 cmH2O, noise
+# floor 0.199 cmH2O), then the orifice resistor rohrer_resistance (0.496 cmH2O), with the measured flow
+# joined linearly between samples. The model here is single_compartment + rohrer_resistance (C 20.1
+# mL/cmH2O, K1 11.4 cmH2O/(L/s), K2 3.75 cmH2O/(L/s)^2): with the circuit node this PI's loop is unstable
+# at u_in 40 / 45 % and the closed loop overshoots 137 % (tests/test_main_job_real.py, strict xfail).
+# (Held, the chain was rohrer_resistance then a 4.9 ms sensor delay, which failed PIP-35 overshoot and
+# UFlow test 7's open-loop MAE; its linearisation is exact on the sample grid.)
 # The PI runs behind the valve's inverse. The open-loop test runs on the two flow-carrying real bundled
 # recordings and, in a separately labelled table, on the nine SYNTHETIC replays of data/synthetic/ (ventctl synth
 # output with two planted effects; the design's one-effect model does not recover the planted
 # circuit compliance there).
 #
 # Controller (re-tuned on this real lung; issue 15's clinical targets): a PI behind the valve's
-# inverse, kp 1.2 %/cmH2O, ki 30 %/(cmH2O s), set-point weight b = 0.5 on the proportional term (less
-# kick at the step, same integral action). Chosen from a kp x ki x b scan on the identified lung
-# (closed loop through the design factory, PIP 15 / 25 / 35 cmH2O): the fastest PI with overshoot
-# <= 10 %, 10-90 % rise <= 0.15 s, plateau error within +-1 cmH2O and PM >= 45 deg at every operating
-# point. Its loop: PM 72.3 / 70.9 / 64.1 deg, GM 5.2 / 3.7 / 2.1 dB at u_in 35 / 40 / 45 % (the gain
-# margin sits at the Nyquist frequency, where the proportional path on the resistive feed-through, kp
-# R_eff, meets -180 deg; R_eff grows with the flow, K1 + 2 K2 Q). Neighbours show the margin of that
-# choice: b = 1 gives 12.8 % overshoot; ki 35 gives 18.5 %; kp 1.5 overshoots 22 % at PIP 35 (noise-free):
-# its sampled loop is unstable at u_in 45 % (GM < 1), the closed-loop requirements and the margins agree.
+# inverse, kp 1.32 %/cmH2O, ki 33 %/(cmH2O s), set-point weight b = 0.6 on the proportional term (less
+# kick at the step, same integral action). Re-tuned when the measured flow came to be joined linearly
+# between samples: the identified K1 fell from 11.7 to 11.4 cmH2O/(L/s) and the previous PI (kp 1.2,
+# ki 30, b 0.5) overshot 10.03 % at PIP 15, none of its nine neighbours below 10.08 %. Chosen from a
+# kp x ki x b scan around it (ventctl.feasibility.pi_frontier with kp, ki x 0.6-1.6 and b 0.3-1, PIP
+# 15 / 25 / 35 cmH2O): overshoot 9.81 %, 10-90 % rise 0.075 s, plateau 0.52 cmH2O above target,
+# lowest PM 57.1 deg (ventctl evaluate); the scan's batch put it at 8.94 %.
 # The requirements are issue 15's clinical targets (ISO 80601-2-12 allows +-(2 + 4 % of the set
 # value) on pressure; these are tighter). The open-loop limit is set for REAL data (the earlier 0.5
 # cmH2O was for synthetic replays): each breath is replayed from its first sample (free run), the
@@ -50,8 +46,8 @@ operating_points: [35, 40, 45]
 target: {peep: 5, pip: [15, 25, 35], ti: 1.0, rr: 20, breaths: 2}
 controller:
   type: pid
-  gains: {kp: 1.2, ki: 30.0}
-  setpoint_weight: 0.5
+  gains: {kp: 1.32, ki: 33.0}
+  setpoint_weight: 0.6
   feedforward: true
 data: [bundled/respiraworks/2020-06-21-RunForRecord2-AIR/, bundled/respiraworks/2020-07-31-UFlow-Performance/, bundled/synthetic/]
 requirements:

@@ -60,8 +60,12 @@ def test_the_default_design_with_the_diagnosed_sensor_delay_has_a_stable_sampled
         assert m.stable, op.u_in
         assert complex(op.loop()(-1.0)) == pytest.approx((1 - 2 * f) * complex(op0.loop()(-1.0)), rel=1e-6)
         if m0.stable:
-            lag = np.degrees(m.crossover_rad_s * delay)
-            assert 0.5 * lag < m0.phase_margin_deg - m.phase_margin_deg < 1.5 * lag, op.u_in
+            # the delay costs phase margin, at most about the delay line's own phase at the crossover
+            # (linear interpolation between samples; its gain below 1 also lowers the crossover, so the
+            # margin can fall by less than the lag)
+            w = m.crossover_rad_s * d.spec.dt
+            lag = -np.degrees(np.angle((1 - f) + f * np.exp(-1j * w)))
+            assert 0.0 < m0.phase_margin_deg - m.phase_margin_deg < 1.5 * lag, op.u_in
     assert simulate(d).stable.all()
 
 

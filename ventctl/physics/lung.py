@@ -432,6 +432,10 @@ class LungModel:
         """
         p, Q = np.broadcast_arrays(np.asarray(p, dtype=float), np.asarray(Q, dtype=float))
         q_aw = Q - self.rest_flow(p)
+        if "P_c" in self.state_names:
+            # with a circuit compliance the sensor reads the circuit node, which does not jump with the
+            # flow: a breath that starts from rest has not yet pushed flow through the airway
+            q_aw = np.zeros_like(q_aw)
         kk, k2 = (float(v) for v in self.equations.resistance(self.param_vector()))
         x = np.array(self.state_at_pressure(p - kk * q_aw - k2 * q_aw * np.abs(q_aw)), dtype=float)
         names = self.state_names
