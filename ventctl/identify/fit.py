@@ -478,7 +478,7 @@ class _Problem:
             J = _shift(J, m.delay, self.dt)
         r = y - self.meas
         if self.offsets:
-            basis = self._start_basis(jx)
+            basis = self._start_basis(_shift(jx, m.delay, self.dt))   # the start's responses, delayed alike
             r, J = self._project(r, basis), self._project(J, basis)
             self._basis = basis
         self._key, self._out = key, (y, r[self.valid], J[self.valid])
