@@ -216,3 +216,14 @@ def test_mismatched_plant_is_what_it_says():
     p = mismatched_plant(20.0, 20.0, {})
     assert p.R == pytest.approx(26.0) and p.C == pytest.approx(16.0) and p.has("leak")
     assert not mismatched_plant(20.0, 20.0, None).has("leak")
+
+
+def test_a_lung_with_a_sensor_delay_is_refused_with_a_clear_error():
+    """The MPC's prediction model and observer share the lung's states and have none for a delay: a
+    delayed lung is refused by name, with what would be valid (it crashed with a shape error)."""
+    from ventctl.errors import ControllerError
+    from ventctl.physics.lung import LungModel
+
+    lung = LungModel.from_chain("single_compartment+sensor_delay", {"R": 20.0, "C": 20.0, "P0": 5.0, "delay": 0.005})
+    with pytest.raises(ControllerError, match="sensor delay of 5 ms.*pid"):
+        PressureMPC(lung, 0.03)

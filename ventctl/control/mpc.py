@@ -567,6 +567,13 @@ class PressureMPC:
                  observer: ObserverTuning = ObserverTuning(), fallback=None, solve_budget: float | None = None,
                  terminal: str = "dare", osqp_settings: dict | None = None,
                  flow_bounds: tuple[float, float] | None = None, fast_path: bool = True):
+        delay = float(getattr(lung, "delay", 0.0) or 0.0)
+        if delay > 0.0:
+            # the prediction model and the observer share the lung's states; a delay's states (exact on
+            # the sample grid) are not in the observer yet
+            raise ControllerError(f"controller mpc: the lung model {lung.name} has a sensor delay of "
+                                  f"{1e3 * delay:.3g} ms, which the MPC's prediction model does not represent; "
+                                  f"use a pid or scheduled_pid controller, or a lung without sensor_delay")
         self.lung = lung
         self.fast_path = bool(fast_path)
         self.dt = float(dt)
