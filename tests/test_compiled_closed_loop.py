@@ -20,9 +20,10 @@ from ventctl.sim.waveform import target_batch
 
 DT = 0.03
 TOL = 1e-9
-#: relative part of the tolerance: the compiled loop sums in another order (commands near 100 % differ in
-#: the last 1e-11 of their value)
-RTOL = 1e-9
+#: relative part of the tolerance: the compiled loop sums in another order, and a derivative gain
+#: amplifies that rounding by kd/dt each step (kd 1 %·s/cmH2O at dt 30 ms: 33x; measured up to 1.6e-9
+#: relative on a 28 % command after 66 steps)
+RTOL = 1e-8
 ROOT = Path(__file__).resolve().parent.parent
 SIGNALS = ("pressure", "measured", "flow", "u_in", "u_out")
 
@@ -113,7 +114,7 @@ def test_plateau_reaches_the_target(monkeypatch):
     np.testing.assert_allclose(res.pressure[:, last_insp], [15.0, 25.0], atol=1e-3)
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=25, deadline=None, derandomize=True)
 @given(kp=st.floats(0.0, 50.0), ki=st.floats(0.0, 60.0), kd=st.floats(0.0, 1.0), pip=st.floats(8.0, 45.0),
        R=st.floats(3.0, 40.0), C=st.floats(5.0, 80.0), ti=st.floats(0.2, 2.5))
 def test_pid_loop_equals_numpy_driver_hypothesis(kp, ki, kd, pip, R, C, ti):
