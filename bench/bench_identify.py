@@ -36,7 +36,7 @@ import numpy as np
 
 from bench import diagnose_peers
 from bench.common import Result, peak_memory_mb, timed
-from ventctl.identify.diagnose import chain_effects, diagnose, diagnose_chain, same_answer
+from ventctl.identify.diagnose import chain_effects, diagnose, diagnose_chain
 from ventctl.identify.fit import fit
 from ventctl.physics.lung import SingleCompartment
 from ventctl.sim.openloop import batch_breaths, flow_driven_batch, simulate_flow_driven
@@ -185,10 +185,8 @@ def suite_accuracy(peers: list[str], quick: bool) -> dict:
                     found, chain = ans["recommended"], ans["chain"]
             except Exception as e:  # a failure is a wrong answer, with its reason
                 found, chain = f"error: {e}", None
-            right = found == "none" if c.kind == "null" else any(same_answer(found, e) for e in c.effects)
-            chain_right = chain is not None and len(chain) == len(c.effects) and all(
-                any(same_answer(f, e) for f in chain) for e in c.effects)
-            row[n] = {"recommended": found, "right": right, "chain": chain, "chain_right": chain_right,
+            row[n] = {"recommended": found, "right": c.first_right(found), "chain": chain,
+                      "chain_right": c.chain_right(chain),
                       "s": time.perf_counter() - t0}
         rows.append(row)
     out = {}

@@ -308,6 +308,16 @@ def delta_bic(res: FitResult, baseline: FitResult, n_eff: float) -> float:
     return float(n_eff * np.log(max(rss, 1e-300) / max(rss0, 1e-300)) + dk * np.log(n_eff))
 
 
+def _evidence(res: FitResult, ref: FitResult, bidx: np.ndarray) -> tuple[float, float, float, float]:
+    """``(improvement, n_eff, ΔBIC, breath share)`` of ``res`` against ``ref`` on the same samples: the MAE
+    gain, the effective samples of ``res``'s residual, the ΔBIC on them, the share of breaths it lowers."""
+    improvement = 1.0 - res.mae / ref.mae if ref.mae > 0 else 0.0
+    n_eff = effective_samples(res.residual, bidx)
+    ref_breath = np.asarray(ref.breath_mae)
+    share = float(np.mean(np.asarray(res.breath_mae) < ref_breath)) if len(ref_breath) else 0.0
+    return improvement, n_eff, delta_bic(res, ref, n_eff), share
+
+
 def _breath_data(replay: Replay) -> fx.FitData:
     """:func:`fit_data` plus the breath scale the leak rules need (inspiratory pressure, volume, time)."""
     q = flow_signal(replay)
@@ -453,17 +463,13 @@ def decide(replay: Replay, baseline: FitResult, fits: dict) -> Diagnosis:
                 [noise_floor(f.residual, bidx) for f in fits.values() if isinstance(f, FitResult)])
     above_floor = baseline.mae > FLOOR_MARGIN * floor
     data = _breath_data(replay)
-    base_breath = np.asarray(baseline.breath_mae)
     cands = []
     for name, res in fits.items():
         if isinstance(res, str):
             cands.append(Candidate(name, None, float("nan"), float("nan"), float("nan"), sig.get(name, 0.0),
                                    False, False, [res], fx.EFFECTS[name].meaning, error=res))
             continue
-        improvement = 1.0 - res.mae / baseline.mae if baseline.mae > 0 else 0.0
-        n_eff = effective_samples(res.residual, bidx)
-        dbic = delta_bic(res, baseline, n_eff)
-        share = float(np.mean(np.asarray(res.breath_mae) < base_breath)) if len(base_breath) else 0.0
+        improvement, n_eff, dbic, share = _evidence(res, baseline, bidx)
         s = sig.get(name, 0.0)
         reasons = _plausibility(name, res, data, n_eff)
         strong = dbic < -STRONG_BIC and s > STRONG_SIGNATURE
@@ -583,9 +589,7 @@ def _beats(res: FitResult, ref: FitResult, bidx: np.ndarray) -> bool:
     ``-BIC_MARGIN`` on the effective samples, the MAE lower by ``MIN_IMPROVEMENT`` and on at least
     ``BREATH_SHARE`` of the breaths. A chain that only ends on more parameters, or on an effect the data
     cannot tell from the recommendation's, does not replace it."""
-    dbic = delta_bic(res, ref, effective_samples(res.residual, bidx))
-    share = float(np.mean(np.asarray(res.breath_mae) < np.asarray(ref.breath_mae))) if len(ref.breath_mae) else 0.0
-    improvement = 1.0 - res.mae / ref.mae if ref.mae > 0 else 0.0
+    improvement, _, dbic, share = _evidence(res, ref, bidx)
     return dbic < -BIC_MARGIN and improvement >= MIN_IMPROVEMENT and share >= BREATH_SHARE
 
 

@@ -32,6 +32,7 @@ import numpy as np
 
 from ventctl.errors import ModelError
 from ventctl.lazy import lazy_module
+from ventctl.replay import FLOW_SAMPLINGS
 from ventctl.physics import effects as fx
 from ventctl.sim.delay import delay_split
 from ventctl.units import compliance_to_internal
@@ -580,8 +581,8 @@ def flow_slope(q, dt: float, sampling: str = "held", axis: int = -1) -> np.ndarr
     the flow constant over the period (the zero-order hold of ventctl's synthetic data).
     """
     q = np.asarray(q, dtype=float)
-    if sampling not in ("linear", "held"):
-        raise ValueError(f"sampling must be 'linear' or 'held', not {sampling!r}")
+    if sampling not in FLOW_SAMPLINGS:
+        raise ValueError(f"sampling must be one of {', '.join(FLOW_SAMPLINGS)}, not {sampling!r}")
     if sampling == "held" or q.shape[axis] < 2:
         return np.zeros_like(q)
     d = np.diff(q, axis=axis) / dt

@@ -33,7 +33,7 @@ from __future__ import annotations
 import numpy as np
 
 from ventctl.errors import ModelError
-from ventctl.sim.exact import zoh
+from ventctl.sim.exact import lti_response, zoh
 from ventctl.sim.actuator import PEEP_DEFAULT_CMH2O, R_EXHALE_DEFAULT, ValveAndLimb
 from ventctl.sim.rk4 import MAP_THREADS, rk4_step, rollout
 from ventctl.lazy import lazy_module
@@ -319,7 +319,8 @@ class SampledPlant:
         sample; ``x0`` states in the backend layout. A flow-driven plant also takes ``q_slope`` (L/s²,
         :func:`ventctl.physics.lung.flow_slope`; default 0, the flow held): the flow within each sample
         ``Q_k + q_slope_k (t - t_k)``. The RK4 backend rolls the horizon out in one CasADi call
-        (:func:`ventctl.sim.rk4.rollout`); the exact one steps time-major.
+        (:func:`ventctl.sim.rk4.rollout`); the exact one is one linear response when flow-driven and
+        steps time-major otherwise (the exhale path's algebraic loop).
         """
         qv = np.atleast_2d(np.asarray(q_valve, dtype=float))
         nb, nt = qv.shape
@@ -332,6 +333,9 @@ class SampledPlant:
             return rollout(self.lung, self.mode, self.dt, self.n_sub, self.lung_states(x0), inputs)
         if self.exhalation == "continuous":
             return self._run_continuous(x0, qv, full(g_exhale), p_ref)
+        if self.flow_driven:
+            return self._run_flow_driven(x0, qv, qdot if qdot is None else full(qdot),
+                                         q_slope if q_slope is None else full(q_slope))
         def per_step(v):
             """Time-major rows, a row that is the same for every loop as a float (the cheap path)."""
             if v is None:
@@ -342,14 +346,27 @@ class SampledPlant:
         qv_t = np.ascontiguousarray(qv.T)
         g_t, pr_t = per_step(g_exhale), per_step(p_ref)
         qd_t = None if qdot is None else np.ascontiguousarray(full(qdot).T)
-        qs_t = None if q_slope is None else np.ascontiguousarray(full(q_slope).T)
         y = np.empty((nt, nb))
         x = x0
         for t in range(nt):
             x, y[t], _ = self._exact_step(x, qv_t[t], g_t[t], pr_t[t], None if qd_t is None else qd_t[t])
-            if qs_t is not None:
-                x = x + (qs_t[t] * self._Bs if self.scalar else qs_t[t][:, None] * self._Bs)
         return y.T
+
+    def _run_flow_driven(self, x0, q, qdot, q_slope):
+        """Exact flow-driven replay as one linear response (:func:`ventctl.sim.exact.lti_response`): the
+        steps of :meth:`_exact_step` with no exhale path, ``x⁺ = Ad x + Bd (Q - q_rest) + Bs Qs`` and
+        ``p = C x + D Q (+ Dq dQ/dt) + p_open0``."""
+        u, G = [q - self._qr], [self._Bd]
+        if q_slope is not None:
+            u.append(q_slope)
+            G.append(self._Bs)
+        D = np.array([[self._D] + [0.0] * (len(u) - 1)])
+        z0 = x0[:, None] if self.scalar else x0
+        y = lti_response(self._Ad, np.column_stack(G), self._C[None, :], D, z0, np.stack(u, axis=-1))[..., 0]
+        y = y + (self._p_open0 + self._D * self._qr)
+        if self.improper and qdot is not None:
+            y = y + self._Dq * qdot
+        return y
 
     def _run_continuous(self, x0, qv, g, p_ref):
         """Exact replay with the limb acting continuously: the two phase systems (g in {0, g_max})."""

@@ -85,6 +85,20 @@ class Case:
         """The true model as a ventctl chain."""
         return "+".join(("single_compartment",) + self.effects)
 
+    def first_right(self, found: str) -> bool:
+        """A first recommendation ``found`` is right: ``"none"`` on a null, else one of the true effects
+        (or an effect input-output equivalent to it)."""
+        from ventctl.identify.diagnose import same_answer
+
+        return found == "none" if self.kind == "null" else any(same_answer(found, e) for e in self.effects)
+
+    def chain_right(self, found) -> bool:
+        """A chain ``found`` (the adopted effects) ends on exactly the true effects."""
+        from ventctl.identify.diagnose import same_answer
+
+        return found is not None and len(found) == len(self.effects) and all(
+            any(same_answer(f, e) for f in found) for e in self.effects)
+
     @property
     def dt(self) -> float:
         return self.config.protocol.dt
@@ -390,8 +404,7 @@ def measure(case: Case, recording, *, run_diagnosis: bool = True, run_chain: boo
                 d = chain[0]
                 found = chain_effects(chain)
                 extra["chain"] = found
-                extra["chain_right"] = (len(found) == len(case.effects) and
-                                        all(any(same_answer(f, e) for f in found) for e in case.effects))
+                extra["chain_right"] = case.chain_right(found)
             else:
                 d = diagnose("single_compartment", replay)
             recommended = d.recommended
@@ -400,10 +413,8 @@ def measure(case: Case, recording, *, run_diagnosis: bool = True, run_chain: boo
         except VentctlError as e:
             recommended = f"error: {e}"
         diag_s = time.perf_counter() - t1
-        if case.kind == "null":
-            right = recommended == "none"
-        else:
-            right = any(same_answer(recommended, e) for e in case.effects)
+        right = case.first_right(recommended)
+        if case.kind != "null":
             extra["ambiguous_right"] = (not right and any(same_answer(a, e) for a in extra.get("ambiguous_with", [])
                                                            for e in case.effects))
     return Measurement(case=case.name, kind=case.kind, dt=case.dt, breath_type=case.breath_type, truth=case.chain,
