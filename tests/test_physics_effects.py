@@ -255,16 +255,30 @@ def _raw_run(base: str, effects: tuple, values: dict, q: np.ndarray, x0, n_sub: 
     return shift_delay(np.asarray(y).ravel(), delay, DT)
 
 
-#: not yet nested (strict: the test fails as soon as the limit holds, so that this entry is removed)
-NOT_NESTED = {"circuit_compliance": "Ct -> 0 is singular (Ct dP/dt = ...) and, with the flow held over each "
-                                    "sample, the circuit pressure (a state) sees Q[k-1] where the base reads "
-                                    "R*Q[k]: nesting needs a flow convention without jumps (centred or "
-                                    "first-order hold) shared with the simulators, and an exact (exponential) "
-                                    "treatment of the circuit node"}
+def _raw_exact_run(base: str, effects: tuple, values: dict, q: np.ndarray, x0) -> np.ndarray:
+    """Flow-driven exact run (zoh of the affine equations, the flow joined linearly between samples) at raw
+    parameter values: a stiff circuit node (Ct -> 0, time constant R Ct far below a sample) needs the
+    matrix exponential, which RK4 would need millions of sub-steps for."""
+    from ventctl.identify.nonlinear import affine_system
+    from ventctl.physics.lung import _components, flow_derivative, flow_slope
+    from ventctl.sim.exact import lti_response, zoh
+
+    _, comps, names = _components(base, effects)
+    scale = {p.name: p.scale for c in [fx.BASES[base], *comps] for p in c.params}
+    F, G, H, D = (np.asarray(m, dtype=float) for m in affine_system(base, effects)(
+        np.array([values[n] * scale[n] for n in names])))
+    nx = len(x0)
+    Fd, Gd = zoh(F[:nx, :nx], G[:nx], DT, ramp=(0,))
+    u = np.stack([q, flow_derivative(q, DT), np.ones_like(q), flow_slope(q, DT, "linear")], axis=-1)[None]
+    return lti_response(Fd, Gd, H[:1, :nx], np.hstack([D[:1], np.zeros((1, 1))]), np.asarray(x0)[None], u)[0, :, 0]
 
 
-@pytest.mark.parametrize("effect", [pytest.param(e, marks=pytest.mark.xfail(strict=True, reason=NOT_NESTED[e]))
-                                    if e in NOT_NESTED else e for e in sorted(fx.EFFECTS)])
+#: effects whose vanishing value is singular (a capacitance of 0: Ct dP/dt = ...): their limit is taken
+#: by a sequence of small values (test below), not at the value itself
+SINGULAR_LIMITS = ("circuit_compliance",)
+
+
+@pytest.mark.parametrize("effect", [e for e in sorted(fx.EFFECTS) if e not in SINGULAR_LIMITS])
 def test_every_effect_at_its_vanishing_limit_is_the_base_model_in_discrete_time(effect):
     """The nested-model property the diagnosis relies on, in discrete time (to 1e-6 cmH2O)."""
     cls = fx.EFFECTS[effect]
@@ -305,6 +319,26 @@ def test_circuit_compliance_tends_to_the_base_model_when_the_flow_is_joined_line
     assert err["linear", 0.01] < 0.1
     # held: no convergence, the step R (Q[k] - Q[k-1]) remains
     assert err["held", 0.01] > 0.9 * err["held", 0.04] > 0.5 * R * np.max(np.abs(np.diff(q)))
+
+
+def test_circuit_compliance_at_a_vanishing_Ct_is_the_base_model_in_discrete_time():
+    """The nesting to 1e-6 cmH2O for the singular limit Ct -> 0. With the flow joined linearly and the node
+    discretised exactly, the difference from the single compartment is first order in Ct (ten times smaller
+    Ct, ten times smaller difference: the node's lag R Ct and its stored volume Ct P), and the limit of
+    that sequence (Richardson's 2 y(Ct/2) - y(Ct), which removes the first-order term) is the base model
+    within 1e-6 cmH2O at every sample. The sequence is taken through Ct of 1e-3 to 1e-5 mL/cmH2O: far
+    smaller, the node's 1/Ct entries put the matrix exponential's rounding above 1e-6."""
+    rng = np.random.default_rng(7)
+    q = np.cumsum(rng.normal(0, 0.05, 300))
+    base = SingleCompartment(12.0, 30.0, 4.0)
+    y_base = _raw_exact_run("single_compartment", (), dict(base.params), q, base.state_at_pressure(4.0))
+    start = np.array([0.0, 4.0 + 12.0 * q[0]])   # V = 0, the node at the base's first reading (R Q[0] above P0)
+    y = {ct: _raw_exact_run("single_compartment", ("circuit_compliance",), {**base.params, "Ct": ct}, q, start)
+         for ct in (1e-3, 5e-4, 1e-4, 1e-5)}
+    err = {ct: np.max(np.abs(v - y_base)) for ct, v in y.items()}
+    assert err[1e-4] == pytest.approx(err[1e-3] / 10, rel=0.05)
+    assert err[1e-5] == pytest.approx(err[1e-4] / 10, rel=0.05)
+    np.testing.assert_allclose(2 * y[5e-4] - y[1e-3], y_base, atol=1e-6)
 
 
 # ------------------------------------------------------------------ physical guards
