@@ -27,13 +27,13 @@ def z_single(R, C, w=W):
 # ------------------------------------------------------------------ vocabulary
 def test_registry_has_the_public_names():
     assert set(fx.EFFECTS) == {"rohrer_resistance", "nonlinear_elastance", "inertance", "viscoelastic",
-                               "circuit_compliance", "leak", "orifice_leak", "sensor_delay"}
+                               "circuit_compliance", "leak", "orifice_leak", "sensor_delay", "asymmetric_resistance"}
     assert set(fx.BASES) == {"single_compartment", "parallel_two_compartment", "series_two_compartment",
                              "viscoelastic"}
     units = {p.name: p.unit for c in fx.EFFECTS.values() for p in c.parameters()}
     assert units == {"K1": "cmH2O/(L/s)", "K2": "cmH2O/(L/s)^2", "E2": "cmH2O/L^2", "I": "cmH2O*s^2/L",
                      "R2": "cmH2O/(L/s)", "C2": "mL/cmH2O", "Ct": "mL/cmH2O", "G": "L/s/cmH2O", "Go": "L/s/cmH2O^0.5",
-                     "delay": "s"}
+                     "delay": "s", "Rratio": "1"}
     for c in list(fx.EFFECTS.values()) + list(fx.BASES.values()):
         assert c.__doc__ and c.physics and c.linear_part and c.meaning
         for p in c.parameters():
@@ -91,6 +91,70 @@ def test_rohrer_vanishing_limit_is_the_single_compartment():
     rohrer = LungModel.from_chain("single_compartment+rohrer_resistance", {"K1": 12.0, "K2": 0.0, "C": 30.0, "P0": 4.0})
     p0 = np.array([4.0, 6.0, 9.0])
     np.testing.assert_allclose(flow_driven_batch(rohrer, q, p0, DT), flow_driven_batch(plain, q, p0, DT), atol=1e-9)
+
+
+# ------------------------------------------------------------------ asymmetric (direction-dependent) resistance
+@pytest.mark.parametrize("chain, drop", [
+    ("single_compartment", lambda q: 8.0 * q),
+    ("single_compartment+rohrer_resistance", lambda q: 3.0 * q + 20.0 * q * abs(q))])
+def test_asymmetric_resistance_scales_the_outflow_drop_only(chain, drop):
+    """Constant flow from rest: inflow meets the inflow drop, outflow Rratio times it (ΔP = (R + dR) Q with
+    dR = (Rratio - 1) R for a linear resistance), plus the volume ramp Q t / C."""
+    C, P0, rho = 20.0, 5.0, 0.6
+    res = {"R": 8.0} if chain == "single_compartment" else {"K1": 3.0, "K2": 20.0}
+    m = LungModel.from_chain(chain + "+asymmetric_resistance", {**res, "C": C, "P0": P0, "Rratio": rho})
+    t = np.arange(150) * DT
+    for q0 in (0.6, -0.4):
+        y = flow_driven_batch(m, np.full((1, t.size), q0), None, DT, x0=m.state_at_pressure(P0))[0]
+        expect = P0 + (1.0 if q0 > 0 else rho) * drop(q0) + q0 * t / (C * ML)
+        np.testing.assert_allclose(y, expect, rtol=0, atol=1e-9)
+    # the linear part at rest is the inflow side; about an outflow the scaled slope
+    k1 = res.get("R", res.get("K1"))
+    assert m.to_ss().D[0, 0] == pytest.approx(k1)
+    k2 = res.get("K2", 0.0)
+    assert m.linearize(Q=-0.5).D[0, 0] == pytest.approx(rho * (k1 + 2 * k2 * 0.5))
+    assert m.linearize(Q=0.5).D[0, 0] == pytest.approx(k1 + 2 * k2 * 0.5)
+    # the breath start reads its pressure for an outflow too (the quasi-static state inverts the drop)
+    x = m.state_at_output(np.array([12.0, 12.0]), np.array([0.5, -0.5]))
+    assert [m.pressure(xi, qi) for xi, qi in zip(x, (0.5, -0.5))] == pytest.approx([12.0, 12.0], abs=1e-12)
+
+
+def test_asymmetric_resistance_with_a_leak_and_a_circuit_splits_the_flow_consistently():
+    """With an orifice leak the node loop is solved by Newton: the airway flow it returns satisfies
+    Q = Q_aw + Go·√P with the direction's drop; with a circuit compliance the airway flow follows the drop."""
+    rho, go = 0.5, 0.03
+    m = LungModel.from_chain("single_compartment+asymmetric_resistance+orifice_leak",
+                             {"R": 10.0, "C": 20.0, "P0": 5.0, "Rratio": rho, "Go": go})
+    eq, pv = m.equations, m.param_vector()
+    x = m.state_at_pressure(15.0)
+    for q in (0.4, -0.4):
+        p, qaw = float(eq.h(x, q, 0.0, pv)), float(eq.q_aw(x, q, 0.0, pv))
+        assert qaw + fx.orifice_leak.orifice_flow(p, go) == pytest.approx(q, abs=1e-10)
+        assert p - 15.0 == pytest.approx((1.0 if qaw > 0 else rho) * 10.0 * qaw, abs=1e-10)
+    mc = LungModel.from_chain("single_compartment+asymmetric_resistance+circuit_compliance",
+                              {"R": 10.0, "C": 20.0, "P0": 5.0, "Rratio": rho, "Ct": 2.0})
+    xc = mc.state_at_pressure(15.0)
+    xc[mc.state_names.index("P_c")] = 12.0          # circuit 3 cmH2O below the lung: outflow
+    assert float(mc.equations.q_aw(xc, 0.0, 0.0, mc.param_vector())) == pytest.approx(-3.0 / (rho * 10.0))
+
+
+@pytest.mark.parametrize("lung, chain", [
+    (dict(R=20.0, C=20.0, R_out=12.0), "single_compartment+asymmetric_resistance"),
+    (dict(R=4.0, K2=15.0, C=30.0, R_out=2.4, K2_out=9.0), "single_compartment+rohrer_resistance+asymmetric_resistance")])
+def test_asymmetric_resistance_is_recovered_from_the_reference_simulator(lung, chain):
+    """Data of the independent reference simulator (synthetic, its own outflow resistor R_out, K2_out =
+    0.6 times the inflow one, pressure-control breaths, sensor noise): the fit recovers Rratio = 0.6, and
+    the model without the effect fits several times worse."""
+    from ventctl.identify.fit import fit
+    from ventctl.testing.reference import Config, Lung, Protocol, Sensors, simulate
+
+    rec = simulate(Config(lung=Lung(**lung), sensors=Sensors(pressure_noise=0.05, flow_noise=0.005),
+                          protocol=Protocol(dt=0.01, duration=12.0), seed=2))
+    res = fit(chain, rec.replay)
+    assert res.params["Rratio"] == pytest.approx(0.6, rel=0.05)
+    assert res.params["C"] == pytest.approx(lung["C"], rel=0.03)
+    without = fit(chain.replace("+asymmetric_resistance", ""), rec.replay)
+    assert without.mae > 4 * res.mae
 
 
 # ------------------------------------------------------------------ nonlinear elastance

@@ -74,6 +74,28 @@ def test_passive_expiration_decays_with_the_time_constant_of_lung_and_exhale_lim
     assert tau == pytest.approx((R + vent.r_exhale) * C * 1e-3, rel=1e-3)
 
 
+def test_outflow_resistor_sets_the_expiratory_time_constant_and_vanishes_at_R():
+    # with a resistor of its own for outflow (R_out) the lung empties through R_out + R_exh, fills through R
+    R, R_out, C = 20.0, 8.0, 20.0
+    vent = Ventilator(exhale_tau=0.0005, valve_tau=0.004, bias_flow=0.0)    # the valve's lag shifts tau by ~tau_e
+    proto = short("pressure", te=(1.2, 1.2), duration=3.6)
+    same, asym, plain = simulate_many([Config(lung=Lung(R=R, C=C, R_out=R), ventilator=vent, sensors=QUIET, protocol=proto),
+                                       Config(lung=Lung(R=R, C=C, R_out=R_out), ventilator=vent, sensors=QUIET, protocol=proto),
+                                       Config(lung=Lung(R=R, C=C), ventilator=vent, sensors=QUIET, protocol=proto)])
+    np.testing.assert_array_equal(same.replay.pressure, plain.replay.pressure)     # R_out = R: the same resistor
+    r = asym.replay
+    b0 = r.breaths()[0]
+    insp = np.flatnonzero(r.u_out[b0.slice] < 0.5) + b0.start
+    exp_idx = np.flatnonzero(r.u_out[b0.slice] > 0.5) + b0.start
+    k0, k1 = exp_idx[0] + 10, exp_idx[-1] - 5
+    dp = asym.truth["pressure"] - vent.peep
+    tau = (r.time[k1] - r.time[k0]) / np.log(dp[k0] / dp[k1])
+    assert tau == pytest.approx((R_out + vent.r_exhale) * C * 1e-3, rel=1e-3)
+    # inspiration (inflow) meets R: the first breath's inspiration is the plain lung's
+    np.testing.assert_allclose(asym.truth["pressure"][insp], plain.truth["pressure"][insp], atol=1e-12)
+    assert asym.replay.meta.extra["true_model"] == "single_compartment+asymmetric_resistance"
+
+
 def test_leak_dc_gain():
     # a constant inflow Q into a leaky lung settles where the leak takes all of it: Q = G P, Q = G_o sqrt(P)
     ti, q = 4.0, 0.6
@@ -210,7 +232,8 @@ def test_replay_round_trips_through_the_canonical_csv(tmp_path):
 
 
 @pytest.mark.parametrize("lung, what", [(Lung(C=0.0), "C"), (Lung(Ct=-1.0), "Ct"), (Lung(C2=5.0), "R2"),
-                                        (Lung(I=0.01, G=0.01), "circuit compliance")])
+                                        (Lung(I=0.01, G=0.01), "circuit compliance"), (Lung(R_out=-1.0), "R_out"),
+                                        (Lung(K2_out=5.0), "R_out > 0")])
 def test_bad_configuration_is_a_model_error(lung, what):
     with pytest.raises(ModelError, match=what):
         simulate(Config(lung=lung, protocol=short()))

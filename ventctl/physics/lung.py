@@ -75,6 +75,9 @@ class Equations:
         The output depends on dQ/dt (inertance without circuit compliance).
     shunt : casadi.Function
         ``shunt(P, p) -> Q_shunt``: the flow (L/s) the leaks take from the sensor node at pressure P.
+    drop : casadi.Function
+        ``drop(q, p) -> ΔP``: the airway pressure drop (cmH2O) at airway flow q (L/s), in both directions
+        (``resistance``'s for inflow, times the outflow ratio for q < 0).
     """
 
     param_names: tuple
@@ -89,6 +92,7 @@ class Equations:
     resistance: ca.Function
     improper: bool
     shunt: ca.Function
+    drop: ca.Function
 
 
 def _components(base_name: str, effect_names: tuple[str, ...]):
@@ -110,7 +114,8 @@ def equations(base_name: str, effect_names: tuple[str, ...]) -> Equations:
 
     The components fill the ports of the one topology (:mod:`ventctl.physics.effects`): the airway
     resistance of the last component that gives one (an effect replaces the base's), the recoil
-    ``V/C`` plus every ``recoil_extra``, the sum of the shunt flows (leaks), of the node compliances and
+    ``V/C`` plus every ``recoil_extra``, the product of the ``outflow_ratio`` factors (the drop of an
+    outward flow), the sum of the shunt flows (leaks), of the node compliances and
     of the series inertances, and the states of the tissue component.
     """
     base, effs, names = _components(base_name, effect_names)
@@ -141,6 +146,19 @@ def equations(base_name: str, effect_names: tuple[str, ...]) -> Equations:
     a_t = ca.jacobian(px_s, qs)               # instantaneous (flow-proportional) part of the tissue
     px0 = ca.substitute(px_s, qs, ca.SX(0.0))
     kk = k1 + a_t
+    ratios = _port(comps, "outflow_ratio", P)
+
+    def coefficients(s):
+        """``(k1, k2)`` of the airway drop for a flow (or a drop: same sign) s: scaled for outflow."""
+        if not ratios:
+            return kk, k2
+        rho = functools.reduce(lambda a, b: a * b, ratios)
+        out = s < 0
+        return ca.if_else(out, rho * kk, kk), ca.if_else(out, rho * k2, k2)
+
+    def drop(qa):
+        a1, a2 = coefficients(qa)
+        return a1 * qa + a2 * qa * ca.fabs(qa)
     if not circuit:
         # P = P0 + px0 + kk q_aw + k2 q_aw|q_aw| + I dQ/dt with q_aw = Q - shunt(P): closed form for an
         # affine shunt s0 + G P (exact), Newton from the shunt's tangent at zero airway flow otherwise
@@ -148,21 +166,23 @@ def equations(base_name: str, effect_names: tuple[str, ...]) -> Equations:
         G = dshunt(p_still, pvec)
         s0 = shunt(p_still, pvec) - G * p_still
         r = q - s0 - G * p_still
-        a, b = G * k2, 1.0 + G * kk
+        c1, c2 = coefficients(r)              # the airway flow has the sign of r
+        a, b = G * c2, 1.0 + G * c1
         qaw = 2.0 * r / (b + ca.sqrt(b * b + 4.0 * a * ca.fabs(r)))
         for _ in range(0 if shunt_affine else N_NEWTON):
-            pq = p_still + kk * qaw + k2 * qaw * ca.fabs(qaw)
+            pq = p_still + drop(qaw)
             res = qaw - q + shunt(pq, pvec)
-            qaw = qaw - res / (1.0 + dshunt(pq, pvec) * (kk + 2.0 * k2 * ca.fabs(qaw)))
-        pout = p_still + kk * qaw + k2 * qaw * ca.fabs(qaw)
+            c1, c2 = coefficients(qaw)
+            qaw = qaw - res / (1.0 + dshunt(pq, pvec) * (c1 + 2.0 * c2 * ca.fabs(qaw)))
+        pout = p_still + drop(qaw)
         dx = ca.substitute(dxt_s, qs, qaw)
     else:
         pc, ct = x[nt], sum(cts)
         if inert_state:
             qaw = x[nt + 1]
-            dqaw = (pc - P0 - px0 - kk * qaw - k2 * qaw * ca.fabs(qaw)) / inert
+            dqaw = (pc - P0 - px0 - drop(qaw)) / inert
         else:
-            qaw = fx.q_solve(pc - P0 - px0, kk, k2)
+            qaw = fx.q_solve(pc - P0 - px0, *coefficients(pc - P0 - px0))
         dx = ca.vertcat(ca.substitute(dxt_s, qs, qaw), (q - shunt(pc, pvec) - qaw) / ct)
         if inert_state:
             dx = ca.vertcat(dx, dqaw)
@@ -185,8 +205,10 @@ def equations(base_name: str, effect_names: tuple[str, ...]) -> Equations:
     h_cmd = ca.Function("h_cmd", cargs, [h(x, Q, qd, pvec)])
     q_cmd = ca.Function("q_cmd", cargs, [Q])
     resistance = ca.Function("resistance", [pvec], [kk, k2 + 0.0 * P0])
+    drop_f = ca.Function("drop", [qs, pvec], [drop(qs)], ["q", "p"], ["dP"])
     improper = (not circuit) and bool(inerts)
-    return Equations(names, state_names, f, h, q_aw, jac, f_cmd, h_cmd, q_cmd, resistance, improper, shunt)
+    return Equations(names, state_names, f, h, q_aw, jac, f_cmd, h_cmd, q_cmd, resistance, improper, shunt,
+                     drop_f)
 
 
 # ============================================================================ the model
@@ -424,7 +446,8 @@ class LungModel:
     def state_at_output(self, p, Q=0.0) -> np.ndarray:
         """States at which the model reads pressure ``p`` (cmH2O) while the ventilator delivers flow ``Q``
         (L/s), quasi-statically: the airway carries ``Q_aw = Q - Q_shunt(p)`` (no circuit charging), every
-        compartment sits at the alveolar pressure ``p - k1 Q_aw - k2 Q_aw |Q_aw|``; (..., nx).
+        compartment sits at the alveolar pressure ``p`` less the airway drop at ``Q_aw`` (``k1 Q_aw + k2 Q_aw |Q_aw|``,
+        scaled by an outflow ratio when ``Q_aw < 0``); (..., nx).
 
         With ``Q = Q_shunt(p)`` (no airway flow) this is :meth:`state_at_pressure`. Used to start each
         simulated breath consistently with its first measured sample (exact for models without a circuit
@@ -437,8 +460,9 @@ class LungModel:
             # with a circuit compliance the sensor reads the circuit node, which does not jump with the
             # flow: a breath that starts from rest has not yet pushed flow through the airway
             q_aw = np.zeros_like(q_aw)
-        kk, k2 = (float(v) for v in self.equations.resistance(self.param_vector()))
-        x = np.array(self.state_at_pressure(p - kk * q_aw - k2 * q_aw * np.abs(q_aw)), dtype=float)
+        drop = np.asarray(self.equations.drop.map(q_aw.size)(q_aw.reshape(1, -1), self.param_vector()),
+                          dtype=float).reshape(q_aw.shape)
+        x = np.array(self.state_at_pressure(p - drop), dtype=float)
         names = self.state_names
         if "P_c" in names:
             x[..., names.index("P_c")] = p

@@ -26,7 +26,9 @@ compliances are given in mL/cmH2O and used in L/cmH2O)::
   (Ct = 0) the node is algebraic: ``Q_aw = Q - Q_leak(P_c)``.
 - **Airway**: Rohrer's flow-dependent resistance ``ΔP_R = R Q_aw + K2 Q_aw |Q_aw|`` (Rohrer 1915;
   laminar plus turbulent/orifice term) and the **inertance** of the gas column ``I dQ_aw/dt``:
-  ``P_c = P_alv + ΔP_R(Q_aw) + I dQ_aw/dt``. With a circuit compliance Q_aw is a state
+  ``P_c = P_alv + ΔP_R(Q_aw) + I dQ_aw/dt``. The resistor may differ with the direction of the flow
+  (a valve-like or flap-like airway, dynamic compression in expiration): with ``R_out > 0`` outflow
+  (``Q_aw < 0``) meets its own resistor ``R_out Q_aw + K2_out Q_aw |Q_aw|``. With a circuit compliance Q_aw is a state
   (``I dQ_aw/dt = P_c - P_alv - ΔP_R``); without one Q_aw is the net flow and the equation gives P_c
   (a leak together with an inertance then needs a circuit compliance, see :class:`Lung`).
 - **Lung**: static compliance C with **volume-dependent elastance** ``E(V) = E1 + E2 |V|``
@@ -112,6 +114,9 @@ class Lung:
         Orifice leak coefficient, L/s/cmH2O^0.5 (``Q = G_orifice sqrt(P)``).
     delay : float
         Delay of the pressure sensor, s.
+    R_out, K2_out : float
+        Airway resistor met by outflow (expiration), laminar cmH2O/(L/s) and turbulent
+        cmH2O/(L/s)^2; ``R_out = 0``: outflow meets the inflow resistor (R, K2).
     """
 
     R: float = 20.0
@@ -125,15 +130,19 @@ class Lung:
     G: float = 0.0
     G_orifice: float = 0.0
     delay: float = 0.0
+    R_out: float = 0.0
+    K2_out: float = 0.0
 
     def validate(self) -> None:
         """Raise :class:`ModelError` naming the first parameter out of its physical range."""
         for name in ("R", "C"):
             if not getattr(self, name) > 0:
                 raise ModelError(f"reference lung: {name} = {getattr(self, name)!r} must be > 0")
-        for name in ("K2", "E2", "R2", "C2", "I", "Ct", "G", "G_orifice", "delay"):
+        for name in ("K2", "E2", "R2", "C2", "I", "Ct", "G", "G_orifice", "delay", "R_out", "K2_out"):
             if not getattr(self, name) >= 0:
                 raise ModelError(f"reference lung: {name} = {getattr(self, name)!r} must be >= 0")
+        if self.K2_out > 0 and not self.R_out > 0:
+            raise ModelError("reference lung: an outflow resistor (K2_out > 0) needs its laminar part R_out > 0")
         if self.C2 > 0 and not self.R2 > 0:
             raise ModelError("reference lung: a viscoelastic tissue (C2 > 0) needs R2 > 0")
         if self.I > 0 and self.Ct == 0 and (self.G > 0 or self.G_orifice > 0):
@@ -144,7 +153,8 @@ class Lung:
         """Names of the effects present, in ventctl's vocabulary."""
         present = [("rohrer_resistance", self.K2 > 0), ("nonlinear_elastance", self.E2 > 0),
                    ("viscoelastic", self.C2 > 0), ("inertance", self.I > 0), ("circuit_compliance", self.Ct > 0),
-                   ("leak", self.G > 0), ("orifice_leak", self.G_orifice > 0), ("sensor_delay", self.delay > 0)]
+                   ("leak", self.G > 0), ("orifice_leak", self.G_orifice > 0), ("sensor_delay", self.delay > 0),
+                   ("asymmetric_resistance", self.R_out > 0)]
         return tuple(n for n, on in present if on)
 
     def params(self) -> dict:
@@ -293,14 +303,15 @@ class Config:
         """Shortest time constant of the continuous dynamics, s (sets the RK4 step)."""
         L, v, s = self.lung, self.ventilator, self.sensors
         c, ct, c2 = L.C * L_PER_ML, L.Ct * L_PER_ML, L.C2 * L_PER_ML
-        taus = [v.valve_tau, v.exhale_tau, c * L.R]
+        r = min(L.R, L.R_out) if L.R_out > 0 else L.R       # the smaller of the two airway resistors
+        taus = [v.valve_tau, v.exhale_tau, c * r]
         taus += [t for t in (s.pressure_filter_tau, s.flow_filter_tau) if t > 0]
         if c2 > 0:
             taus.append(L.R2 * c2 * c / (c + c2))
         if ct > 0:
-            taus.append(L.R * ct * c / (c + ct))
+            taus.append(r * ct * c / (c + ct))
             if L.I > 0:
-                taus += [L.I / L.R, np.sqrt(L.I * ct)]
+                taus += [L.I / max(L.R, L.R_out), np.sqrt(L.I * ct)]
         return float(min(taus))
 
 
@@ -420,6 +431,9 @@ class _Params:
             return np.array([float(get(c)) for c in cfgs])
         self.R = col(lambda c: c.lung.R)
         self.K2 = col(lambda c: c.lung.K2)
+        own_out = col(lambda c: c.lung.R_out) > 0
+        self.R_out = np.where(own_out, col(lambda c: c.lung.R_out), self.R)
+        self.K2_out = np.where(own_out, col(lambda c: c.lung.K2_out), self.K2)
         self.E1 = 1.0 / col(lambda c: c.lung.C * L_PER_ML)
         self.E2 = col(lambda c: c.lung.E2)
         self.R2 = col(lambda c: c.lung.R2)
@@ -455,14 +469,23 @@ class _Params:
         self.any_filter = bool(((self.tau_sp > 0) | (self.tau_sq > 0)).any())
 
 
+def _resistor(P, x):
+    """Laminar and turbulent coefficients of the resistor that a flow (or a drop) of sign x meets:
+    the inflow resistor for x >= 0, the outflow one for x < 0."""
+    out = x < 0
+    return np.where(out, P.R_out, P.R), np.where(out, P.K2_out, P.K2)
+
+
 def _drop(P, q):
     """Airway pressure drop of Rohrer's resistance, cmH2O, at airway flow q (L/s)."""
-    return P.R * q + P.K2 * q * np.abs(q)
+    r, k2 = _resistor(P, q)
+    return r * q + k2 * q * np.abs(q)
 
 
 def _flow_at_drop(P, d):
     """Inverse of :func:`_drop`: the flow (L/s) that gives the pressure drop d (cmH2O)."""
-    return 2.0 * d / (P.R + np.sqrt(P.R * P.R + 4.0 * P.K2 * np.abs(d)))
+    r, k2 = _resistor(P, d)
+    return 2.0 * d / (r + np.sqrt(r * r + 4.0 * k2 * np.abs(d)))
 
 
 def _leak(P, pc):
@@ -492,7 +515,8 @@ def _rhs(P: _Params, y: np.ndarray, a_cmd: np.ndarray, u_out: np.ndarray, bias: 
         for _ in range(NODE_NEWTON_ITERATIONS):
             lk, dlk = _leak(P, pc)
             q = q_net - lk
-            pc = pc - (pc - p_alv - _drop(P, q)) / (1.0 + (P.R + 2.0 * P.K2 * np.abs(q)) * dlk)
+            r, k2 = _resistor(P, q)
+            pc = pc - (pc - p_alv - _drop(P, q)) / (1.0 + (r + 2.0 * k2 * np.abs(q)) * dlk)
     # (2) no circuit compliance, an inertance (no leak): Q_aw = Q, P_c = P_alv + ΔP_R + I dQ/dt, where
     #     dQ/dt = dQ_in/dt - dQ_ex/dt and dQ_ex/dt depends on P_c through the PEEP valve (solved exactly)
     if P.any_inert_alg:

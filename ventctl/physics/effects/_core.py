@@ -13,6 +13,8 @@ component returns None from the ports it does not use):
 
 - :meth:`Component.resistance` ``(k1, k2)`` of the airway drop ``k1 q + k2 q|q|`` (an effect that
   returns it replaces the base's);
+- :meth:`Component.outflow_ratio` a factor on that drop for outflow (``q < 0``): a direction-dependent
+  airway resistance;
 - :meth:`Component.recoil_extra` a term added to the elastic recoil ``V/C`` of the static compliance;
 - :meth:`Component.shunt` a flow from the sensor node to atmosphere at node pressure P (leaks);
 - :meth:`Component.node_compliance` a compliance at the sensor node (P becomes a state);
@@ -262,6 +264,12 @@ class Component:
     @staticmethod
     def resistance(p):
         """``(k1, k2)`` of the airway pressure drop ``k1 q + k2 q|q|`` (None: not this component's)."""
+        return None
+
+    @staticmethod
+    def outflow_ratio(p):
+        """Factor (> 0, dimensionless) on the airway drop ``k1 q + k2 q|q|`` when the airway flow is
+        outward (``q < 0``, expiration); the inflow drop is unchanged (None: the same both ways)."""
         return None
 
     @staticmethod
