@@ -157,6 +157,18 @@ def test_asymmetric_resistance_is_recovered_from_the_reference_simulator(lung, c
     assert without.mae > 4 * res.mae
 
 
+def test_asymmetric_resistance_below_the_half_sample_share_is_implausible():
+    """An asymmetry smaller than dt/(2 tau) of the expiratory time constant tau = Rratio·R·C is what the
+    sampled flow's convention alone makes: R 20, C 20 mL/cmH2O (tau ≈ 0.4 s) sampled at 33 ms allows
+    4 %, so a fitted 2 % is refused and 40 % accepted; at 10 ms 2 % passes."""
+    cls = fx.AsymmetricResistance
+    m = LungModel.from_chain("single_compartment+asymmetric_resistance", {"R": 20.0, "C": 20.0})
+    coarse, fine = fx.FitData(dt=0.033, duration=30.0), fx.FitData(dt=0.01, duration=30.0)
+    assert cls.plausibility({"Rratio": 0.98}, m.with_params(Rratio=0.98), coarse)
+    assert not cls.plausibility({"Rratio": 0.6}, m.with_params(Rratio=0.6), coarse)
+    assert not cls.plausibility({"Rratio": 0.98}, m.with_params(Rratio=0.98), fine)
+
+
 # ------------------------------------------------------------------ nonlinear elastance
 def test_nonlinear_elastance_quadratic_recoil_under_constant_flow():
     R, C, E2, P0, q0 = 10.0, 25.0, 40.0, 5.0, 0.5

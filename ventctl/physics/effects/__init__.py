@@ -16,6 +16,7 @@ ports (:mod:`ventctl.physics.effects._core`)::
                             ├── shunts to atmosphere:  Q_leak(P)            (leak G·P, orifice_leak G_o·√P)
                             ├── node compliance:       Ct·dP/dt            (circuit_compliance)
                             └── airway: ΔP = k1·Q_aw + k2·Q_aw·|Q_aw|  + I·dQ/dt   (resistance, series_inertance)
+                                  (× Rratio for Q_aw < 0: outflow_ratio, asymmetric_resistance)
                                   └── tissue node P_x ── compartments (the base, or viscoelastic)
                                         recoil V/C + recoil_extra(V)    (nonlinear_elastance)
 

@@ -6,6 +6,10 @@ import numpy as np
 
 from ventctl.physics.effects._core import Effect, Param
 
+#: share of a sample over which a sampled flow's convention (held over the sample, or joined linearly to the
+#: next) differs: half a sample of volume
+HALF_SAMPLE = 0.5
+
 Rratio = Param("Rratio", "1", 0.7, 0.1, 10.0,
                "outflow over inflow airway resistance, R_out/R_in (1: the same both ways)")
 
@@ -67,6 +71,28 @@ class AsymmetricResistance(Effect):
             return {}, {}
         return ({"Rratio": float(np.clip(1.0 + coef["dRout"] / r, Rratio.lower, Rratio.upper))},
                 {"Rratio": float(stderr["dRout"] / r)})
+
+    @classmethod
+    def plausibility(cls, params, model, data):
+        """The asymmetry must exceed what the sampling of the expiratory flow alone makes of it.
+
+        An outflow decays with the lung's expiratory time constant ``tau = Rratio·k1·C`` (k1 the inflow
+        resistance at zero flow, C the static compliance). Read as held over each sample or joined linearly
+        to the next, the sampled flow differs by half a sample of volume, ``Q·dt/2``: a recoil error
+        ``Q·dt/(2C)``, i.e. ``dt/(2 tau)`` of the resistive drop ``R·Q`` — the size of an apparent change
+        of the expiratory resistance that the samples alone can make. A smaller ``|Rratio - 1|`` is
+        not told from it."""
+        rho = params["Rratio"]
+        k1 = float(model.equations.resistance(model.param_vector())[0])
+        tau = rho * k1 * model.static_compliance()
+        if not (np.isfinite(tau) and tau > 0):
+            return []
+        share = HALF_SAMPLE * data.dt / tau
+        if abs(rho - 1.0) < share:
+            return [f"Rratio = {rho:.3g}: an asymmetry of {100 * abs(rho - 1):.1f} % is below the {100 * share:.1f} % "
+                    f"that half a sample ({1e3 * data.dt:g} ms) of the expiratory flow's decay (time constant "
+                    f"{1e3 * tau:.0f} ms) makes of the expiratory resistance"]
+        return []
 
     @staticmethod
     def signature(sig):
