@@ -44,6 +44,10 @@ LEAK_FLOW_TOLERANCE_LPS = 0.05
 END_EXPIRATION_FRACTION = 0.2
 #: a fitted leak may draw at most this much more per breath than the recording's net flow loses, mL
 LEAK_VOLUME_TOLERANCE_ML = 50.0
+#: the airway-resistance effects a second diagnosis step may add on top of the adopted lung: a test
+#: lung's resistor is an orifice (flow-dependent) and, regressed on the recordings, direction-dependent
+#: (docs/twin.md section 5); each fills its own port, so one can join the other
+AIRWAY_EFFECTS = ("rohrer_resistance", "asymmetric_resistance")
 #: the firmware the controller was checked against
 FIRMWARE = ("RespiraWorks/Ventilator 8c17f209 (2020-07-01), controller/lib/core/controller.cpp "
             "Controller::Run, controller/lib/pid/pid.cpp PID::Compute")
@@ -200,16 +204,35 @@ def _contradicted_leak(model: LungModel, peep: float, q_end: float, replay=None)
     return None
 
 
+def _adopt(d, res, notes: list, peep: float, q_end: float, part):
+    """The fit a diagnosis ``d`` adopts (``res`` when none qualifies), by the rules of
+    :func:`identify_lung`; appends why candidates were passed over to ``notes``."""
+    group = [d.recommended, *d.ambiguous_with] if d.recommended != "none" else []
+    first = sorted((d.candidate(n) for n in group), key=lambda c: (c.fit is None, c.mae))
+    for c in first + [c for c in d.candidates if c.earns and c.effect not in group]:
+        if c.fit is None:
+            continue
+        why = "; ".join(c.fit.warnings) if c.fit.warnings else _contradicted_leak(c.fit.model, peep, q_end, part)
+        if why:
+            notes.append(f"Not adopted: {c.effect} ({why}).")
+            continue
+        if c.effect != d.recommended:
+            notes.append(f"Adopted instead: {c.effect}.")
+        return c.fit
+    return res
+
+
 def identify_lung(replay: Replay, lung_breaths: int = LUNG_BREATHS_DEFAULT) -> LungEntry:
     """Diagnose and fit the lung of one recording on its first ``lung_breaths`` breaths.
 
     The lung is the best-fitting of diagnose's recommendation and the effects it cannot be told from
     (``ambiguous_with``), then the other earning candidates (in its ranking): the first whose fit has
     no warning and, for a leak, whose leak flow at PEEP is the measured end-expiratory flow; else the
-    baseline.
+    baseline. Then a second step of ``diagnose`` on top of the adopted lung among
+    :data:`AIRWAY_EFFECTS` (those not yet in it), adopted by the same rules when one earns.
     (A leak the circuit does not have can still lower a flow-driven fit's error by absorbing a
     nonlinear resistance; in closed loop it would then steal the flow that makes the rise.)"""
-    from ventctl.identify.diagnose import diagnose
+    from ventctl.identify.diagnose import candidate_effects, diagnose
 
     # identified in the convention of the closed loop that will run it: the twin's simulator holds the
     # actuator's flow over each sample, so its lung is the discrete-time model of a held flow (a
@@ -226,19 +249,13 @@ def identify_lung(replay: Replay, lung_breaths: int = LUNG_BREATHS_DEFAULT) -> L
     # effects the data cannot tell from the recommendation (``ambiguous_with``, e.g. viscoelastic =
     # circuit compliance + a series resistance) are re-parametrisations of the same behaviour: a twin is
     # judged on what it predicts, so the best-fitting of that group goes first, then the other earners
-    group = [d.recommended, *d.ambiguous_with] if d.recommended != "none" else []
-    first = sorted((d.candidate(n) for n in group), key=lambda c: (c.fit is None, c.mae))
-    for c in first + [c for c in d.candidates if c.earns and c.effect not in group]:
-        if c.fit is None:
-            continue
-        why = "; ".join(c.fit.warnings) if c.fit.warnings else _contradicted_leak(c.fit.model, peep, q_end, part)
-        if why:
-            notes.append(f"Not adopted: {c.effect} ({why}).")
-            continue
-        res = c.fit
-        if c.effect != d.recommended:
-            notes.append(f"Adopted instead: {c.effect}.")
-        break
+    res = _adopt(d, res, notes, peep, q_end, part)
+    # (on the baseline the first step already tried them)
+    airway = [e for e in AIRWAY_EFFECTS if e in candidate_effects(res.model)] if res is not d.baseline else []
+    if airway:
+        d2 = diagnose(res.model, part, effects=airway, criterion="thesis")
+        notes.append(f"Second step: {d2.summary()}")
+        res = _adopt(d2, res, notes, peep, q_end, part)
     m = replay.meta
     labels = {"R": m.R, "C": m.C, "PIP": m.PIP, "PEEP": m.PEEP, "covent_test": m.extra.get("covent_test")}
     return LungEntry(file=replay.path, model=res.model, labels=labels, mae=float(res.mae),
