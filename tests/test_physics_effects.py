@@ -157,6 +157,20 @@ def test_asymmetric_resistance_is_recovered_from_the_reference_simulator(lung, c
     assert without.mae > 4 * res.mae
 
 
+@pytest.mark.parametrize("r_out", [12.0, 24.0])
+def test_diagnose_finds_the_reference_simulators_outflow_resistor(r_out):
+    """Diagnosis on the independent reference simulator's data (synthetic, default sensor noise): a lung
+    whose outflow meets R_out = 12 or 24 instead of R = 20 is diagnosed as asymmetric_resistance with
+    Rratio = R_out/R within 3 %."""
+    from ventctl.identify.diagnose import diagnose
+    from ventctl.testing.reference import Config, Lung, Protocol, simulate
+
+    rec = simulate(Config(lung=Lung(R=20.0, C=20.0, R_out=r_out), protocol=Protocol(dt=0.01, duration=20.0), seed=4))
+    d = diagnose("single_compartment", rec.replay)
+    assert d.recommended == "asymmetric_resistance", d.summary()
+    assert d.best.fit.params["Rratio"] == pytest.approx(r_out / 20.0, rel=0.03)
+
+
 def test_asymmetric_resistance_below_the_half_sample_share_is_implausible():
     """An asymmetry smaller than dt/(2 tau) of the expiratory time constant tau = Rratio·R·C is what the
     sampled flow's convention alone makes: R 20, C 20 mL/cmH2O (tau ≈ 0.4 s) sampled at 33 ms allows
