@@ -114,3 +114,16 @@ def test_cli_bad_twin_path_exits_2_with_one_line_before_any_work(tmp_path, capsy
     out, err = capsys.readouterr()
     assert e.value.code == 2 and err.count("\n") == 1 and "plant.twin" in err and "missing.yaml" in err, err
     assert "Traceback" not in err and not out_dir.exists()
+
+
+def test_retune_refuses_designs_named_twice():
+    """Two designs with one name (the UFlow and Control-Tests files are both covent_pc_N.dat) would share
+    one entry of the per-design metrics: refused with one line before any simulation."""
+    from types import SimpleNamespace
+
+    from ventctl.twin.model import TwinError
+    from ventctl.twin.redesign import retune
+
+    d = SimpleNamespace(spec=SimpleNamespace(name="covent_pc_7.dat"))
+    with pytest.raises(TwinError, match="covent_pc_7.dat more than once.*name="):
+        retune([d, SimpleNamespace(spec=SimpleNamespace(name="uflow-1")), d])

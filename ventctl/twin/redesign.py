@@ -121,6 +121,12 @@ def retune(designs: list, kp_grid=KP_GRID, ki_grid=KI_GRID, *, max_overshoot_pct
         ``candidates``: per (kp, ki) the per-design metrics (by ``spec.name``) and ``admissible``;
         ``best``: the chosen ``{kp_per_kpa, ki_per_kpa_s}`` (None when no candidate is admissible).
     """
+    names = [d.spec.name for d in designs]
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        # (the UFlow and Control-Tests files share their names: a dict by name would keep one of each pair)
+        raise TwinError(f"retune: designs named {', '.join(twice)} more than once; give each its own name "
+                        "(case_design(..., name=...))")
     pairs = list(itertools.product(kp_grid, ki_grid))
     kp, ki = np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
     per_design = {d.spec.name: predicted_metrics(d, kp, ki) for d in designs}
