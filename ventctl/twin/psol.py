@@ -25,6 +25,7 @@ from ventctl.control.respiraworks import KI_PSOL, PSOL_MAPPING, RespiraWorksPI
 from ventctl.physics.actuators import ExhalePinchValve, VentilatorActuators
 from ventctl.twin.actuators import ValveData, fit_valve
 from ventctl.twin.model import Twin, TwinError, identify_lung
+from ventctl.twin.predict import Prediction
 from ventctl.units import PERCENT_PER_FRACTION
 
 #: transport delays scanned for the PSOL, samples
@@ -84,3 +85,26 @@ def psol_twin(replay, others: list, exhale: ExhalePinchValve) -> PsolTwin:
                     hysteresis=False, with_stderr=False)
     return PsolTwin(actuators=VentilatorActuators(inhale=fit.valve, exhale=exhale, dt=float(replay.dt)),
                     lung=identify_lung(replay), controller=psol_controller(replay.dt), psol_mae=fit.mae)
+
+
+def predict_psol(tw: PsolTwin, replay) -> Prediction:
+    """Free run of the recorded oxygen loop on a PSOL twin, scored on the breaths its lung did not see
+    (as :func:`ventctl.twin.predict.predict` does for an air twin: set point only, the sensor noise of
+    the recording, :func:`~ventctl.twin.compare.compare_breaths` from
+    :func:`~ventctl.twin.predict.score_start`); ``cross_validated`` is True (the PSOL of
+    :func:`psol_twin` never saw ``replay``).
+
+    Raises
+    ------
+    TwinError
+        No set point, no breath left to score, or a diverged run.
+    """
+    from ventctl.twin.compare import compare_breaths
+    from ventctl.twin.predict import free_run, score_start
+
+    start = score_start(replay, tw.lung.breaths_fitted)
+    res = free_run(None, replay, actuators=tw.actuators, lung=tw.lung.model, controller=tw.controller)
+    if not res.stable[0]:
+        raise TwinError(f"{replay.path or 'replay'}: the PSOL twin's free run diverged")
+    cmp = compare_breaths(replay, res.pressure[0], score_from=start, predicted_measured=res.measured[0])
+    return Prediction(file=replay.path, result=res, comparison=cmp, score_from=start, cross_validated=True)

@@ -8,9 +8,10 @@ inspiratory time, rate and the set point's ramp, :func:`recording_target`) and t
 (``controller.type: respiraworks_pi``), built by :func:`ventctl.design.build_design` like any other
 design. Every candidate (kp, ki) of a grid runs as one copy of the design's breaths, all candidates
 side by side in one batch of :func:`ventctl.design.simulate` (the one closed-loop driver), noise-free;
-a candidate is admissible when on every design its mean overshoot is at most ``max_overshoot_pct``
-and its mean ring crossings per breath at most ``max_crossings``; among those, the one with the
-smallest mean 10-90 % rise time wins.
+a candidate is admissible when on every design it reaches 90 % of the span in every breath, its
+mean overshoot is at most ``max_overshoot_pct`` and its mean ring crossings per breath at most
+``max_crossings``; among those, the one with the smallest mean 10-90 % rise time wins
+(:func:`choose`, also on a subset of the designs).
 
 Each breath of a design starts in a steady expiration at PEEP (the PEEP-holding valve commands and
 integrator, :func:`ventctl.design.twin_plant`), as a breath of a running ventilator does once its
@@ -30,9 +31,11 @@ from ventctl.metrics import closed_loop_metrics
 from ventctl.twin.model import TwinError
 from ventctl.units import S_PER_MIN
 
-#: gains tried, 1/kPa and 1/(kPa·s) (the firmware's kp 0.04 and ki 10, 20 among them)
-KP_GRID = (0.04, 0.1, 0.2, 0.25, 0.3)
-KI_GRID = (5.0, 10.0, 16.0, 17.0, 18.0, 19.0, 20.0)
+#: gains tried, 1/kPa and 1/(kPa·s) (the firmware's kp 0.04 and ki 10, 20 among them): kp from a
+#: quarter of the firmware's to 12.5 times it (steps of 0.05 above 0.05), ki from a fortieth of its
+#: ki 20 up to it
+KP_GRID = (0.01, 0.02, 0.03, 0.04, 0.05, 0.1, 0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.45, 0.5)
+KI_GRID = (0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 7.5, 10.0, 12.5, 15.0, 17.5, 20.0)
 #: admissibility of a re-tuned controller (issue 14: no ringing, overshoot <= 10 %)
 MAX_OVERSHOOT_PCT = 10.0
 MAX_CROSSINGS = 1.0
@@ -93,7 +96,7 @@ def case_design(twin_path, replay, **kw):
 def predicted_metrics(design, kp, ki) -> list[dict]:
     """Mean per-breath metrics (:data:`METRICS`) of the design's closed loop with the law's gains
     replaced by each (kp 1/kPa, ki 1/(kPa·s)) pair (arrays (n,)), noise-free; ``inf`` for a run that
-    diverged."""
+    diverged; a NaN rise time when a breath never reaches 90 % of the span."""
     from ventctl.design import simulate
 
     kp, ki = np.atleast_1d(np.asarray(kp, float)), np.atleast_1d(np.asarray(ki, float))
@@ -107,8 +110,30 @@ def predicted_metrics(design, kp, ki) -> list[dict]:
         if not res.stable[rows].all():
             out.append({k: np.inf for k in METRICS})
             continue
-        out.append({k: float(np.nanmean(np.asarray(m.values[k], float)[rows])) for k in METRICS})
+        # a breath that never reaches 90 % has no rise time: the design's rise is then NaN too
+        out.append({k: float((np.mean if k == "rise_time" else np.nanmean)(np.asarray(m.values[k], float)[rows]))
+                    for k in METRICS})
     return out
+
+
+def admissible(m: dict, max_overshoot_pct: float = MAX_OVERSHOOT_PCT, max_crossings: float = MAX_CROSSINGS) -> bool:
+    """One design's mean metrics (:func:`predicted_metrics`) meet the rule: 90 % reached (a finite
+    rise time), overshoot <= ``max_overshoot_pct`` %, ring crossings <= ``max_crossings`` per breath."""
+    return bool(np.isfinite(m["rise_time"]) and m["overshoot"] <= max_overshoot_pct
+                and m["ring_crossings"] <= max_crossings)
+
+
+def choose(candidates: list, names=None, **rule) -> dict | None:
+    """The candidate of :func:`retune` admissible on every design of ``names`` (default: all) with the
+    smallest mean rise time over them, or None; ``rule``: :func:`admissible`'s bounds."""
+    best, best_rise = None, np.inf
+    for c in candidates:
+        ms = [m for n, m in c["metrics"].items() if names is None or n in names]
+        if ms and all(admissible(m, **rule) for m in ms):
+            rise = float(np.mean([m["rise_time"] for m in ms]))
+            if rise < best_rise:
+                best, best_rise = c, rise
+    return best
 
 
 def retune(designs: list, kp_grid=KP_GRID, ki_grid=KI_GRID, *, max_overshoot_pct: float = MAX_OVERSHOOT_PCT,
@@ -118,8 +143,9 @@ def retune(designs: list, kp_grid=KP_GRID, ki_grid=KI_GRID, *, max_overshoot_pct
     Returns
     -------
     dict
-        ``candidates``: per (kp, ki) the per-design metrics (by ``spec.name``) and ``admissible``;
-        ``best``: the chosen ``{kp_per_kpa, ki_per_kpa_s}`` (None when no candidate is admissible).
+        ``candidates``: per (kp, ki) the per-design metrics (by ``spec.name``), ``admissible`` (on
+        every design) and ``mean_rise_time_s``; ``best``: the chosen ``{kp_per_kpa, ki_per_kpa_s}``
+        (None when no candidate is admissible on every design; :func:`choose` picks on a subset).
     """
     names = [d.spec.name for d in designs]
     twice = sorted({n for n in names if names.count(n) > 1})
@@ -127,16 +153,15 @@ def retune(designs: list, kp_grid=KP_GRID, ki_grid=KI_GRID, *, max_overshoot_pct
         # (the UFlow and Control-Tests files share their names: a dict by name would keep one of each pair)
         raise TwinError(f"retune: designs named {', '.join(twice)} more than once; give each its own name "
                         "(case_design(..., name=...))")
+    rule = {"max_overshoot_pct": max_overshoot_pct, "max_crossings": max_crossings}
     pairs = list(itertools.product(kp_grid, ki_grid))
     kp, ki = np.array([p[0] for p in pairs]), np.array([p[1] for p in pairs])
     per_design = {d.spec.name: predicted_metrics(d, kp, ki) for d in designs}
     cands = []
     for j, (a, b) in enumerate(pairs):
         ms = {name: v[j] for name, v in per_design.items()}
-        ok = all(m["overshoot"] <= max_overshoot_pct and m["ring_crossings"] <= max_crossings for m in ms.values())
-        cands.append({"kp_per_kpa": a, "ki_per_kpa_s": b, "admissible": ok, "metrics": ms,
-                      "mean_rise_time_s": float(np.mean([m["rise_time"] for m in ms.values()]))})
-    good = [c for c in cands if c["admissible"]]
-    best = min(good, key=lambda c: c["mean_rise_time_s"]) if good else None
+        cands.append({"kp_per_kpa": a, "ki_per_kpa_s": b, "admissible": all(admissible(m, **rule) for m in ms.values()),
+                      "metrics": ms, "mean_rise_time_s": float(np.mean([m["rise_time"] for m in ms.values()]))})
+    best = choose(cands, **rule)
     return {"candidates": cands, "best": None if best is None else {"kp_per_kpa": best["kp_per_kpa"],
                                                                      "ki_per_kpa_s": best["ki_per_kpa_s"]}}
