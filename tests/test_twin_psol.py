@@ -6,8 +6,6 @@ import numpy as np
 import pytest
 
 from ventctl.twin.actuators import ValveData, fit_valve
-from ventctl.twin.compare import compare_breaths
-from ventctl.twin.predict import free_run, score_start
 
 UFLOW = "2020-07-31-UFlow-Performance"
 CONTROL = "2020-07-01-Control-Tests-AIR"
@@ -19,7 +17,7 @@ CROSSINGS_TOLERANCE = 3
 @pytest.fixture(scope="module")
 def runs(respiraworks):
     from ventctl.io import read_replay
-    from ventctl.twin.psol import psol_twin
+    from ventctl.twin.psol import predict_psol, psol_twin
 
     air = [ValveData.from_replay(read_replay(respiraworks / CONTROL / f"covent_pc_{n}.dat")) for n in (1, 4, 7)]
     exhale = fit_valve("exhale", air, delays=(2,), hysteresis=False, with_stderr=False).valve
@@ -28,9 +26,7 @@ def runs(respiraworks):
     out = {}
     for n in PREDICTED:
         tw = psol_twin(reps[n], others, exhale)
-        res = free_run(None, reps[n], actuators=tw.actuators, lung=tw.lung.model, controller=tw.controller)
-        out[n] = (tw, compare_breaths(reps[n], res.pressure[0], score_from=score_start(reps[n], tw.lung.breaths_fitted),
-                                      predicted_measured=res.measured[0]))
+        out[n] = (tw, predict_psol(tw, reps[n]).comparison)
     return out
 
 
@@ -57,16 +53,10 @@ def test_quiet_test_is_predicted_quiet(runs):
 
 #: the re-tuned RespiraWorks PI gains (1/kPa, 1/(kPa s)) that ventctl.twin.redesign.retune picks on the
 #: twins of the eight Control-Tests and UFlow tests 1 and 7 (docs/twin.md, section 7)
-REDESIGN = (0.2, 19.0)
+REDESIGN = (0.35, 1.0)
 
 
-@pytest.mark.parametrize("test", [pytest.param(1, marks=pytest.mark.xfail(
-    strict=True, reason="overshoot 10.9 % on this test's twin (exhale valve from 3 air tests, PSOL from 6 UFlow "
-                        "tests), 9.6 % on the docs' twin: the 10 % target is met there with no margin")),
-    pytest.param(7, marks=pytest.mark.xfail(
-        strict=True, reason="issue 13's diagnosis rejects UFlow 7's tubing-like viscoelastic (C 0.90 mL/cmH2O) and "
-                            "recommends a 12.4 ms sensor delay (MAE 1.73 vs 1.43 cmH2O); the twin built on that lung "
-                            "rings with the redesigned gains too (19 crossings)"))])
+@pytest.mark.parametrize("test", PREDICTED)
 def test_redesigned_gains_remove_the_ringing_with_overshoot_within_10_percent(runs, respiraworks, test, tmp_path):
     """Through the design factory: the PSOL twin written as a twin file is the plant of a design spec
     whose target is the recording's breath; the firmware's gains ring there, the re-tuned ones do not."""

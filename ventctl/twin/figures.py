@@ -116,7 +116,21 @@ def plot_reconstruction(replays: list, recs: list, path) -> Path:
 FREE_RUN_BREATHS = 2
 
 
-def plot_free_run(replays: list, predictions: list, path) -> Path:
+def _free_run_title(replay, prediction) -> str:
+    sm = prediction.comparison["summary"]
+    return (f"{Path(replay.path).name}: MAE {sm['pressure_mae']:.2f} cmH2O, overshoot err "
+            f"{sm['overshoot_error_pts']:.1f} pts, rise err {sm['rise_time_error_samples']:.1f} samples")
+
+
+def ringing_title(replay, prediction) -> str:
+    """A free-run panel's title for the ringing comparison: the ring crossings per breath, recorded and twin."""
+    sm = prediction.comparison["summary"]
+    m = replay.meta
+    return (f"{Path(replay.path).name} (R{m.R:g}/C{m.C:g}): crossings/breath {sm['ring_crossings_recorded']:.1f} "
+            f"recorded, {sm['ring_crossings_predicted']:.1f} twin; MAE {sm['pressure_mae']:.2f} cmH2O")
+
+
+def plot_free_run(replays: list, predictions: list, path, title=_free_run_title) -> Path:
     """Recorded pressure and the twin's closed-loop free run (same set point), the first scored
     breaths of each recording.
 
@@ -124,6 +138,9 @@ def plot_free_run(replays: list, predictions: list, path) -> Path:
     ----------
     replays : list of Replay
     predictions : list of ventctl.twin.predict.Prediction
+    title : callable
+        ``title(replay, prediction) -> str`` of each panel (default: MAE, overshoot and rise errors;
+        :func:`ringing_title`: the ring crossings).
     """
     fig, panels, ax = _grid(len(replays))
     for i, (r, pr) in enumerate(zip(replays, predictions)):
@@ -135,15 +152,42 @@ def plot_free_run(replays: list, predictions: list, path) -> Path:
         a.plot(t, r.target[s], color="0.6", lw=1.0, ls=":", label="set point")
         a.plot(t, r.pressure[s], "k", lw=1.6, label="recorded")
         a.plot(t, pr.result.measured[0][s], "C1", lw=1.0, label="twin (free run)")
-        sm = pr.comparison["summary"]
-        a.set_title(f"{Path(r.path).name}: MAE {sm['pressure_mae']:.2f} cmH2O, overshoot err "
-                    f"{sm['overshoot_error_pts']:.1f} pts, rise err {sm['rise_time_error_samples']:.1f} samples",
-                    fontsize=8)
+        a.set_title(title(r, pr), fontsize=8)
         a.set_ylabel("cmH2O")
         if i == 0:
             a.legend(fontsize=7, loc="upper right")
     for a in ax[-1]:
         a.set_xlabel("time from the first scored breath (s)")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_redesign(designs: list, gains: dict, path) -> Path:
+    """Each design's breath on its twin under several fixed gains of the firmware's law, noise-free.
+
+    Parameters
+    ----------
+    designs : list of ventctl.design.Design
+        Twin designs (:func:`ventctl.twin.redesign.case_design`).
+    gains : dict
+        Legend label -> (kp 1/kPa, ki 1/(kPa·s)).
+    """
+    from ventctl.twin.redesign import run_gains
+
+    fig, panels, ax = _grid(len(designs))
+    labels = list(gains)
+    for a, d in zip(panels, designs):
+        res = run_gains(d, [gains[k][0] for k in labels], [gains[k][1] for k in labels])
+        nb = d.targets.pressure.shape[0]
+        t = np.arange(res.pressure.shape[1]) * res.dt
+        a.plot(t, res.target[0], color="0.6", lw=1.0, ls=":", label="set point")
+        for j, k in enumerate(labels):
+            a.plot(t, res.pressure[j * nb], lw=1.2, label=k)
+        a.set_title(d.spec.name, fontsize=9)
+        a.set_ylabel("cmH2O")
+    panels[0].legend(fontsize=7, loc="upper right")
+    for a in ax[-1]:
+        a.set_xlabel("time from the breath onset (s)")
     fig.tight_layout()
     return _save(fig, path)
 

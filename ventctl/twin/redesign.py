@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from ventctl.control.respiraworks import FIRMWARE_PER_PCT_GAIN, replay_settings
-from ventctl.metrics import closed_loop_metrics
+from ventctl.metrics import breath_metrics
 from ventctl.twin.model import TwinError
 from ventctl.units import S_PER_MIN
 
@@ -39,8 +39,8 @@ KI_GRID = (0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 7.5, 10.0, 12.5, 15.0, 17.5, 20.0)
 #: admissibility of a re-tuned controller (issue 14: no ringing, overshoot <= 10 %)
 MAX_OVERSHOOT_PCT = 10.0
 MAX_CROSSINGS = 1.0
-#: the metrics of a candidate (ventctl.metrics names; % of the span, s, count per breath, cmH2O)
-METRICS = ("overshoot", "rise_time", "ring_crossings", "ring_ptp")
+#: the metrics of a candidate (ventctl.metrics names; % of the span, s, count per breath, cmH2O, cmH2O)
+METRICS = ("overshoot", "rise_time", "ring_crossings", "ring_ptp", "peep_error")
 
 
 def spec_gains(kp_per_kpa: float, ki_per_kpa_s: float) -> dict:
@@ -93,17 +93,29 @@ def case_design(twin_path, replay, **kw):
     return build_design(validate_spec(case_spec(twin_path, replay, **kw)), diagnose=False)
 
 
-def predicted_metrics(design, kp, ki) -> list[dict]:
-    """Mean per-breath metrics (:data:`METRICS`) of the design's closed loop with the law's gains
-    replaced by each (kp 1/kPa, ki 1/(kPa·s)) pair (arrays (n,)), noise-free; ``inf`` for a run that
-    diverged; a NaN rise time when a breath never reaches 90 % of the span."""
+def run_gains(design, kp, ki):
+    """The design's closed loop (:func:`ventctl.design.simulate`, noise-free) with the law's gains
+    replaced by each (kp 1/kPa, ki 1/(kPa·s)) pair (arrays (n,)): one copy of the design's breaths per
+    pair, rows ``j * n_breaths ... (j + 1) * n_breaths - 1`` for pair ``j``."""
     from ventctl.design import simulate
 
     kp, ki = np.atleast_1d(np.asarray(kp, float)), np.atleast_1d(np.asarray(ki, float))
     nb = design.targets.pressure.shape[0]
     ctl = replace(design.controller, kp=np.repeat(kp, nb), ki=np.repeat(ki, nb))
-    res = simulate(design, controller=ctl, copies=len(kp))
-    m = closed_loop_metrics(res)
+    return simulate(design, controller=ctl, copies=len(kp))
+
+
+def predicted_metrics(design, kp, ki) -> list[dict]:
+    """Mean per-breath metrics (:data:`METRICS`) of the design's closed loop with the law's gains
+    replaced by each (kp 1/kPa, ki 1/(kPa·s)) pair (arrays (n,)), noise-free; ``inf`` for a run that
+    diverged; a NaN rise time when a breath never reaches 90 % of the span."""
+    kp = np.atleast_1d(np.asarray(kp, float))
+    nb = design.targets.pressure.shape[0]
+    res = run_gains(design, kp, ki)
+    # the phases are the design's set point's: this law's result carries the exhale-valve command in
+    # u_out (commands_exhale), which is not the phase (ventctl.metrics.closed_loop_metrics reads u_out)
+    insp = np.tile(np.asarray(design.targets.u_out) < 0.5, (len(kp), 1))
+    m = breath_metrics(res.pressure, res.target, insp, res.dt)
     out = []
     for j in range(len(kp)):
         rows = slice(j * nb, (j + 1) * nb)
