@@ -253,3 +253,25 @@ def test_redesigned_gains_trade_rise_time_for_damping(redesigned):
     gain: the rise is slower than the firmware's on both held-out twins (docs/twin.md section 7)."""
     for n, (firmware, new) in redesigned.items():
         assert new["rise_time"] > firmware["rise_time"] + DT, (n, new, firmware)
+
+
+def test_the_admissibility_rule_and_the_choice_on_a_subset():
+    """A candidate that never reaches 90 % (no rise time) has no overshoot and no ringing, and is still
+    not admissible; the choice is the fastest admissible one on the designs named, so leaving a
+    design out can only widen the admissible set."""
+    from ventctl.twin.redesign import admissible, choose
+
+    quiet = {"overshoot": 0.0, "ring_crossings": 0, "rise_time": np.nan}
+    assert not admissible(quiet)
+    assert admissible({"overshoot": 10.0, "ring_crossings": 1, "rise_time": 0.4})
+    assert not admissible({"overshoot": 10.01, "ring_crossings": 0, "rise_time": 0.1})
+
+    def cand(kp, a, b):
+        return {"kp_per_kpa": kp, "ki_per_kpa_s": 1.0, "metrics": {"a": a, "b": b}}
+    ok = {"overshoot": 5.0, "ring_crossings": 0, "rise_time": 0.3}
+    fast = {"overshoot": 5.0, "ring_crossings": 0, "rise_time": 0.1}
+    ringing = {"overshoot": 60.0, "ring_crossings": 14, "rise_time": 0.05}
+    cands = [cand(0.1, ok, ok), cand(0.2, fast, ringing), cand(0.3, quiet, fast)]
+    assert choose(cands)["kp_per_kpa"] == 0.1
+    assert choose(cands, names=["a"])["kp_per_kpa"] == 0.2
+    assert choose(cands[1:]) is None
