@@ -128,7 +128,7 @@ def test_diverged_rows_are_reported_not_nan_l1():
     p = np.array([[5, 10, 20, 25, 25, 5.0], [5, 50, np.nan, np.nan, np.nan, np.nan]])
     tg = np.array([[25, 25, 25, 25, 25, 5.0]] * 2)
     uo = np.array([[0, 0, 0, 0, 0, 1.0]] * 2)
-    m = closed_loop_metrics(SimpleNamespace(pressure=p, target=tg, u_out=uo, dt=DT))
+    m = closed_loop_metrics(SimpleNamespace(pressure=p, target=tg, phase=uo, dt=DT))
     assert np.isfinite(m.l1[0]) and np.isposinf(m.l1[1]) and m.rings[1]
     s = m.summary()
     assert s["n_breaths"] == 2

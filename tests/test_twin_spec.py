@@ -12,6 +12,7 @@ from ventctl.cli import main
 from ventctl.control.respiraworks import KP_PER_KPA, RespiraWorksPI, scheduled_ki
 from ventctl.design import build_design, simulate
 from ventctl.errors import SpecError
+from ventctl.metrics import breath_metrics, closed_loop_metrics
 from ventctl.physics.actuators import ExhalePinchValve, InhalePinchValve, VentilatorActuators
 from ventctl.physics.lung import LungModel
 from ventctl.sim.closed_loop import simulate_closed_loop
@@ -69,6 +70,15 @@ def test_the_factory_runs_the_firmware_law_on_the_twin_through_the_one_driver(tw
     p = res.pressure[0]
     assert p[95] == pytest.approx(PIP, abs=0.3)                 # the plateau reaches PIP
     assert p[-1] == pytest.approx(PEEP, abs=0.3)                # and expiration returns to PEEP
+    # the actuator got the law's exhale command (0..1, not the phase); breaths are still split by the
+    # set point's phase: the metrics' inspiration is the target's
+    np.testing.assert_array_equal(res.phase, d.targets.u_out)
+    assert not np.isin(res.u_out, (0.0, 1.0)).all()
+    by_phase = breath_metrics(res.pressure, res.target, d.targets.u_out < 0.5, res.dt).values
+    by_command = breath_metrics(res.pressure, res.target, res.u_out < 0.5, res.dt).values
+    m = closed_loop_metrics(res).values
+    assert np.array_equal(m["peep_error"], by_phase["peep_error"], equal_nan=True)
+    assert not np.array_equal(m["peep_error"], by_command["peep_error"], equal_nan=True)
 
 
 def test_given_gains_in_cmh2o_units_are_the_firmware_gains(twin_file, tmp_path):

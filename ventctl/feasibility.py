@@ -98,7 +98,7 @@ def actuator_bound(design) -> list[ActuatorBound]:
     out = []
     for k, pip in enumerate(levels):
         t90, rise = float(m.t90[k]), float(m.rise_time[k])
-        insp = res.u_out[k] < 0.5
+        insp = res.phase[k] < 0.5
         out.append(ActuatorBound(float(pip), t90 if np.isfinite(t90) else np.inf,
                                  rise if np.isfinite(rise) else np.inf, float(np.max(res.flow[k][insp]))))
     return out

@@ -346,8 +346,8 @@ def plateau_error(sse):
 def closed_loop_metrics(result) -> MetricsBatch:
     """Metrics of every row of a :class:`~ventctl.sim.closed_loop.ClosedLoopResult` (one breath per
     row, onset at column 0; the noise-free pressure is scored). Diverged loops get NaN metrics,
-    infinite L1 and ``rings`` True."""
-    insp = np.asarray(result.u_out) < 0.5
+    infinite L1 and ``rings`` True. Breaths are split by the set point's phase (``result.phase``)."""
+    insp = np.asarray(result.phase) < 0.5
     return breath_metrics(result.pressure, result.target, insp, result.dt)
 
 

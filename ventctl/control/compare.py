@@ -125,7 +125,7 @@ def loop_metrics(res: ClosedLoopResult, breath_steps: int, row: int = 0, margin:
     shape = (nb, breath_steps)
     p = res.pressure[row, :nb * breath_steps].reshape(shape)
     tg = res.target[row, :nb * breath_steps].reshape(shape)
-    insp = (res.u_out[row, :nb * breath_steps] < 0.5).reshape(shape)
+    insp = (res.phase[row, :nb * breath_steps] < 0.5).reshape(shape)
     u = res.u_in[row, :nb * breath_steps].reshape(shape)
     steps = metrics.breath_metrics(p, tg, insp, res.dt)
     pip = np.max(np.where(insp, tg, -np.inf), axis=1)

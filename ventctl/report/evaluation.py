@@ -152,7 +152,7 @@ def fig_closed_loop(design, closed):
         a1.axhspan(pip - 0.05 * span, pip + 0.05 * span, color=c, alpha=0.06)
         if b.get("rise_time") is not None and b.get("t90") is not None:
             a1.axvspan(b["t90"] - b["rise_time"], b["t90"], color=c, alpha=0.08)
-        k = int(np.nanargmax(np.where(res.u_out[row] < 0.5, res.pressure[row], -np.inf)))
+        k = int(np.nanargmax(np.where(res.phase[row] < 0.5, res.pressure[row], -np.inf)))
         a1.plot(t[k], res.pressure[row, k], "v", color=c, ms=6)
         if settle is not None:
             a1.axvline(settle, color=c, lw=1.0, ls="-.")

@@ -50,6 +50,8 @@ class ClosedLoopResult:
     u_in : valve command, %
     u_out : expiratory valve state, 0/1 (what the actuator was given: the phase, or the exhale
         command of a ``commands_exhale`` controller)
+    phase : the set point's phase, 0 inspiration / 1 expiration (the driver's ``u_out`` input; what
+        breath metrics split a breath by, whatever the actuator was given)
     target : target pressure, cmH2O
     dt : sample period, s
     stable : bool (n_batch,) -- False where the trajectory diverged (non-finite or beyond
@@ -64,6 +66,7 @@ class ClosedLoopResult:
     target: np.ndarray
     dt: float
     stable: np.ndarray
+    phase: np.ndarray
 
     #: signals of :meth:`to_response`: exogenous inputs and outputs, with units
     INPUTS = ("target", "u_out")
@@ -140,7 +143,7 @@ def simulate_closed_loop(lung, controller, target: np.ndarray, u_out: np.ndarray
     if noise_std <= 0 and u_excitation is None:   # a PID on the exact plant: the compiled loop
         out = pid_closed_loop(plant, controller, actuator, target, u_out, peep_b, DIVERGENCE_LIMIT_CMH2O)
         if out is not None:
-            return ClosedLoopResult(target=target, dt=dt, **out)
+            return ClosedLoopResult(target=target, dt=dt, phase=np.asarray(u_out, float), **out)
     x = plant.rest_state(peep_b)
     ctrl_state = controller.init(nb)
     act_state = actuator.init(nb)
@@ -196,5 +199,6 @@ def simulate_closed_loop(lung, controller, target: np.ndarray, u_out: np.ndarray
                 y = y + noise[t]
             out["measured"][t] = y
     out = {k: v.T for k, v in out.items()}
-    out.setdefault("u_out", np.asarray(u_out, float))
-    return ClosedLoopResult(target=target, dt=dt, stable=stable, **out)
+    phase = np.asarray(u_out, float)
+    out.setdefault("u_out", phase)
+    return ClosedLoopResult(target=target, dt=dt, stable=stable, phase=phase, **out)

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from ventctl.control.respiraworks import FIRMWARE_PER_PCT_GAIN, replay_settings
-from ventctl.metrics import breath_metrics
+from ventctl.metrics import closed_loop_metrics
 from ventctl.twin.model import TwinError
 from ventctl.units import S_PER_MIN
 
@@ -112,10 +112,7 @@ def predicted_metrics(design, kp, ki) -> list[dict]:
     kp = np.atleast_1d(np.asarray(kp, float))
     nb = design.targets.pressure.shape[0]
     res = run_gains(design, kp, ki)
-    # the phases are the design's set point's: this law's result carries the exhale-valve command in
-    # u_out (commands_exhale), which is not the phase (ventctl.metrics.closed_loop_metrics reads u_out)
-    insp = np.tile(np.asarray(design.targets.u_out) < 0.5, (len(kp), 1))
-    m = breath_metrics(res.pressure, res.target, insp, res.dt)
+    m = closed_loop_metrics(res)
     out = []
     for j in range(len(kp)):
         rows = slice(j * nb, (j + 1) * nb)
