@@ -75,8 +75,10 @@ POOR_EXCITATION_RSE = 0.5
 MAX_NFEV = 30
 #: nonlinear stage stops when the cost changes by less than this fraction
 FTOL = 1e-5
-#: nonlinear stage stops when the step changes the parameters by less than this fraction
-XTOL = 1e-8
+#: nonlinear stage stops when the step changes the parameters by less than this fraction (the end of a
+#: fit is a run of rejected trial steps, the trust region shrinking by 4x each: a tighter tolerance buys
+#: a few more rejections, each a whole simulation, and moves the parameters by less than this fraction)
+XTOL = 1e-5
 #: most RK4 sub-steps per sample: sub-steps follow the current parameters at every evaluation; a start
 #: stiffer than this is refused (not crawled through), and a trial step beyond it is integrated with it
 MAX_SUBSTEPS = 256
@@ -460,15 +462,18 @@ class _Problem:
             return self._out
         y, jp, jx = simulate_with_jacobian(m, self.sim_mode, self.dt, n_sub, x0, self.inputs)
         J = jp[:, :, self.cols] * self.scale
-        # initial states that depend on the parameters (rest at the measured start pressure): chain rule
-        dx = []
-        for n in (f for f in self.free if f != self.delay):
-            v = float(theta[self.free.index(n)])
-            h = 1e-6 * max(abs(v), 1e-3)
-            h = -h if v + h > self.info[n].upper else h
-            dx.append((self._x0(m.with_params(**{n: v + h})) - x0) / h)
-        if dx:
-            J = J + np.einsum("btx,bxk->btk", jx, np.stack(dx, axis=-1))
+        if not self.offsets:
+            # initial states that depend on the parameters (rest at the measured start pressure): chain
+            # rule. With offsets it is not needed: every breath's start is estimated on the basis of its
+            # initial-state responses jx, which spans this term, and the projection removes it
+            dx = []
+            for n in (f for f in self.free if f != self.delay):
+                v = float(theta[self.free.index(n)])
+                h = 1e-6 * max(abs(v), 1e-3)
+                h = -h if v + h > self.info[n].upper else h
+                dx.append((self._x0(m.with_params(**{n: v + h})) - x0) / h)
+            if dx:
+                J = J + jx @ np.stack(dx, axis=-1)
         if self.delay in self.free:
             k = self.free.index(self.delay)
             y, J, jd = _delay(y, J, float(theta[k]), self.dt)
@@ -479,7 +484,8 @@ class _Problem:
         r = y - self.meas
         if self.offsets:
             basis = self._start_basis(_shift(jx, m.delay, self.dt))   # the start's responses, delayed alike
-            r, J = self._project(r, basis), self._project(J, basis)
+            rJ = self._project(np.concatenate([r[..., None], J], axis=-1), basis)
+            r, J = rJ[..., 0], rJ[..., 1:]
             self._basis = basis
         self._key, self._out = key, (y, r[self.valid], J[self.valid])
         return self._out
@@ -495,9 +501,9 @@ class _Problem:
         breath's offset and initial state are estimated, not assumed at rest (ridge ``START_RIDGE``: a
         state whose response is the offset's, as the single compartment's volume, adds nothing)."""
         a3 = (a[..., None] if a.ndim == 2 else a) * self.valid[..., None]
-        G = np.einsum("btk,btl->bkl", A, A) + START_RIDGE * np.eye(A.shape[2])
-        coef = np.linalg.solve(G, np.einsum("btk,btm->bkm", A, a3))
-        out = a3 - np.einsum("btk,bkm->btm", A, coef)
+        At = A.transpose(0, 2, 1)
+        G = At @ A + START_RIDGE * np.eye(A.shape[2])
+        out = a3 - A @ np.linalg.solve(G, At @ a3)
         return out[..., 0] if a.ndim == 2 else out
 
     def start_parameters(self) -> int:
