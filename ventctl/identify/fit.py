@@ -73,6 +73,8 @@ MIN_BREATHS = 2
 POOR_EXCITATION_RSE = 0.5
 #: iterations (function evaluations) of the nonlinear stage
 MAX_NFEV = 30
+#: evaluations (residual, Jacobian) a fit keeps, by parameter vector
+EVALUATIONS_KEPT = 8
 #: nonlinear stage stops when the cost changes by less than this fraction
 FTOL = 1e-5
 #: nonlinear stage stops when the step changes the parameters by less than this fraction (the end of a
@@ -431,7 +433,8 @@ class _Problem:
         names = list(model.params)
         self.cols = [names.index(n) for n in free if n != self.delay]
         self.scale = np.array([self.info[n].scale for n in free if n != self.delay])
-        self._key = None
+        self._kept: dict = {}
+        self._basis = None    # the start basis of the last evaluation (the offsets criterion)
 
     def model_at(self, theta) -> LungModel:
         return self.model.with_params(**dict(zip(self.free, map(float, theta))))
@@ -445,11 +448,20 @@ class _Problem:
         return np.asarray(m.state_at_pressure(self.p_start), dtype=float)
 
     def evaluate(self, theta, jac: bool = True):
-        """``(y, residual, J)`` at ``theta`` (J None when ``jac`` is False); the last one is cached."""
+        """``(y, residual, J)`` at ``theta`` (J None when ``jac`` is False). The last ``EVALUATIONS_KEPT``
+        are kept: the least-squares solver asks for the Jacobian where it accepts a step, and the fit
+        ends at its last accepted point, usually a few rejected trial steps back."""
         jac = jac or self.offsets      # the breath starts are estimated from the initial-state sensitivities
-        key = (tuple(np.asarray(theta, float)), jac)
-        if self._key is not None and (key == self._key or (not jac and key[0] == self._key[0])):
-            return self._out
+        key = tuple(np.asarray(theta, float))
+        hit = self._kept.get(key)
+        if hit is None or (jac and hit[0][2] is None):
+            hit = self._kept[key] = (self._evaluate(theta, jac), self._basis)
+            while len(self._kept) > EVALUATIONS_KEPT:
+                self._kept.pop(next(iter(self._kept)))
+        out, self._basis = hit
+        return out
+
+    def _evaluate(self, theta, jac: bool):
         m = self.model_at(theta)
         x0 = self._x0(m)
         # from the current parameters, at every evaluation (the exact path has no sub-steps)
@@ -458,8 +470,7 @@ class _Problem:
             y = simulate(m, self.sim_mode, self.dt, n_sub, x0, self.inputs)
             y = _shift(y, m.delay, self.dt)
             r = y - self.meas
-            self._key, self._out = key, (y, r[self.valid], None)
-            return self._out
+            return y, r[self.valid], None
         y, jp, jx = simulate_with_jacobian(m, self.sim_mode, self.dt, n_sub, x0, self.inputs)
         J = jp[:, :, self.cols] * self.scale
         if not self.offsets:
@@ -487,8 +498,7 @@ class _Problem:
             rJ = self._project(np.concatenate([r[..., None], J], axis=-1), basis)
             r, J = rJ[..., 0], rJ[..., 1:]
             self._basis = basis
-        self._key, self._out = key, (y, r[self.valid], J[self.valid])
-        return self._out
+        return y, r[self.valid], J[self.valid]
 
     def _start_basis(self, jx):
         """Per breath, the pressure shapes its start can add: a constant (the offset) and the response to
