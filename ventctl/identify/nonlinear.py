@@ -93,16 +93,25 @@ def sample_step(base: str, effects: tuple, mode: str, dt: float, n_sub: int, sen
         kernel = ca.Function("kernel", si, sub.call(si)[:1])
         return ca.Function(_unique_name("step", base, effects, mode, dt, n_sub), [z, *u, p],
                            [_fold(kernel, mode, n_sub, dt / n_sub, z, sub_u, p, []), y])
+    if n_sub == 1:
+        # one sub-step: the whole step as one expression, so that the output at the start of the period
+        # and the first RK4 stage share their common terms (the same arithmetic, done once)
+        z, p = ca.SX.sym("z", nz), ca.SX.sym("p", npar)
+        u = [ca.SX.sym(head.name_in(i), head.sparsity_in(i)) for i in range(1, head.n_in() - 1)]
+    sym = ca.SX if n_sub == 1 else ca.MX
     y, dy = _tangent(head, 1, nx, npar)(z, *u, p)
     held = mode != "command_continuous"
     if mode == "command":
         q, dq = _tangent(head, 2, nx, npar)(z, *u, p)
-        sub_u, extra = [q, u[-1], ca.MX(0.0)], [dq]
+        sub_u, extra = [q, u[-1], sym(0.0)], [dq]
     else:
-        sub_u, extra = u, ([ca.MX(1, npar + nx)] if held else [])
+        sub_u, extra = u, ([sym(1, npar + nx)] if held else [])
     kernel = _tangent(sub, 0, nx, npar, held=held, stacked=True)
-    return ca.Function(_unique_name("sens", base, effects, mode, dt, n_sub), [z, *u, p],
-                       [_fold(kernel, mode, n_sub, dt / n_sub, z, sub_u, p, extra), ca.vertcat(y, dy.T)])
+    if n_sub == 1:
+        outs = ca.cse([kernel(z, *sub_u, p, *extra), ca.vertcat(y, dy.T)])
+    else:
+        outs = [_fold(kernel, mode, n_sub, dt / n_sub, z, sub_u, p, extra), ca.vertcat(y, dy.T)]
+    return ca.Function(_unique_name("sens", base, effects, mode, dt, n_sub), [z, *u, p], outs)
 
 
 def _fold(kernel: ca.Function, mode: str, n_sub: int, h: float, z, u: list, p, extra: list):
