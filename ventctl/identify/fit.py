@@ -209,13 +209,15 @@ def breath_volume(replay: Replay, flow: np.ndarray | None = None) -> np.ndarray:
     return _breath_integral(replay, q)
 
 
-def _breath_integral(replay: Replay, x: np.ndarray) -> np.ndarray:
+def _breath_integral(replay: Replay, x: np.ndarray, breaths: tuple | None = None) -> np.ndarray:
     """Integral (signal × s) of a sampled signal since the start of each breath, by the replay's
-    :attr:`~ventctl.replay.Replay.flow_sampling` (trapezoid when linear, rectangle when held)."""
+    :attr:`~ventctl.replay.Replay.flow_sampling` (trapezoid when linear, rectangle when held).
+    ``breaths``: the replay's ``(breath_starts(), breath_index())``, when already at hand."""
     step = 0.5 * (x[:-1] + x[1:]) if replay.flow_sampling == "linear" else x[:-1]
     inc = np.concatenate([[0.0], step * replay.dt])
     v = np.cumsum(inc)
-    return v - v[replay.breath_starts()][replay.breath_index()]
+    starts, bidx = breaths or (replay.breath_starts(), replay.breath_index())
+    return v - v[starts][bidx]
 
 
 def _within(x: np.ndarray, bidx: np.ndarray, counts: np.ndarray) -> np.ndarray:
@@ -295,19 +297,46 @@ class _Linear:
     R: float              # coefficient of the flow column (R, or K1 with a Rohrer resistance), cmH2O/(L/s)
 
 
-def _linear_stage(replay: Replay, q: np.ndarray, model: LungModel, shift: int = 0) -> _Linear:
+class _Signals(dict):
+    """The signals :meth:`Component.regressors` read (``Q``, ``V``, ``Qdot``, ``P``, ``intP``,
+    ``integral``), each computed on first use; the flow's are shared by the shifts of a delay scan."""
+
+    def __init__(self, replay: Replay, q: np.ndarray):
+        super().__init__(Q=q)
+        self.replay, self.breaths = replay, (replay.breath_starts(), replay.breath_index())
+        self.shift(0)
+
+    def integral(self, x):
+        return _breath_integral(self.replay, x, self.breaths)
+
+    def shift(self, k: int) -> "_Signals":
+        """The pressure ``k`` samples later (a sensor delay), in place."""
+        p = self.replay.pressure
+        self["P"] = p[np.minimum(np.arange(len(p)) + k, len(p) - 1)] if k else p
+        self.pop("intP", None)
+        return self
+
+    def __missing__(self, key):
+        make = {"V": lambda: self.integral(self["Q"]), "Qdot": lambda: flow_derivative(self["Q"], self.replay.dt),
+                "intP": lambda: self.integral(self["P"]), "integral": lambda: self.integral}
+        if key not in make:
+            raise KeyError(key)
+        self[key] = make[key]()
+        return self[key]
+
+
+def _linear_stage(replay: Replay, q: np.ndarray, model: LungModel, shift: int = 0,
+                  sig: _Signals | None = None) -> _Linear:
     """Equation-error fit of the regression base (the single compartment) plus the components of
     ``model`` that have a regression form (:meth:`Component.regressors`).
 
-    ``shift`` (samples): fit the pressure ``shift`` samples later (a sensor delay)."""
+    ``shift`` (samples): fit the pressure ``shift`` samples later (a sensor delay); ``sig``: the
+    signals of ``replay`` and ``q`` when already at hand (a delay scan)."""
     what = _name(replay)
-    bidx = replay.breath_index()
+    sig = (sig or _Signals(replay, q)).shift(shift)
+    bidx = sig.breaths[1]
     counts = np.bincount(bidx).astype(float)
-    p = replay.pressure
-    if shift:
-        p = p[np.minimum(np.arange(len(p)) + shift, len(p) - 1)]
-    sig = {"Q": q, "V": _breath_integral(replay, q), "Qdot": flow_derivative(q, replay.dt), "P": p,
-           "intP": _breath_integral(replay, p), "integral": lambda x: _breath_integral(replay, x)}
+    p = sig["P"]
     replaced = {r for e in model.effects for r in e.replaces}
     reg_base = type(model.base).regression_base()
     cols: dict[str, np.ndarray] = {}
@@ -347,8 +376,9 @@ def _linear_stage(replay: Replay, q: np.ndarray, model: LungModel, shift: int = 
 def _delay_scan(replay: Replay, q: np.ndarray, model: LungModel, max_s: float) -> tuple[float, _Linear]:
     """Whole-sample sensor delay (s, up to ``max_s``) that minimises stage 1's residual, and that fit."""
     best = None
+    sig = _Signals(replay, q)
     for k in range(0, int(round(max_s / replay.dt)) + 1):
-        lin = _linear_stage(replay, q, model, shift=k)
+        lin = _linear_stage(replay, q, model, shift=k, sig=sig)
         if best is None or lin.rss < best[1].rss:
             best = (k * replay.dt, lin)
     return best
