@@ -228,9 +228,23 @@ def _augmented_start(x0: np.ndarray, npar: int) -> np.ndarray:
     return np.hstack([x0, np.broadcast_to(s0, (nb, s0.size))])
 
 
-def _args(x0: np.ndarray, inputs: list[np.ndarray]) -> list[np.ndarray]:
-    nb, nt = inputs[0].shape
-    return [np.ascontiguousarray(x0.T)] + [np.reshape(u, (1, nb * nt)) for u in inputs]
+def _call(fn: ca.Function, *args: np.ndarray) -> list[np.ndarray]:
+    """``fn`` evaluated on numpy arrays into numpy arrays through its buffer (no conversion to and from
+    CasADi matrices, which costs more than a cheap rollout). CasADi stores a matrix column by column: an
+    (r, c) input is any array of its r·c values in that order (a C-ordered (c, r) array), or of r values
+    repeated over the c columns (as CasADi's call repeats a column); the outputs are (r, c) views."""
+    buf, trigger = fn.buffer()
+    keep = []
+    for i, a in enumerate(args):
+        r, c = fn.size_in(i)
+        a = np.asarray(a, dtype=float).reshape(-1, r)
+        keep.append(np.ascontiguousarray(np.broadcast_to(a, (c, r))))
+        buf.set_arg(i, memoryview(keep[-1]))
+    outs = [np.empty(fn.size_out(i)[::-1]) for i in range(fn.n_out())]
+    for i, o in enumerate(outs):
+        buf.set_res(i, memoryview(o))
+    trigger()
+    return [o.T for o in outs]
 
 
 def simulate(model, mode: str, dt: float, n_sub: int, x0: np.ndarray, inputs: list[np.ndarray],
@@ -243,8 +257,8 @@ def simulate(model, mode: str, dt: float, n_sub: int, x0: np.ndarray, inputs: li
     if fn is not None:
         return _exact_response(fn, model, dt, np.asarray(x0, dtype=float), inputs, False)[..., 0]
     F = rollout(model.base.name, model.effect_names, mode, float(dt), int(n_sub), nb, nt, sens=False)
-    _, y = F(*_args(np.asarray(x0, dtype=float), inputs), model.param_vector())
-    return np.asarray(y).reshape(nb, nt)
+    _, y = _call(F, x0, *inputs, model.param_vector())       # x0 (nb, nx): breath by breath, as CasADi's (nx, nb)
+    return y.reshape(nb, nt)
 
 
 def simulate_with_jacobian(model, mode: str, dt: float, n_sub: int, x0: np.ndarray, inputs: list[np.ndarray],
@@ -279,7 +293,6 @@ def simulate_with_jacobian(model, mode: str, dt: float, n_sub: int, x0: np.ndarr
         out = _exact_response(fn, model, dt, x0, inputs, True)
         return out[..., 0], out[..., 1:1 + npar], out[..., 1 + npar:]
     F = rollout(model.base.name, model.effect_names, mode, float(dt), int(n_sub), nb, nt)
-    _, out = F(*_args(_augmented_start(x0, npar), inputs), pv)
-    out = np.asarray(out)                          # (1 + npar + nx, nb*nt)
+    _, out = _call(F, _augmented_start(x0, npar), *inputs, pv)   # out (1 + npar + nx, nb*nt)
     d = out[1:].T.reshape(nb, nt, npar + nx)
     return out[0].reshape(nb, nt), d[..., :npar], d[..., npar:]
