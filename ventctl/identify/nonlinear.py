@@ -207,7 +207,7 @@ def _exact(model, mode: str, exact: bool):
 def _exact_response(fn, model, dt: float, x0: np.ndarray, inputs: list[np.ndarray], sens: bool) -> np.ndarray:
     """(nb, nt, 1 [+ np + nx]) outputs of the exact path (pressure, then its derivatives)."""
     pv = model.param_vector()
-    F, G, H, D = (np.asarray(m, dtype=float) for m in fn(pv))
+    F, G, H, D = (np.ascontiguousarray(m) for m in _call(fn, pv))
     nb, nx = x0.shape
     if sens:
         z0 = _augmented_start(x0, len(pv))
