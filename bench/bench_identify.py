@@ -49,9 +49,9 @@ DIAGNOSE_PROCESS_TARGET_S = 1.0
 #: cases of the quick (smoke) run of the suite comparison
 QUICK_CASES = ("null R20C20 dt33", "rohrer_resistance K2=15 R20C20 dt33")
 #: the floor of a diagnose process: the interpreter and the libraries the diagnosis cannot do without
-#: (numpy, scipy's least squares, CasADi, the CLI's click + rich; scipy.signal and python-control are
-#: not among them: tests/test_cli_startup.py checks that diagnose does not import them)
-FLOOR_IMPORTS = "import numpy, scipy.optimize, casadi, click, rich"
+#: (numpy, scipy's least squares, CasADi, the CLI's click; scipy.signal, python-control and, for
+#: ``--json``, rich are not among them: tests/test_cli_startup.py checks that diagnose does not import them)
+FLOOR_IMPORTS = "import numpy, scipy.optimize, casadi, click"
 ROOT = Path(__file__).resolve().parent.parent
 _CLI = "from ventctl.cli import main; main()"
 

@@ -15,7 +15,7 @@ from ventctl.cli.app import cli
 from ventctl.cli.commands import COMMANDS
 
 ROOT = Path(__file__).resolve().parent.parent
-HEAVY = ("control", "casadi", "matplotlib", "scipy", "osqp", "pydantic", "yaml", "scipy.signal", "scipy.stats")
+HEAVY = ("control", "casadi", "matplotlib", "scipy", "osqp", "pydantic", "yaml", "scipy.signal", "scipy.stats", "rich")
 
 _PROBE = """
 import sys
@@ -54,11 +54,12 @@ def test_info_imports_no_heavy_library():
 
 def test_diagnose_imports_neither_python_control_nor_scipy_signal():
     """The diagnosis needs numpy, scipy's least squares and CasADi: not python-control (which pulls
-    matplotlib), scipy.signal or scipy.stats (the exact discretisation is scipy.linalg's expm)."""
+    matplotlib), scipy.signal or scipy.stats (the exact discretisation is scipy.linalg's expm), and its
+    JSON output draws nothing (no rich)."""
     code, heavy, cmds = _imports("diagnose", str(ROOT / "data" / "synthetic" / "synth_R20_C20.csv"), "--json")
     assert code == 0
     assert {"casadi", "scipy"} <= heavy
-    assert not heavy & {"control", "matplotlib", "scipy.signal", "scipy.stats", "osqp"}, heavy
+    assert not heavy & {"control", "matplotlib", "scipy.signal", "scipy.stats", "osqp", "rich"}, heavy
     assert "ventctl.cli.fit" in cmds
 
 

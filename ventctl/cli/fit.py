@@ -17,14 +17,18 @@ import json
 import sys
 from pathlib import Path
 
+from typing import TYPE_CHECKING
+
 import click
-from rich.console import Console
 
 from ventctl.cli.app import cli
 from ventctl.cli.fmt import params_text
 from ventctl.cli.options import writable_dir
 from ventctl.io import read_replay
 from ventctl.physics.lung import LungModel
+
+if TYPE_CHECKING:
+    from rich.console import Console
 
 MODEL_HELP = ("Model: 'single_compartment', a chain like 'single_compartment+rohrer_resistance+leak', "
               "or a YAML design spec (its lung.model + lung.add).")
@@ -46,6 +50,8 @@ def resolve_model(model: str) -> LungModel:
 
 
 def _console() -> tuple[Console, bool]:
+    from rich.console import Console  # not needed for --json
+
     tty = sys.stdout.isatty()
     return Console(width=None if tty else 160), tty
 
@@ -138,7 +144,7 @@ def diagnose_cmd(files: tuple, model: str, add: tuple, chain: bool, report_dir: 
     for name in add:
         effect_class(name)
     replay = combine_replays([read_replay(f) for f in files])
-    console, tty = _console()
+    tty = sys.stdout.isatty()
     adoptions = []
     before = None
     for name in add:
@@ -152,7 +158,7 @@ def diagnose_cmd(files: tuple, model: str, add: tuple, chain: bool, report_dir: 
     elif tty and not as_json:
         from rich.progress import Progress
 
-        with Progress(console=console, transient=True) as bar:
+        with Progress(console=_console()[0], transient=True) as bar:
             task = bar.add_task("fitting candidates", total=len(candidate_effects(lung)))
             d = diagnose(lung, replay, progress=lambda name: bar.advance(task), criterion=criterion)
     else:
@@ -170,6 +176,7 @@ def diagnose_cmd(files: tuple, model: str, add: tuple, chain: bool, report_dir: 
     if as_json:
         click.echo(json.dumps(out, allow_nan=False))
         return
+    console, _ = _console()
     for a in adoptions:
         console.print(f"added {a.effect}: {a.before.model.name} MAE {a.before.mae:.3f} -> {a.after.model.name} "
                       f"MAE {a.after.mae:.3f} cmH2O ({100 * a.improvement:+.1f} %); {params_text(a.after.params)}")
