@@ -4,8 +4,8 @@ ramping to the next: a first-order hold, :func:`zoh` with ``ramp``).
 :func:`zoh` is the zero-order-hold discretisation (``e^{A dt}`` and ``∫ e^{A s} ds B`` from one matrix
 exponential of the block matrix ``[[A, B], [0, 0]] dt``, the same numbers as
 ``control.c2d(sys, dt, method="zoh")``, without importing python-control). :func:`lti_response` runs the
-discrete system ``z⁺ = F z + G u``, ``y = H z + D u`` over a batch of rows at once: the output
-powers ``H F^k`` by repeated doubling (a few matrix products instead of a loop over the samples) and the
+discrete system ``z⁺ = F z + G u``, ``y = H z + D u`` over a batch of rows at once: the powers
+``F^k`` by repeated doubling (a few batched matrix products instead of a loop over the samples) and the
 forced part as a convolution of the Markov parameters with the input (FFT, numpy's). Both are exact up
 to rounding; the fit's exact path (:mod:`ventctl.identify.nonlinear`) and the exact backend of
 :class:`ventctl.sim.plant.SampledPlant` use them.
@@ -42,26 +42,18 @@ def zoh(A: np.ndarray, B: np.ndarray, dt: float, ramp: tuple = ()) -> tuple[np.n
     return E[:n, :n], E[:n, n:]
 
 
-def output_powers(F: np.ndarray, H: np.ndarray, n: int) -> np.ndarray:
-    """``H F^k`` for ``k = 0 .. n-1``, shape (n, ny, nz), by doubling: ``ceil(log2 n)`` products of the
-    rows found so far (stacked as one matrix) with ``F^m`` (``m`` = 1, 2, 4, ...)."""
-    H = np.atleast_2d(H)
-    ny, nz = H.shape
-    O = np.empty((n, ny, nz))
-    O[0] = H
-    m, Fm = 1, F
+def matrix_powers(F: np.ndarray, n: int) -> np.ndarray:
+    """``F^k`` for ``k = 0 .. n-1``, shape (n, nz, nz), by doubling (``ceil(log2 n)`` batched products)."""
+    nz = F.shape[0]
+    P = np.empty((n, nz, nz))
+    P[0] = np.eye(nz)
+    m = 1
     while m < n:
         k = min(m, n - m)
-        O[m:m + k] = (O[:k].reshape(k * ny, nz) @ Fm).reshape(k, ny, nz)
+        Fm = P[m - 1] @ F                       # F^m
+        P[m:m + k] = P[:k] @ Fm
         m += k
-        if m < n:
-            Fm = Fm @ Fm                        # F^m
-    return O
-
-
-def matrix_powers(F: np.ndarray, n: int) -> np.ndarray:
-    """``F^k`` for ``k = 0 .. n-1``, shape (n, nz, nz) (:func:`output_powers` with ``H = I``)."""
-    return output_powers(F, np.eye(F.shape[0]), n)
+    return P
 
 
 def lti_response(F: np.ndarray, G: np.ndarray, H: np.ndarray, D: np.ndarray, z0: np.ndarray,
@@ -81,33 +73,15 @@ def lti_response(F: np.ndarray, G: np.ndarray, H: np.ndarray, D: np.ndarray, z0:
     -------
     ndarray (nb, nt, ny)
         ``y[k] = H F^k z0 + Σ_{j<k} H F^(k-1-j) G u[j] + D u[k]``.
-
-    Notes
-    -----
-    The Markov parameters ``H F^k G`` convolve the inputs by FFT; an input column that is the same at
-    every sample of a row (an affine term, a zero derivative) is summed instead (its response is the
-    running sum of its Markov parameters), and the products are single matrix products over all the
-    samples.
     """
     nb, nt, nu = u.shape
-    ny, nz = np.atleast_2d(H).shape
-    O = output_powers(F, H, nt)                        # (nt, ny, nz): H F^k
+    O = H @ matrix_powers(F, nt)                       # (nt, ny, nz): H F^k
     ut = np.ascontiguousarray(u.transpose(1, 2, 0))    # (nt, nu, nb): time first, rows last
-    y = (O.reshape(nt * ny, nz) @ z0.T).reshape(nt, ny, nb)
-    y += (D @ ut.transpose(1, 0, 2).reshape(nu, nt * nb)).reshape(ny, nt, nb).transpose(1, 0, 2)
+    y = O @ z0.T + D @ ut                              # (nt, ny, nb)
     if nt > 1:
-        markov = (O[:-1].reshape((nt - 1) * ny, nz) @ G).reshape(nt - 1, ny, nu)   # H F^k G: k+1 samples later
-        const = (ut == ut[:1]).all(axis=(0, 2))         # (nu,): the column is constant along every row
-        c, v = np.flatnonzero(const), np.flatnonzero(~const)
-        if c.size:
-            # Σ_{j<k} H F^(k-1-j) G u = (Σ_{i<k} H F^i G) u for a constant u
-            run = np.cumsum(markov[:, :, c], axis=0).reshape((nt - 1) * ny, c.size)
-            y[1:] += (run @ ut[0, c]).reshape(nt - 1, ny, nb)
-        if v.size:
-            # time last (contiguous) for the FFTs
-            n_fft = 1 << int(np.ceil(np.log2(2 * nt - 1)))
-            mf = np.fft.rfft(np.ascontiguousarray(markov[:, :, v].transpose(1, 2, 0)), n=n_fft)   # (ny, nv, nf)
-            uf = np.fft.rfft(np.ascontiguousarray(u[:, :, v].transpose(2, 0, 1)), n=n_fft)        # (nv, nb, nf)
-            conv = np.fft.irfft(np.einsum("yvf,vbf->ybf", mf, uf), n=n_fft)[..., :nt - 1]         # (ny, nb, nt-1)
-            y[1:] += conv.transpose(2, 0, 1)
+        markov = O[:-1] @ G                            # (nt-1, ny, nu): H F^k G, the response k+1 samples later
+        n_fft = 1 << int(np.ceil(np.log2(2 * nt - 1)))
+        conv = np.fft.irfft(np.fft.rfft(markov, n=n_fft, axis=0) @ np.fft.rfft(ut, n=n_fft, axis=0),
+                            n=n_fft, axis=0)
+        y[1:] += conv[:nt - 1]
     return y.transpose(2, 0, 1)
