@@ -80,7 +80,7 @@ FTOL = 1e-5
 #: nonlinear stage stops when the step changes the parameters by less than this fraction (the end of a
 #: fit is a run of rejected trial steps, the trust region shrinking by 4x each: a tighter tolerance buys
 #: a few more rejections, each a whole simulation, and moves the parameters by less than this fraction)
-XTOL = 1e-5
+XTOL = 1e-6
 #: most RK4 sub-steps per sample: sub-steps follow the current parameters at every evaluation; a start
 #: stiffer than this is refused (not crawled through), and a trial step beyond it is integrated with it
 MAX_SUBSTEPS = 256
