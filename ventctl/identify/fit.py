@@ -503,18 +503,16 @@ class _Problem:
             return y, r[self.valid], None
         y, jp, jx = simulate_with_jacobian(m, self.sim_mode, self.dt, n_sub, x0, self.inputs)
         J = jp[:, :, self.cols] * self.scale
-        if not self.offsets:
-            # initial states that depend on the parameters (rest at the measured start pressure): chain
-            # rule. With offsets it is not needed: every breath's start is estimated on the basis of its
-            # initial-state responses jx, which spans this term, and the projection removes it
-            dx = []
-            for n in (f for f in self.free if f != self.delay):
-                v = float(theta[self.free.index(n)])
-                h = 1e-6 * max(abs(v), 1e-3)
-                h = -h if v + h > self.info[n].upper else h
-                dx.append((self._x0(m.with_params(**{n: v + h})) - x0) / h)
-            if dx:
-                J = J + jx @ np.stack(dx, axis=-1)
+        # initial states that depend on the parameters (rest at the measured start pressure): chain rule
+        # (with offsets the start basis spans this term, but its ridge does not remove all of it)
+        dx = []
+        for n in (f for f in self.free if f != self.delay):
+            v = float(theta[self.free.index(n)])
+            h = 1e-6 * max(abs(v), 1e-3)
+            h = -h if v + h > self.info[n].upper else h
+            dx.append((self._x0(m.with_params(**{n: v + h})) - x0) / h)
+        if dx:
+            J = J + jx @ np.stack(dx, axis=-1)
         if self.delay in self.free:
             k = self.free.index(self.delay)
             y, J, jd = _delay(y, J, float(theta[k]), self.dt)
