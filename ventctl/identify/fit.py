@@ -512,7 +512,7 @@ class _Problem:
             h = -h if v + h > self.info[n].upper else h
             dx.append((self._x0(m.with_params(**{n: v + h})) - x0) / h)
         if dx:
-            J = J + jx @ np.stack(dx, axis=-1)
+            J = J + np.einsum("btx,bxk->btk", jx, np.stack(dx, axis=-1))
         if self.delay in self.free:
             k = self.free.index(self.delay)
             y, J, jd = _delay(y, J, float(theta[k]), self.dt)
@@ -523,8 +523,7 @@ class _Problem:
         r = y - self.meas
         if self.offsets:
             basis = self._start_basis(_shift(jx, m.delay, self.dt))   # the start's responses, delayed alike
-            rJ = self._project(np.concatenate([r[..., None], J], axis=-1), basis)
-            r, J = rJ[..., 0], rJ[..., 1:]
+            r, J = self._project(r, basis), self._project(J, basis)
             self._basis = basis
         return y, r[self.valid], J[self.valid]
 
@@ -539,9 +538,9 @@ class _Problem:
         breath's offset and initial state are estimated, not assumed at rest (ridge ``START_RIDGE``: a
         state whose response is the offset's, as the single compartment's volume, adds nothing)."""
         a3 = (a[..., None] if a.ndim == 2 else a) * self.valid[..., None]
-        At = A.transpose(0, 2, 1)
-        G = At @ A + START_RIDGE * np.eye(A.shape[2])
-        out = a3 - A @ np.linalg.solve(G, At @ a3)
+        G = np.einsum("btk,btl->bkl", A, A) + START_RIDGE * np.eye(A.shape[2])
+        coef = np.linalg.solve(G, np.einsum("btk,btm->bkm", A, a3))
+        out = a3 - np.einsum("btk,bkm->btm", A, coef)
         return out[..., 0] if a.ndim == 2 else out
 
     def start_parameters(self) -> int:

@@ -258,7 +258,7 @@ def simulate(model, mode: str, dt: float, n_sub: int, x0: np.ndarray, inputs: li
         return _exact_response(fn, model, dt, np.asarray(x0, dtype=float), inputs, False)[..., 0]
     F = rollout(model.base.name, model.effect_names, mode, float(dt), int(n_sub), nb, nt, sens=False)
     _, y = _call(F, x0, *inputs, model.param_vector())       # x0 (nb, nx): breath by breath, as CasADi's (nx, nb)
-    return y.reshape(nb, nt)
+    return np.ascontiguousarray(y).reshape(nb, nt)
 
 
 def simulate_with_jacobian(model, mode: str, dt: float, n_sub: int, x0: np.ndarray, inputs: list[np.ndarray],
@@ -293,6 +293,7 @@ def simulate_with_jacobian(model, mode: str, dt: float, n_sub: int, x0: np.ndarr
         out = _exact_response(fn, model, dt, x0, inputs, True)
         return out[..., 0], out[..., 1:1 + npar], out[..., 1 + npar:]
     F = rollout(model.base.name, model.effect_names, mode, float(dt), int(n_sub), nb, nt)
-    _, out = _call(F, _augmented_start(x0, npar), *inputs, pv)   # out (1 + npar + nx, nb*nt)
+    _, out = _call(F, _augmented_start(x0, npar), *inputs, pv)
+    out = np.ascontiguousarray(out)                # (1 + npar + nx, nb*nt), row-major as the fit expects
     d = out[1:].T.reshape(nb, nt, npar + nx)
     return out[0].reshape(nb, nt), d[..., :npar], d[..., npar:]
