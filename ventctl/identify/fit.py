@@ -77,9 +77,10 @@ MAX_NFEV = 30
 EVALUATIONS_KEPT = 8
 #: nonlinear stage stops when the cost changes by less than this fraction
 FTOL = 1e-5
-#: nonlinear stage stops when the step changes the parameters by less than this fraction (the end of a
-#: fit is a run of rejected trial steps, the trust region shrinking by 4x each: a tighter tolerance buys
-#: a few more rejections, each a whole simulation, and moves the parameters by less than this fraction)
+#: nonlinear stage stops when the step changes the parameters by less than this fraction (a fit ends in
+#: a run of rejected trial steps, the trust region shrinking 4x each, every one a whole simulation: a
+#: tighter tolerance buys more of them; 1e-6 leaves the reference suite's diagnoses as 1e-8 did, with
+#: candidate MAEs within 1e-4, while 1e-5 stopped a fit that was still moving)
 XTOL = 1e-6
 #: most RK4 sub-steps per sample: sub-steps follow the current parameters at every evaluation; a start
 #: stiffer than this is refused (not crawled through), and a trial step beyond it is integrated with it
