@@ -73,10 +73,15 @@ MIN_BREATHS = 2
 POOR_EXCITATION_RSE = 0.5
 #: iterations (function evaluations) of the nonlinear stage
 MAX_NFEV = 30
+#: evaluations (residual, Jacobian) a fit keeps, by parameter vector
+EVALUATIONS_KEPT = 8
 #: nonlinear stage stops when the cost changes by less than this fraction
 FTOL = 1e-5
-#: nonlinear stage stops when the step changes the parameters by less than this fraction
-XTOL = 1e-8
+#: nonlinear stage stops when the step changes the parameters by less than this fraction (a fit ends in
+#: a run of rejected trial steps, the trust region shrinking 4x each, every one a whole simulation: a
+#: tighter tolerance buys more of them; 1e-6 leaves the reference suite's diagnoses as 1e-8 did, with
+#: candidate MAEs within 1e-4, while 1e-5 stopped a fit that was still moving)
+XTOL = 1e-6
 #: most RK4 sub-steps per sample: sub-steps follow the current parameters at every evaluation; a start
 #: stiffer than this is refused (not crawled through), and a trial step beyond it is integrated with it
 MAX_SUBSTEPS = 256
@@ -205,13 +210,15 @@ def breath_volume(replay: Replay, flow: np.ndarray | None = None) -> np.ndarray:
     return _breath_integral(replay, q)
 
 
-def _breath_integral(replay: Replay, x: np.ndarray) -> np.ndarray:
+def _breath_integral(replay: Replay, x: np.ndarray, breaths: tuple | None = None) -> np.ndarray:
     """Integral (signal × s) of a sampled signal since the start of each breath, by the replay's
-    :attr:`~ventctl.replay.Replay.flow_sampling` (trapezoid when linear, rectangle when held)."""
+    :attr:`~ventctl.replay.Replay.flow_sampling` (trapezoid when linear, rectangle when held).
+    ``breaths``: the replay's ``(breath_starts(), breath_index())``, when already at hand."""
     step = 0.5 * (x[:-1] + x[1:]) if replay.flow_sampling == "linear" else x[:-1]
     inc = np.concatenate([[0.0], step * replay.dt])
     v = np.cumsum(inc)
-    return v - v[replay.breath_starts()][replay.breath_index()]
+    starts, bidx = breaths or (replay.breath_starts(), replay.breath_index())
+    return v - v[starts][bidx]
 
 
 def _within(x: np.ndarray, bidx: np.ndarray, counts: np.ndarray) -> np.ndarray:
@@ -291,19 +298,46 @@ class _Linear:
     R: float              # coefficient of the flow column (R, or K1 with a Rohrer resistance), cmH2O/(L/s)
 
 
-def _linear_stage(replay: Replay, q: np.ndarray, model: LungModel, shift: int = 0) -> _Linear:
+class _Signals(dict):
+    """The signals :meth:`Component.regressors` read (``Q``, ``V``, ``Qdot``, ``P``, ``intP``,
+    ``integral``), each computed on first use; the flow's are shared by the shifts of a delay scan."""
+
+    def __init__(self, replay: Replay, q: np.ndarray):
+        super().__init__(Q=q)
+        self.replay, self.breaths = replay, (replay.breath_starts(), replay.breath_index())
+        self.shift(0)
+
+    def integral(self, x):
+        return _breath_integral(self.replay, x, self.breaths)
+
+    def shift(self, k: int) -> "_Signals":
+        """The pressure ``k`` samples later (a sensor delay), in place."""
+        p = self.replay.pressure
+        self["P"] = p[np.minimum(np.arange(len(p)) + k, len(p) - 1)] if k else p
+        self.pop("intP", None)
+        return self
+
+    def __missing__(self, key):
+        make = {"V": lambda: self.integral(self["Q"]), "Qdot": lambda: flow_derivative(self["Q"], self.replay.dt),
+                "intP": lambda: self.integral(self["P"]), "integral": lambda: self.integral}
+        if key not in make:
+            raise KeyError(key)
+        self[key] = make[key]()
+        return self[key]
+
+
+def _linear_stage(replay: Replay, q: np.ndarray, model: LungModel, shift: int = 0,
+                  sig: _Signals | None = None) -> _Linear:
     """Equation-error fit of the regression base (the single compartment) plus the components of
     ``model`` that have a regression form (:meth:`Component.regressors`).
 
-    ``shift`` (samples): fit the pressure ``shift`` samples later (a sensor delay)."""
+    ``shift`` (samples): fit the pressure ``shift`` samples later (a sensor delay); ``sig``: the
+    signals of ``replay`` and ``q`` when already at hand (a delay scan)."""
     what = _name(replay)
-    bidx = replay.breath_index()
+    sig = (sig or _Signals(replay, q)).shift(shift)
+    bidx = sig.breaths[1]
     counts = np.bincount(bidx).astype(float)
-    p = replay.pressure
-    if shift:
-        p = p[np.minimum(np.arange(len(p)) + shift, len(p) - 1)]
-    sig = {"Q": q, "V": _breath_integral(replay, q), "Qdot": flow_derivative(q, replay.dt), "P": p,
-           "intP": _breath_integral(replay, p), "integral": lambda x: _breath_integral(replay, x)}
+    p = sig["P"]
     replaced = {r for e in model.effects for r in e.replaces}
     reg_base = type(model.base).regression_base()
     cols: dict[str, np.ndarray] = {}
@@ -343,8 +377,9 @@ def _linear_stage(replay: Replay, q: np.ndarray, model: LungModel, shift: int = 
 def _delay_scan(replay: Replay, q: np.ndarray, model: LungModel, max_s: float) -> tuple[float, _Linear]:
     """Whole-sample sensor delay (s, up to ``max_s``) that minimises stage 1's residual, and that fit."""
     best = None
+    sig = _Signals(replay, q)
     for k in range(0, int(round(max_s / replay.dt)) + 1):
-        lin = _linear_stage(replay, q, model, shift=k)
+        lin = _linear_stage(replay, q, model, shift=k, sig=sig)
         if best is None or lin.rss < best[1].rss:
             best = (k * replay.dt, lin)
     return best
@@ -429,7 +464,8 @@ class _Problem:
         names = list(model.params)
         self.cols = [names.index(n) for n in free if n != self.delay]
         self.scale = np.array([self.info[n].scale for n in free if n != self.delay])
-        self._key = None
+        self._kept: dict = {}
+        self._basis = None    # the start basis of the last evaluation (the offsets criterion)
 
     def model_at(self, theta) -> LungModel:
         return self.model.with_params(**dict(zip(self.free, map(float, theta))))
@@ -443,11 +479,20 @@ class _Problem:
         return np.asarray(m.state_at_pressure(self.p_start), dtype=float)
 
     def evaluate(self, theta, jac: bool = True):
-        """``(y, residual, J)`` at ``theta`` (J None when ``jac`` is False); the last one is cached."""
+        """``(y, residual, J)`` at ``theta`` (J None when ``jac`` is False). The last ``EVALUATIONS_KEPT``
+        are kept: the least-squares solver asks for the Jacobian where it accepts a step, and the fit
+        ends at its last accepted point, usually a few rejected trial steps back."""
         jac = jac or self.offsets      # the breath starts are estimated from the initial-state sensitivities
-        key = (tuple(np.asarray(theta, float)), jac)
-        if self._key is not None and (key == self._key or (not jac and key[0] == self._key[0])):
-            return self._out
+        key = tuple(np.asarray(theta, float))
+        hit = self._kept.get(key)
+        if hit is None or (jac and hit[0][2] is None):
+            hit = self._kept[key] = (self._evaluate(theta, jac), self._basis)
+            while len(self._kept) > EVALUATIONS_KEPT:
+                self._kept.pop(next(iter(self._kept)))
+        out, self._basis = hit
+        return out
+
+    def _evaluate(self, theta, jac: bool):
         m = self.model_at(theta)
         x0 = self._x0(m)
         # from the current parameters, at every evaluation (the exact path has no sub-steps)
@@ -456,11 +501,11 @@ class _Problem:
             y = simulate(m, self.sim_mode, self.dt, n_sub, x0, self.inputs)
             y = _shift(y, m.delay, self.dt)
             r = y - self.meas
-            self._key, self._out = key, (y, r[self.valid], None)
-            return self._out
+            return y, r[self.valid], None
         y, jp, jx = simulate_with_jacobian(m, self.sim_mode, self.dt, n_sub, x0, self.inputs)
         J = jp[:, :, self.cols] * self.scale
         # initial states that depend on the parameters (rest at the measured start pressure): chain rule
+        # (with offsets the start basis spans this term, but its ridge does not remove all of it)
         dx = []
         for n in (f for f in self.free if f != self.delay):
             v = float(theta[self.free.index(n)])
@@ -481,8 +526,7 @@ class _Problem:
             basis = self._start_basis(_shift(jx, m.delay, self.dt))   # the start's responses, delayed alike
             r, J = self._project(r, basis), self._project(J, basis)
             self._basis = basis
-        self._key, self._out = key, (y, r[self.valid], J[self.valid])
-        return self._out
+        return y, r[self.valid], J[self.valid]
 
     def _start_basis(self, jx):
         """Per breath, the pressure shapes its start can add: a constant (the offset) and the response to

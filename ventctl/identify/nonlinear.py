@@ -93,16 +93,25 @@ def sample_step(base: str, effects: tuple, mode: str, dt: float, n_sub: int, sen
         kernel = ca.Function("kernel", si, sub.call(si)[:1])
         return ca.Function(_unique_name("step", base, effects, mode, dt, n_sub), [z, *u, p],
                            [_fold(kernel, mode, n_sub, dt / n_sub, z, sub_u, p, []), y])
+    if n_sub == 1:
+        # one sub-step: the whole step as one expression, so that the output at the start of the period
+        # and the first RK4 stage share their common terms (the same arithmetic, done once)
+        z, p = ca.SX.sym("z", nz), ca.SX.sym("p", npar)
+        u = [ca.SX.sym(head.name_in(i), head.sparsity_in(i)) for i in range(1, head.n_in() - 1)]
+    sym = ca.SX if n_sub == 1 else ca.MX
     y, dy = _tangent(head, 1, nx, npar)(z, *u, p)
     held = mode != "command_continuous"
     if mode == "command":
         q, dq = _tangent(head, 2, nx, npar)(z, *u, p)
-        sub_u, extra = [q, u[-1], ca.MX(0.0)], [dq]
+        sub_u, extra = [q, u[-1], sym(0.0)], [dq]
     else:
-        sub_u, extra = u, ([ca.MX(1, npar + nx)] if held else [])
+        sub_u, extra = u, ([sym(1, npar + nx)] if held else [])
     kernel = _tangent(sub, 0, nx, npar, held=held, stacked=True)
-    return ca.Function(_unique_name("sens", base, effects, mode, dt, n_sub), [z, *u, p],
-                       [_fold(kernel, mode, n_sub, dt / n_sub, z, sub_u, p, extra), ca.vertcat(y, dy.T)])
+    if n_sub == 1:
+        outs = ca.cse([kernel(z, *sub_u, p, *extra), ca.vertcat(y, dy.T)])
+    else:
+        outs = [_fold(kernel, mode, n_sub, dt / n_sub, z, sub_u, p, extra), ca.vertcat(y, dy.T)]
+    return ca.Function(_unique_name("sens", base, effects, mode, dt, n_sub), [z, *u, p], outs)
 
 
 def _fold(kernel: ca.Function, mode: str, n_sub: int, h: float, z, u: list, p, extra: list):
@@ -198,7 +207,7 @@ def _exact(model, mode: str, exact: bool):
 def _exact_response(fn, model, dt: float, x0: np.ndarray, inputs: list[np.ndarray], sens: bool) -> np.ndarray:
     """(nb, nt, 1 [+ np + nx]) outputs of the exact path (pressure, then its derivatives)."""
     pv = model.param_vector()
-    F, G, H, D = (np.asarray(m, dtype=float) for m in fn(pv))
+    F, G, H, D = (np.ascontiguousarray(m) for m in _call(fn, pv))
     nb, nx = x0.shape
     if sens:
         z0 = _augmented_start(x0, len(pv))
@@ -219,9 +228,23 @@ def _augmented_start(x0: np.ndarray, npar: int) -> np.ndarray:
     return np.hstack([x0, np.broadcast_to(s0, (nb, s0.size))])
 
 
-def _args(x0: np.ndarray, inputs: list[np.ndarray]) -> list[np.ndarray]:
-    nb, nt = inputs[0].shape
-    return [np.ascontiguousarray(x0.T)] + [np.reshape(u, (1, nb * nt)) for u in inputs]
+def _call(fn: ca.Function, *args: np.ndarray) -> list[np.ndarray]:
+    """``fn`` evaluated on numpy arrays into numpy arrays through its buffer (no conversion to and from
+    CasADi matrices, which costs more than a cheap rollout). CasADi stores a matrix column by column: an
+    (r, c) input is any array of its r·c values in that order (a C-ordered (c, r) array), or of r values
+    repeated over the c columns (as CasADi's call repeats a column); the outputs are (r, c) views."""
+    buf, trigger = fn.buffer()
+    keep = []
+    for i, a in enumerate(args):
+        r, c = fn.size_in(i)
+        a = np.asarray(a, dtype=float).reshape(-1, r)
+        keep.append(np.ascontiguousarray(np.broadcast_to(a, (c, r))))
+        buf.set_arg(i, memoryview(keep[-1]))
+    outs = [np.empty(fn.size_out(i)[::-1]) for i in range(fn.n_out())]
+    for i, o in enumerate(outs):
+        buf.set_res(i, memoryview(o))
+    trigger()
+    return [o.T for o in outs]
 
 
 def simulate(model, mode: str, dt: float, n_sub: int, x0: np.ndarray, inputs: list[np.ndarray],
@@ -234,8 +257,8 @@ def simulate(model, mode: str, dt: float, n_sub: int, x0: np.ndarray, inputs: li
     if fn is not None:
         return _exact_response(fn, model, dt, np.asarray(x0, dtype=float), inputs, False)[..., 0]
     F = rollout(model.base.name, model.effect_names, mode, float(dt), int(n_sub), nb, nt, sens=False)
-    _, y = F(*_args(np.asarray(x0, dtype=float), inputs), model.param_vector())
-    return np.asarray(y).reshape(nb, nt)
+    _, y = _call(F, x0, *inputs, model.param_vector())       # x0 (nb, nx): breath by breath, as CasADi's (nx, nb)
+    return np.ascontiguousarray(y).reshape(nb, nt)
 
 
 def simulate_with_jacobian(model, mode: str, dt: float, n_sub: int, x0: np.ndarray, inputs: list[np.ndarray],
@@ -270,7 +293,7 @@ def simulate_with_jacobian(model, mode: str, dt: float, n_sub: int, x0: np.ndarr
         out = _exact_response(fn, model, dt, x0, inputs, True)
         return out[..., 0], out[..., 1:1 + npar], out[..., 1 + npar:]
     F = rollout(model.base.name, model.effect_names, mode, float(dt), int(n_sub), nb, nt)
-    _, out = F(*_args(_augmented_start(x0, npar), inputs), pv)
-    out = np.asarray(out)                          # (1 + npar + nx, nb*nt)
+    _, out = _call(F, _augmented_start(x0, npar), *inputs, pv)
+    out = np.ascontiguousarray(out)                # (1 + npar + nx, nb*nt), row-major as the fit expects
     d = out[1:].T.reshape(nb, nt, npar + nx)
     return out[0].reshape(nb, nt), d[..., :npar], d[..., npar:]
