@@ -23,6 +23,10 @@ from ventctl.errors import VentctlError
 
 #: how long to wait for an existing scheduler to answer, s
 CONNECT_TIMEOUT_S = 10.0
+#: log level of the embedded cluster's own loggers: what fails in a task comes back as an error record,
+#: so dask's internal messages (e.g. a heartbeat that a loaded machine delays, logged at ERROR with a
+#: traceback although the work goes on) stay out of the user's terminal
+CLUSTER_LOG_LEVEL = logging.CRITICAL
 
 
 class ClusterError(VentctlError):
@@ -77,7 +81,7 @@ def connect(scheduler: str | None = None, workers: int | None = None, memory_lim
         raise ClusterError(f"--workers {n}: must be >= 1")
     with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
                       dashboard_address=":0", memory_limit=memory_limit,
-                      silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+                      silence_logs=CLUSTER_LOG_LEVEL) as cluster, Client(cluster) as client:
         yield client
 
 
