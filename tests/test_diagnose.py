@@ -7,7 +7,6 @@ import re
 import numpy as np
 import pytest
 
-from ventctl.cli import main
 from ventctl.errors import FitError, ModelError
 from ventctl.identify.diagnose import adopt, diagnose
 from ventctl.identify.fit import fit
@@ -16,14 +15,9 @@ from ventctl.io import read_replays, write_replay
 from ventctl.physics.lung import LungModel
 from ventctl.synth import SynthConfig, synthesize
 
+from _cli import run
+
 FLOW_FOLDERS = ["2020-07-31-UFlow-Performance", "2020-06-21-RunForRecord2-AIR"]
-
-
-def run(capsys, *argv):
-    with pytest.raises(SystemExit) as e:
-        main(list(argv))
-    out, err = capsys.readouterr()
-    return e.value.code, out, err
 
 
 @pytest.fixture(scope="module")

@@ -10,17 +10,11 @@ from pathlib import Path
 
 import pytest
 
-from ventctl.cli import main
 from ventctl.fetch import RESPIRAWORKS_BASE_URL, RESPIRAWORKS_COMMIT, RESPIRAWORKS_FILES
 
+from _cli import run
+
 SAMPLE = "software/sample-data"
-
-
-def run(capsys, *argv):
-    with pytest.raises(SystemExit) as e:
-        main(list(argv))
-    out, err = capsys.readouterr()
-    return e.value.code, out, err
 
 
 class _Quiet(http.server.SimpleHTTPRequestHandler):

@@ -5,20 +5,14 @@ import json
 import numpy as np
 import pytest
 
-from ventctl.cli import main
 from ventctl.io import describe, write_replay
 from ventctl.io.respiraworks import COVENT_TESTS
 from ventctl.replay import Replay, ReplayMeta
 
+from _cli import run
+
 #: folders whose files carry both a measured flow (net_flow) and a volume
 FLOW_AND_VOLUME = ("2020-07-31-UFlow-Performance", "2020-06-21-RunForRecord2-AIR")
-
-
-def run(capsys, *argv):
-    with pytest.raises(SystemExit) as e:
-        main(list(argv))
-    out, err = capsys.readouterr()
-    return e.value.code, out, err
 
 
 def test_info_json_on_every_dat(respiraworks, capsys):

@@ -6,30 +6,18 @@ import json
 import numpy as np
 import pytest
 
-from ventctl.cli import main
 from ventctl.io import read_replay
 from ventctl.twin.compare import compare_breaths
 from ventctl.twin.model import load_twin
 
+from _cli import run, one_line_exit_2
+
 CONTROL = "2020-07-01-Control-Tests-AIR"
-
-
-def run(capsys, *argv):
-    with pytest.raises(SystemExit) as e:
-        main(list(argv))
-    out, err = capsys.readouterr()
-    return e.value.code, out, err
-
-
-def _one_line_exit_2(code, out, err, *needles):
-    assert code == 2 and out == "" and err.count("\n") == 1 and "Traceback" not in err, err
-    for n in needles:
-        assert n in err, (n, err)
 
 
 def test_missing_input_file(tmp_path, capsys):
     code, out, err = run(capsys, "twin", "fit", str(tmp_path / "nope.dat"), "--out", str(tmp_path / "t.yaml"))
-    _one_line_exit_2(code, out, err, "nope.dat")
+    one_line_exit_2(code, out, err, "nope.dat")
     assert not (tmp_path / "t.yaml").exists()
 
 
@@ -37,14 +25,14 @@ def test_missing_input_file(tmp_path, capsys):
 def test_bad_output_path_is_caught_before_any_work(respiraworks, tmp_path, capsys, out, needle):
     f = respiraworks / CONTROL / "covent_pc_1.dat"
     code, o, err = run(capsys, "twin", "fit", str(f), "--out", str(tmp_path / out))
-    _one_line_exit_2(code, o, err, needle)
+    one_line_exit_2(code, o, err, needle)
     assert list(tmp_path.iterdir()) == []
 
 
 def test_recording_without_commands_is_rejected(respiraworks, tmp_path, capsys):
     f = respiraworks / "2020-07-31-UFlow-Performance" / "covent_pc_1.dat"
     code, out, err = run(capsys, "twin", "fit", str(f), "--out", str(tmp_path / "t.yaml"))
-    _one_line_exit_2(code, out, err, "covent_pc_1.dat", "cmd_inh_valve")
+    one_line_exit_2(code, out, err, "covent_pc_1.dat", "cmd_inh_valve")
     assert list(tmp_path.iterdir()) == []
 
 

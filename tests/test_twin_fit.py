@@ -7,18 +7,11 @@ import numpy as np
 
 import pytest
 
-from ventctl.cli import main
+from _cli import run
 
 CONTROL_TESTS = "2020-07-01-Control-Tests-AIR"
 #: relative error on the labelled compliance the issue accepts
 C_TOLERANCE = 0.15
-
-
-def run(capsys, *argv):
-    with pytest.raises(SystemExit) as e:
-        main(list(argv))
-    out, err = capsys.readouterr()
-    return e.value.code, out, err
 
 
 @pytest.mark.parametrize("test", [1, 3, 4, 5, 7, 8])  # 2 and 6 (tau = RC ~ 1 s) reach no plateau

@@ -11,6 +11,8 @@ from ventctl.physics.lung import LungModel
 from ventctl.sim.closed_loop import simulate_closed_loop
 from ventctl.twin.actuators import ValveData, fit_valve
 
+from _cli import run as _run, one_line_exit_2
+
 DT = 0.01
 INHALE = InhalePinchValve(knots=(0.05, 0.5, 1.0), opening=(0.01, 0.08, 0.2), supply_cmh2o=50.0, tau_s=0.015,
                           delay_steps=2)
@@ -174,26 +176,11 @@ def test_quiet_recordings_are_predicted_quiet(predictions):
 
 
 # --------------------------------------------------------------------------- ventctl twin predict
-def _run(capsys, *argv):
-    from ventctl.cli import main
-
-    with pytest.raises(SystemExit) as e:
-        main(list(argv))
-    out, err = capsys.readouterr()
-    return e.value.code, out, err
-
-
-def _one_line_exit_2(code, out, err, *needles):
-    assert code == 2 and out == "" and err.count("\n") == 1 and "Traceback" not in err, err
-    for n in needles:
-        assert n in err, (n, err)
-
-
 def test_predict_bad_inputs_exit_2_with_one_line(respiraworks, tmp_path, capsys):
     f = str(respiraworks / CONTROL / "covent_pc_7.dat")
-    _one_line_exit_2(*_run(capsys, "twin", "predict", str(tmp_path / "none.yaml"), f), "none.yaml")
+    one_line_exit_2(*_run(capsys, "twin", "predict", str(tmp_path / "none.yaml"), f), "none.yaml")
     (tmp_path / "bad.yaml").write_text("name: not a twin\n")
-    _one_line_exit_2(*_run(capsys, "twin", "predict", str(tmp_path / "bad.yaml"), f), "not a ventctl twin")
+    one_line_exit_2(*_run(capsys, "twin", "predict", str(tmp_path / "bad.yaml"), f), "not a ventctl twin")
 
 
 def test_predict_json_contract_and_unknown_recording(held_out_twin, respiraworks, tmp_path, capsys):
@@ -203,9 +190,9 @@ def test_predict_json_contract_and_unknown_recording(held_out_twin, respiraworks
 
     twin, _ = held_out_twin
     path = write_twin(twin, tmp_path / "twin.yaml")
-    _one_line_exit_2(*_run(capsys, "twin", "predict", str(path), str(respiraworks / CONTROL / "covent_pc_1.dat")),
-                     "no lung for")
-    _one_line_exit_2(*_run(capsys, "twin", "predict", str(path), str(tmp_path / "nope.dat")), "nope.dat")
+    one_line_exit_2(*_run(capsys, "twin", "predict", str(path), str(respiraworks / CONTROL / "covent_pc_1.dat")),
+                    "no lung for")
+    one_line_exit_2(*_run(capsys, "twin", "predict", str(path), str(tmp_path / "nope.dat")), "nope.dat")
     code, out, err = _run(capsys, "twin", "predict", str(path), str(respiraworks / CONTROL / "covent_pc_7.dat"),
                           "--json")
     assert code == 0, err
