@@ -179,7 +179,7 @@ def plot_redesign(designs: list, gains: dict, path) -> Path:
     for a, d in zip(panels, designs):
         res = run_gains(d, [gains[k][0] for k in labels], [gains[k][1] for k in labels])
         nb = d.targets.pressure.shape[0]
-        t = np.arange(res.pressure.shape[1]) * res.dt
+        t = res.time
         a.plot(t, res.target[0], color="0.6", lw=1.0, ls=":", label="set point")
         for j, k in enumerate(labels):
             a.plot(t, res.pressure[j * nb], lw=1.2, label=k)

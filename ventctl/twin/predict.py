@@ -145,9 +145,20 @@ def predict(twin: Twin, replay) -> Prediction:
     entry = twin.lung(replay.path)
     start = score_start(replay, entry.breaths_fitted)
     act, cv = twin.actuators_for(replay.path)
-    res = free_run(twin, replay, actuators=act)
+    return scored(replay, free_run(twin, replay, actuators=act), start, cv)
+
+
+def scored(replay, res: ClosedLoopResult, start: int, cross_validated: bool) -> Prediction:
+    """A free run ``res`` of ``replay`` compared breath by breath from sample ``start`` on
+    (:func:`~ventctl.twin.compare.compare_breaths`, the predicted sensor reading beside the recorded one).
+
+    Raises
+    ------
+    TwinError
+        The run diverged.
+    """
     if not res.stable[0]:
-        raise TwinError(f"{Path(replay.path).name}: the twin's free run diverged")
+        raise TwinError(f"{Path(replay.path or 'replay').name}: the twin's free run diverged")
     cmp = compare_breaths(replay, res.pressure[0], score_from=start, predicted_measured=res.measured[0])
-    return Prediction(file=replay.path, result=res, comparison=cmp,
-                      score_from=start, cross_validated=cv)
+    return Prediction(file=replay.path, result=res, comparison=cmp, score_from=start,
+                      cross_validated=cross_validated)

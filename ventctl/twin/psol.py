@@ -25,7 +25,7 @@ from ventctl.control.respiraworks import KI_PSOL, PSOL_MAPPING, RespiraWorksPI
 from ventctl.physics.actuators import ExhalePinchValve, VentilatorActuators
 from ventctl.twin.actuators import ValveData, fit_valve
 from ventctl.twin.model import Twin, TwinError, identify_lung
-from ventctl.twin.predict import Prediction
+from ventctl.twin.predict import Prediction, free_run, score_start, scored
 from ventctl.units import PERCENT_PER_FRACTION
 
 #: transport delays scanned for the PSOL, samples
@@ -99,12 +99,5 @@ def predict_psol(tw: PsolTwin, replay) -> Prediction:
     TwinError
         No set point, no breath left to score, or a diverged run.
     """
-    from ventctl.twin.compare import compare_breaths
-    from ventctl.twin.predict import free_run, score_start
-
-    start = score_start(replay, tw.lung.breaths_fitted)
     res = free_run(None, replay, actuators=tw.actuators, lung=tw.lung.model, controller=tw.controller)
-    if not res.stable[0]:
-        raise TwinError(f"{replay.path or 'replay'}: the PSOL twin's free run diverged")
-    cmp = compare_breaths(replay, res.pressure[0], score_from=start, predicted_measured=res.measured[0])
-    return Prediction(file=replay.path, result=res, comparison=cmp, score_from=start, cross_validated=True)
+    return scored(replay, res, score_start(replay, tw.lung.breaths_fitted), cross_validated=True)
