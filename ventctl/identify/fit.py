@@ -60,8 +60,8 @@ from ventctl.physics.lung import LungModel, flow_derivative, flow_slope
 from ventctl.physics.valve import TanhValve, flow_sequence
 from ventctl.replay import Replay
 from ventctl.sim.delay import delay_indices, shift_delay
-from ventctl.sim.openloop import (R_EXHALE_DEFAULT, batch_breaths, exhalation_convention, simulate_command_driven,
-                                  simulate_flow_driven)
+from ventctl.sim.openloop import (R_EXHALE_DEFAULT, batch_breaths, exhalation_convention, flow_before_start,
+                                  simulate_command_driven, simulate_flow_driven)
 
 scipy_optimize = lazy_module("scipy.optimize")
 scipy_linalg = lazy_module("scipy.linalg")
@@ -453,6 +453,8 @@ class _Problem:
             # the thesis's open-loop test: each breath from its first measured sample (as the open-loop
             # simulators start it, ventctl.sim.openloop)
             self.p_start, self.q_start = self.meas[:, 0], q_first
+            self.q_before = (flow_before_start(replay.flow_or_derived(), self.idx[:, 0], replay.flow_sampling)
+                             if mode == "flow" else None)
         n0 = model.substeps(dt, self.g_sub)
         if n0 > MAX_SUBSTEPS:
             raise FitError(f"{_name(replay)}: {model.name} is too stiff to fit at dt = {dt:g} s "
@@ -473,7 +475,7 @@ class _Problem:
     def _x0(self, m: LungModel) -> np.ndarray:
         nb = self.idx.shape[0]
         if self.thesis:
-            return np.asarray(m.state_at_output(self.p_start, self.q_start), dtype=float)
+            return np.asarray(m.state_at_output(self.p_start, self.q_start, self.q_before), dtype=float)
         if self.mode == "flow":
             return np.broadcast_to(m.state_at_pressure(m.P0), (nb, len(m.state_names))).copy()
         return np.asarray(m.state_at_pressure(self.p_start), dtype=float)

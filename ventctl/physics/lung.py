@@ -443,23 +443,25 @@ class LungModel:
             cols.append(np.zeros_like(dp))
         return np.stack(np.broadcast_arrays(*cols), axis=-1)
 
-    def state_at_output(self, p, Q=0.0) -> np.ndarray:
+    def state_at_output(self, p, Q=0.0, Q_before=None) -> np.ndarray:
         """States at which the model reads pressure ``p`` (cmH2O) while the ventilator delivers flow ``Q``
-        (L/s), quasi-statically: the airway carries ``Q_aw = Q - Q_shunt(p)`` (no circuit charging), every
-        compartment sits at the alveolar pressure ``p`` less the airway drop at ``Q_aw`` (``k1 Q_aw + k2 Q_aw |Q_aw|``,
-        scaled by an outflow ratio when ``Q_aw < 0``); (..., nx).
+        (L/s), quasi-statically: the airway carries ``Q_aw = Q - Q_shunt(p)``, every compartment sits at
+        the alveolar pressure ``p`` less the airway drop at ``Q_aw`` (``k1 Q_aw + k2 Q_aw |Q_aw|``, scaled
+        by an outflow ratio when ``Q_aw < 0``); (..., nx).
 
-        With ``Q = Q_shunt(p)`` (no airway flow) this is :meth:`state_at_pressure`. Used to start each
-        simulated breath consistently with its first measured sample (exact for models without a circuit
-        compliance: ``h(x, Q) = p``; with one, the airway flow is taken as 0: exact for a breath that
-        starts from rest, the usual case).
+        With a circuit compliance the sensor reads the circuit node, which does not jump with the flow:
+        the airway carries the flow that reached the node *before* the instant, ``Q_before`` (L/s, the
+        node quasi-steady: its charging current ``Ct dp/dt`` is neglected), ``Q_aw = Q_before -
+        Q_shunt(p)``; without it, or where it is NaN, the airway flow is 0 (a breath that starts from
+        rest, before the node has passed any flow on). With ``Q = Q_shunt(p)`` this is
+        :meth:`state_at_pressure`. Used to start each simulated breath consistently with its first
+        measured sample (exact for models without a circuit compliance: ``h(x, Q) = p``).
         """
         p, Q = np.broadcast_arrays(np.asarray(p, dtype=float), np.asarray(Q, dtype=float))
         q_aw = Q - self.rest_flow(p)
         if "P_c" in self.state_names:
-            # with a circuit compliance the sensor reads the circuit node, which does not jump with the
-            # flow: a breath that starts from rest has not yet pushed flow through the airway
-            q_aw = np.zeros_like(q_aw)
+            qb = np.broadcast_to(np.nan if Q_before is None else np.asarray(Q_before, dtype=float), p.shape)
+            q_aw = np.where(np.isnan(qb), 0.0, qb - self.rest_flow(p))
         drop = np.asarray(self.equations.drop.map(q_aw.size)(q_aw.reshape(1, -1), self.param_vector()),
                           dtype=float).reshape(q_aw.shape)
         x = np.array(self.state_at_pressure(p - drop), dtype=float)

@@ -141,14 +141,16 @@ def _method(method: str) -> str:
 
 def flow_driven_batch(lung: LungModel, q: np.ndarray, p_start: np.ndarray, dt: float,
                       method: str = "auto", n_sub: int | None = None, x0: np.ndarray | None = None,
-                      sampling: str = "held") -> np.ndarray:
+                      sampling: str = "held", q_before: np.ndarray | None = None) -> np.ndarray:
     """Measured pressure (cmH2O) of a lung driven by flows ``q`` (n_batch, n_steps, L/s): each held over
     its sample period (``sampling="held"``, the shared sampled-data convention, :mod:`ventctl.sim.plant`)
     or joined linearly to the next sample (``"linear"``: a sensor's instantaneous samples,
     :func:`ventctl.physics.lung.flow_slope`).
 
     Each row starts in the state that reads ``p_start`` (cmH2O, one per row) at its first flow sample
-    (:meth:`LungModel.state_at_output`; at rest when that flow is the rest flow). ``method``:
+    (:meth:`LungModel.state_at_output`; at rest when that flow is the rest flow); a circuit node passes
+    on ``q_before`` (L/s, one per row, :func:`flow_before_start`; default: nothing, a breath from rest).
+    ``method``:
     ``"exact"`` (linear models: exact zoh discretisation), ``"rk4"`` (CasADi RK4), ``"auto"`` (exact
     when linear). ``n_sub``: RK4 sub-steps per sample (default from the fastest mode,
     :meth:`LungModel.substeps`). ``x0`` (n_batch, n_states): explicit initial states instead.
@@ -160,7 +162,7 @@ def flow_driven_batch(lung: LungModel, q: np.ndarray, p_start: np.ndarray, dt: f
     plant = SampledPlant(lung, dt, FlowSource(), backend=method, n_sub=n_sub)
     qdot = flow_derivative(q, dt, axis=1) if (plant.improper and nt > 1) else None
     if x0 is None:
-        x0 = lung.state_at_output(np.asarray(p_start, dtype=float) * np.ones(nb), q[:, 0])
+        x0 = lung.state_at_output(np.asarray(p_start, dtype=float) * np.ones(nb), q[:, 0], q_before)
     x0 = np.broadcast_to(np.asarray(x0, dtype=float), (nb, len(lung.state_names)))
     qs = flow_slope(q, dt, sampling, axis=1) if sampling != "held" else None
     y = plant.run(plant.from_lung_states(x0), q, qdot=qdot, q_slope=qs)
@@ -209,18 +211,32 @@ def _score(replay: Replay, y: np.ndarray, idx: np.ndarray, valid: np.ndarray, mo
                           breath_mae=e["breath_mae"], time=replay.time, measured=replay.pressure, inputs=inputs)
 
 
+def flow_before_start(q: np.ndarray, starts: np.ndarray, sampling: str) -> np.ndarray:
+    """The measured flow (L/s) just before each breath's first sample ``starts`` of the record's flow
+    ``q``, what a circuit node has been passing on to the airway (:meth:`LungModel.state_at_output`):
+    the first sample itself when the samples are a continuous flow's (``sampling="linear"``), the
+    previous one when each is held over its period (``"held"``: the flow of the interval before); NaN
+    (at rest) for a held breath at the record's start, which has nothing before it."""
+    starts = np.asarray(starts, dtype=int)
+    if sampling == "linear":
+        return np.asarray(q, dtype=float)[starts]
+    return np.where(starts > 0, np.asarray(q, dtype=float)[np.maximum(starts - 1, 0)], np.nan)
+
+
 def simulate_flow_driven(lung, replay: Replay, reset: str = "breath", method: str = "auto") -> OpenLoopResult:
     """Predict pressure from the measured flow (flow-driven open-loop test), any :class:`LungModel`.
 
     The flow between samples follows the replay's :attr:`~ventctl.replay.Replay.flow_sampling` (joined
     linearly for a sensor's samples, held for ventctl's synthetic data), as in the fit: the exact
     discretisation for linear models, RK4 for nonlinear ones. Each breath (``reset="breath"``) starts at
-    its measured initial pressure (:func:`flow_driven_batch`). ``method``: ``"auto"``, ``"exact"`` or ``"rk4"``.
+    its measured initial pressure, a circuit node passing on the flow before it
+    (:func:`flow_driven_batch`, :func:`flow_before_start`). ``method``: ``"auto"``, ``"exact"`` or ``"rk4"``.
     """
     q = replay.flow_or_derived()
     idx, valid = batch_breaths(replay, reset)
     y = flow_driven_batch(lung, q[idx], replay.pressure[idx[:, 0]], replay.dt, method,
-                          sampling=replay.flow_sampling)
+                          sampling=replay.flow_sampling,
+                          q_before=flow_before_start(q, idx[:, 0], replay.flow_sampling))
     return _score(replay, y, idx, valid, "flow", {"flow": q})
 
 
