@@ -96,3 +96,15 @@ def test_cli_bad_criterion_is_one_line_exit_2(command, capsys):
     code, out, err = _cli([command, str(BUNDLED), "--criterion", "l1"], capsys)
     assert code == 2 and out == ""
     assert err.count("\n") == 1 and "--criterion" in err and "offsets" in err and "thesis" in err, err
+
+
+@pytest.mark.parametrize("folder, name", [("2020-06-21-RunForRecord2-AIR", "covent_pc_4.dat"),
+                                          ("2020-07-31-UFlow-Performance", "covent_pc_6.dat")])
+def test_real_circuit_compliance_free_run_nests_the_single_compartment(respiraworks, folder, name):
+    """A circuit compliance nests the single compartment on the free run too: its node starts with the
+    flow before each breath in the airway (these breaths start mid-flow), so the thesis-criterion fit
+    is no worse than its base (started with no airway flow it was 2.8x and 6.4x worse)."""
+    replay = read_replay(respiraworks / folder / name)
+    base = fit("single_compartment", replay, criterion="thesis")
+    cc = fit("single_compartment+circuit_compliance", replay, criterion="thesis")
+    assert cc.mae_thesis <= base.mae_thesis * 1.001
