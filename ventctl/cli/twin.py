@@ -31,8 +31,10 @@ def twin_group() -> None:
 @click.option("--figures", "fig_dir", type=click.Path(file_okay=False),
               help="Directory (existing) for actuators.png and reconstruction.png.")
 @click.option("--no-cv", is_flag=True, help="Skip the actuators' leave-one-test-out cross-validation.")
+@click.option("--no-refine", is_flag=True,
+              help="Keep the flow-driven lungs (skip their refinement on the closed-loop free run).")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout and nothing else.")
-def twin_fit(files, out, lung_breaths, fig_dir, no_cv, as_json) -> None:
+def twin_fit(files, out, lung_breaths, fig_dir, no_cv, no_refine, as_json) -> None:
     """Identify a twin from RespiraWorks Control-Tests recordings (commands + venturi dps).
 
     Units: pressure cmH2O, flow L/s, commands 0-1, R cmH2O/(L/s), C mL/cmH2O."""
@@ -43,7 +45,8 @@ def twin_fit(files, out, lung_breaths, fig_dir, no_cv, as_json) -> None:
         raise TwinError(f"{fig_dir}: --figures directory does not exist")
     replays = [read_replay(f) for f in files]  # every input read (and checked) before the long work
     say = (lambda s: None) if as_json or not sys.stderr.isatty() else (lambda s: click.echo(s, err=True))
-    twin = fit_twin(replays, lung_breaths=lung_breaths, cross_validate=not no_cv, progress=say)
+    twin = fit_twin(replays, lung_breaths=lung_breaths, cross_validate=not no_cv, refine=not no_refine,
+                    progress=say)
     figures = []
     if fig_dir is not None:
         from ventctl.control.respiraworks import reconstruct_commands
@@ -62,7 +65,9 @@ def twin_fit(files, out, lung_breaths, fig_dir, no_cv, as_json) -> None:
     for e, rec in zip(twin.lungs, twin.reconstruction):
         p = ", ".join(f"{k}={v:.4g}" for k, v in e.model.params.items())
         c = e.labels.get("C")
-        click.echo(f"  {Path(e.file).name}: {e.model.name} ({p}; C label {c}), MAE {e.mae:.3f} cmH2O; "
+        ref = e.refinement.get("pressure_mae_cmh2o")
+        ref = f", closed-loop free-run MAE {ref[0]:.3f} -> {ref[1]:.3f} cmH2O (refined)" if ref else ""
+        click.echo(f"  {Path(e.file).name}: {e.model.name} ({p}; C label {c}), MAE {e.mae:.3f} cmH2O{ref}; "
                    f"command reconstruction median |error| {rec['inhale_median_abs_error']:.4f}")
     for row in twin.identification.get("cross_validation", []):
         click.echo(f"  actuators, {Path(row['name']).name} held out: inhale MAE {row['inhale_mae']:.3f}, "

@@ -75,6 +75,9 @@ class LungEntry:
         diagnose's one-sentence recommendation.
     pip, peep : float
         Set-point levels the controller runs at, cmH2O.
+    refinement : dict
+        Evidence of the closed-loop refinement of ``model`` (:mod:`ventctl.twin.refine`); empty when
+        the lung is the flow-driven fit.
     """
 
     file: str
@@ -85,6 +88,7 @@ class LungEntry:
     diagnosis: str
     pip: float
     peep: float
+    refinement: dict = field(default_factory=dict)
 
     def controller(self, dt: float = LOOP_PERIOD_S) -> RespiraWorksPI:
         """The recorded controller at this recording's settings."""
@@ -138,7 +142,8 @@ class Twin:
             "lungs": [{"file": e.file, "labels": e.labels, "model": e.model.name,
                        "params": {k: float(v) for k, v in e.model.params.items()}, "mae_cmh2o": e.mae,
                        "breaths_fitted": e.breaths_fitted, "diagnosis": e.diagnosis,
-                       "pip_cmh2o": e.pip, "peep_cmh2o": e.peep} for e in self.lungs],
+                       "pip_cmh2o": e.pip, "peep_cmh2o": e.peep, "closed_loop_refinement": e.refinement}
+                      for e in self.lungs],
         })
 
 
@@ -274,7 +279,7 @@ def _check_inputs(replays) -> None:
 
 
 def fit_twin(replays, *, lung_breaths: int = LUNG_BREATHS_DEFAULT, cross_validate: bool = True,
-             progress=None) -> Twin:
+             refine: bool = True, progress=None) -> Twin:
     """Build a twin from recordings that carry the valve commands (module docstring).
 
     Parameters
@@ -284,6 +289,9 @@ def fit_twin(replays, *, lung_breaths: int = LUNG_BREATHS_DEFAULT, cross_validat
         Breaths of each recording its lung is identified from.
     cross_validate : bool
         Run the actuators' leave-one-test-out folds.
+    refine : bool
+        Refine each flow-driven lung on the closed-loop free run of its identification breaths, with
+        the valves the twin predicts that recording with (:func:`ventctl.twin.refine.refine_lung`).
     progress : callable, optional
         Called with a short text after each stage.
 
@@ -314,8 +322,17 @@ def fit_twin(replays, *, lung_breaths: int = LUNG_BREATHS_DEFAULT, cross_validat
         say(f"lung of {Path(r.path).name} identified")
     ident_d = ident.to_dict()
     ident_d.pop("model")
-    return Twin(lungs=lungs, actuators=ident.actuators, identification=ident_d, reconstruction=recs,
+    twin = Twin(lungs=lungs, actuators=ident.actuators, identification=ident_d, reconstruction=recs,
                 folds=ident.folds)
+    if not refine:
+        return twin
+    from ventctl.twin.refine import refine_lung
+
+    refined = []
+    for r, e in zip(replays, lungs):
+        refined.append(refine_lung(e, r, twin.actuators_for(r.path)[0])[0])
+        say(f"lung of {Path(r.path).name} refined on its closed-loop free run")
+    return replace(twin, lungs=refined)
 
 
 def check_output_path(path) -> Path:
@@ -373,7 +390,8 @@ def load_twin(path) -> Twin:
         mapping = ValveMapping(float(mp["inhale_offset"]), float(mp["exhale_open"]), float(mp["exhale_slope"]))
         lungs = [LungEntry(file=e["file"], model=LungModel.from_chain(e["model"], e["params"]), labels=e["labels"],
                            mae=float(e["mae_cmh2o"]), breaths_fitted=int(e["breaths_fitted"]),
-                           diagnosis=str(e["diagnosis"]), pip=float(e["pip_cmh2o"]), peep=float(e["peep_cmh2o"]))
+                           diagnosis=str(e["diagnosis"]), pip=float(e["pip_cmh2o"]), peep=float(e["peep_cmh2o"]),
+                           refinement=dict(e.get("closed_loop_refinement") or {}))
                  for e in d["lungs"]]
         folds = {str(f["held_out"]): VentilatorActuators.from_dict(f) for f in d["actuators"].get("folds") or []}
     except VentctlError as e:
