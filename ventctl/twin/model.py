@@ -209,14 +209,30 @@ def _contradicted_leak(model: LungModel, peep: float, q_end: float, replay=None)
     return None
 
 
+def _circuit_volume(c) -> bool:
+    """A viscoelastic candidate whose one objection is its tubing-sized static compliance (every
+    evidence gate passed): the gas volume of the circuit between two resistances, which a twin of
+    ventilator + circuit + lung keeps (docs/twin.md section 5)."""
+    from ventctl.physics.effects.viscoelastic import TUBING_SHARE
+
+    p = c.fit.params if c.fit is not None else {}
+    return (c.effect == "viscoelastic" and len(c.reasons) == 1 and "C2" in p
+            and p["C"] / (p["C"] + p["C2"]) < TUBING_SHARE)
+
+
 def _adopt(d, res, notes: list, peep: float, q_end: float, part):
     """The fit a diagnosis ``d`` adopts (``res`` when none qualifies), by the rules of
     :func:`identify_lung`; appends why candidates were passed over to ``notes``."""
     group = [d.recommended, *d.ambiguous_with] if d.recommended != "none" else []
     first = sorted((d.candidate(n) for n in group), key=lambda c: (c.fit is None, c.mae))
-    for c in first + [c for c in d.candidates if c.earns and c.effect not in group]:
+    tubing = [c for c in d.candidates if not c.earns and _circuit_volume(c)]
+    for c in first + [c for c in d.candidates if c.earns and c.effect not in group] + tubing:
         if c.fit is None:
             continue
+        if c in tubing:
+            notes.append(f"Adopted as the circuit's gas volume: {c.effect} (C {c.fit.params['C']:.3g} mL/cmH2O "
+                         f"between R {c.fit.params['R']:.3g} and R2 {c.fit.params['R2']:.3g} cmH2O/(L/s)).")
+            return c.fit
         why = "; ".join(c.fit.warnings) if c.fit.warnings else _contradicted_leak(c.fit.model, peep, q_end, part)
         if why:
             notes.append(f"Not adopted: {c.effect} ({why}).")
