@@ -57,6 +57,9 @@ def test_twin_fit_writes_a_twin_that_loads_back(respiraworks, tmp_path, capsys):
         assert abs(c / c_label - 1) < 0.25, (e.model.name, e.model.params)
         assert rec["inhale_median_abs_error"] <= 0.02
         assert e.breaths_fitted == 2
+        # refined by default on the closed-loop free run of its 2 breaths: never worse than the flow-driven start
+        before, after = e.refinement["pressure_mae_cmh2o"]
+        assert after <= before and "P0" not in e.refinement["free"]
     assert twin.lung("7").pip == 35 and twin.lung("7").controller().ki == 20
     assert twin.actuators.inhale.supply_cmh2o > 35
 
@@ -101,3 +104,51 @@ def test_a_delayed_prediction_keeps_its_rise_time_and_scoring_skips_early_breath
     s = compare_breaths(rec4, shifted)["summary"]
     assert s["rise_time_error_samples"] < 1.0  # a delay moves the rise, it does not stretch it
     assert s["pressure_mae"] > 0
+
+
+# --------------------------------------------------------------------------- --no-refine
+def _stub_twin(files):
+    """A twin of ``files`` without fitting (synthetic numbers): the first lung refined (its closed-loop
+    evidence: free-run pressure MAE 0.6 -> 0.08 cmH2O), the others the flow-driven fits."""
+    from ventctl.physics.lung import LungModel
+    from ventctl.twin.model import LungEntry, Twin
+    from ventctl.twin.refine import Refinement
+    from test_twin_refine import ACT
+
+    ev = Refinement(0.6, 0.08, 0.07, 0.008, 9, ("R", "C")).to_dict()
+    lungs = [LungEntry(file=f, model=LungModel("single_compartment", (), {"R": 20.0, "C": 20.0, "P0": 5.0}),
+                       labels={"C": 20.0}, mae=0.1, breaths_fitted=3, diagnosis="synthetic", pip=25.0, peep=5.0,
+                       refinement=ev if i == 0 else {}) for i, f in enumerate(files)]
+    return Twin(lungs=lungs, actuators=ACT, reconstruction=[{"inhale_median_abs_error": 0.01}] * len(files))
+
+
+def test_no_refine_reaches_fit_twin_and_the_output_names_the_refinement(tmp_path, capsys, monkeypatch):
+    """``--no-refine`` is passed on as ``refine=False`` (default ``refine=True``); a refined lung's line
+    names its closed-loop free-run MAE before -> after, an unrefined one's does not (fit_twin
+    stubbed: the wiring, not the fit, is tested here; SYNTHETIC bundled recordings as inputs)."""
+    from pathlib import Path
+
+    import ventctl.twin.model as model
+
+    data = Path(__file__).resolve().parent.parent / "data" / "synthetic"
+    files = [str(data / "synth_R20_C20.csv"), str(data / "synth_R05_C50.csv")]
+    seen = []
+
+    def fake_fit_twin(replays, **kw):
+        seen.append(kw)
+        return _stub_twin([r.path for r in replays])
+
+    monkeypatch.setattr(model, "fit_twin", fake_fit_twin)
+    out = tmp_path / "twin.yaml"
+    code, o, err = run(capsys, "twin", "fit", *files, "--out", str(out), "--no-refine", "--no-cv", "--json")
+    assert code == 0, err
+    assert seen[-1]["refine"] is False and seen[-1]["cross_validate"] is False
+    assert json.loads(o)["lungs"][0]["closed_loop_refinement"]["pressure_mae_cmh2o"] == [0.6, 0.08]
+    code, o, err = run(capsys, "twin", "fit", *files, "--out", str(out))
+    assert code == 0, err
+    assert seen[-1]["refine"] is True
+    lines = [s for s in o.splitlines() if s.startswith("  synth_")]
+    assert len(lines) == 2
+    assert "closed-loop free-run MAE 0.600 -> 0.080 cmH2O (refined)" in lines[0]
+    assert "refined" not in lines[1]
+    assert load_twin(out).lungs[0].refinement["nfev"] == 9
