@@ -57,8 +57,9 @@ def test_twin_fit_writes_a_twin_that_loads_back(respiraworks, tmp_path, capsys):
         assert abs(c / c_label - 1) < 0.25, (e.model.name, e.model.params)
         assert rec["inhale_median_abs_error"] <= 0.02
         assert e.breaths_fitted == 2
-        # refined by default on the closed-loop free run of its 2 breaths: never worse than the flow-driven start
-        before, after = e.refinement["pressure_mae_cmh2o"]
+        # refined by default on the closed-loop free run of its 2 breaths: its criterion never worse than
+        # at the flow-driven start (the pressure MAE alone may rise: the criterion weights the rise)
+        before, after = e.refinement["criterion_rms"]
         assert after <= before and "P0" not in e.refinement["free"]
     assert twin.lung("7").pip == 35 and twin.lung("7").controller().ki == 20
     assert twin.actuators.inhale.supply_cmh2o > 35
@@ -115,7 +116,7 @@ def _stub_twin(files):
     from ventctl.twin.refine import Refinement
     from test_twin_refine import ACT
 
-    ev = Refinement(0.6, 0.08, 0.07, 0.008, 9, ("R", "C")).to_dict()
+    ev = Refinement(0.6, 0.08, 0.07, 0.008, 1.0, 0.2, 9, ("R", "C")).to_dict()
     lungs = [LungEntry(file=f, model=LungModel("single_compartment", (), {"R": 20.0, "C": 20.0, "P0": 5.0}),
                        labels={"C": 20.0}, mae=0.1, breaths_fitted=3, diagnosis="synthetic", pip=25.0, peep=5.0,
                        refinement=ev if i == 0 else {}) for i, f in enumerate(files)]

@@ -37,8 +37,10 @@ R_FACTOR, C_FACTOR, P0_START = 1.4, 0.7, 3.0
 #: recovery tolerance on R, C (relative). The noise is 0.1 cmH2O on a 20 cmH2O swing and 0.01 L/s on
 #: a ~1 L/s peak flow over ~500 samples: the estimates scatter by ~1 % over noise seeds; the start is 30-40 % off
 REL_TOL = 0.05
-#: the refined criterion is the criterion at the true lung (the noise floor) within this factor
-FLOOR_FACTOR = 1.05
+#: the refined free-run MAEs are those at the true lung (the noise floor) within this factor: the
+#: criterion weights the rise (refine.RISE_WEIGHT), so its optimum is not the unweighted MAEs' (measured
+#: up to 1.07 on the net flow)
+FLOOR_FACTOR = 1.1
 
 SINGLE = LungModel("single_compartment", (), {"R": 20.0, "C": 20.0, "P0": PEEP})
 #: an orifice: effective resistance K1 + K2 * 0.5 L/s = 20 cmH2O/(L/s) at 0.5 L/s

@@ -229,14 +229,14 @@ def _adopt(d, res, notes: list, peep: float, q_end: float, part):
     for c in first + [c for c in d.candidates if c.earns and c.effect not in group] + tubing:
         if c.fit is None:
             continue
-        if c in tubing:
-            notes.append(f"Adopted as the circuit's gas volume: {c.effect} (C {c.fit.params['C']:.3g} mL/cmH2O "
-                         f"between R {c.fit.params['R']:.3g} and R2 {c.fit.params['R2']:.3g} cmH2O/(L/s)).")
-            return c.fit
         why = "; ".join(c.fit.warnings) if c.fit.warnings else _contradicted_leak(c.fit.model, peep, q_end, part)
         if why:
             notes.append(f"Not adopted: {c.effect} ({why}).")
             continue
+        if c in tubing:
+            notes.append(f"Adopted as the circuit's gas volume: {c.effect} (C {c.fit.params['C']:.3g} mL/cmH2O "
+                         f"between R {c.fit.params['R']:.3g} and R2 {c.fit.params['R2']:.3g} cmH2O/(L/s)).")
+            return c.fit
         if c.effect != d.recommended:
             notes.append(f"Adopted instead: {c.effect}.")
         return c.fit

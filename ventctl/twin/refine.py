@@ -15,6 +15,12 @@ channels of unknown noise level, evaluated once): a criterion on the pressure al
 compliance free to trade against the resistance (``docs/twin.md`` section 5: on test 6 it takes C
 4.2 mL/cmH2O against a labelled 20 and delivers a quarter of the recorded tidal volume).
 
+The pressure residual over each breath's rise counts :data:`RISE_WEIGHT` times the rest
+(:func:`rise_weights`: from the onset to twice the recorded time to 90 % of the breath's span, the
+rise and the peak after it, :mod:`ventctl.metrics`): the twin is judged on its rise and overshoot,
+which are a few samples of a breath whose plateau and expiration the unweighted criterion is
+dominated by (``docs/twin.md`` section 5 gives the sensitivity to the weight and the window).
+
 The parameters move on a log scale (all are positive); the rest pressure ``P0`` is held: the loop
 starts at rest at the set point's PEEP, so it does not shape the response. Each evaluation is one
 closed-loop simulation, so the number of evaluations is bounded (``max_nfev``).
@@ -37,6 +43,10 @@ REFINE_DIFF_STEP = 0.02
 LOG_FLOOR_SHARE = 1e-6
 #: residual of a diverged loop, in RMS units of its channel (far above any stable run's)
 DIVERGED_RESIDUAL = 1e3
+#: weight of the pressure residual over each breath's rise (1 elsewhere; module docstring)
+RISE_WEIGHT = 11.0
+#: the rise window, in multiples of the recorded time from the onset to 90 % of the span (t90)
+RISE_WINDOW_T90 = 2.0
 #: parameters held at their flow-driven value (module docstring)
 HELD = ("P0",)
 
@@ -52,6 +62,9 @@ class Refinement:
         parameters.
     flow_mae_before, flow_mae_after : float
         Free-run net flow MAE there, L/s.
+    criterion_before, criterion_after : float
+        The criterion minimised, the RMS of the weighted, scaled residuals (dimensionless; 1 at the
+        start, up to the rise weights).
     nfev : int
         Least-squares iterations.
     free : tuple of str
@@ -62,6 +75,8 @@ class Refinement:
     pressure_mae_after: float
     flow_mae_before: float
     flow_mae_after: float
+    criterion_before: float
+    criterion_after: float
     nfev: int
     free: tuple
 
@@ -69,7 +84,26 @@ class Refinement:
         return {"criterion": "closed-loop free run, identification breaths, pressure and net flow",
                 "pressure_mae_cmh2o": [self.pressure_mae_before, self.pressure_mae_after],
                 "flow_mae_lps": [self.flow_mae_before, self.flow_mae_after],
+                "criterion_rms": [self.criterion_before, self.criterion_after],
                 "nfev": self.nfev, "free": list(self.free)}
+
+
+def rise_weights(part) -> np.ndarray:
+    """Per-sample weights of the pressure residual (one per sample of ``part``): :data:`RISE_WEIGHT` from
+    each complete breath's onset for :data:`RISE_WINDOW_T90` x its recorded t90 (s,
+    :func:`ventctl.metrics.replay_metrics`; a breath that never reaches 90 % takes the median of the
+    others'), 1 elsewhere."""
+    from ventctl.metrics import replay_metrics
+
+    w = np.ones(len(part))
+    m = replay_metrics(part)
+    t90 = np.asarray(m.t90, float)
+    if not np.isfinite(t90).any():
+        return w
+    t90 = np.where(np.isfinite(t90), t90, np.nanmedian(t90))
+    for a, t in zip(np.asarray(m.onset, int), t90):
+        w[a:a + int(round(RISE_WINDOW_T90 * t / part.dt))] = RISE_WEIGHT
+    return w
 
 
 def refine_lung(entry: LungEntry, replay, actuators, *, max_nfev: int = REFINE_MAX_NFEV) -> tuple[LungEntry, Refinement]:
@@ -107,6 +141,7 @@ def refine_lung(entry: LungEntry, replay, actuators, *, max_nfev: int = REFINE_M
     x0 = np.clip(np.log(np.maximum([m0.params[n] for n in free], np.exp(lo))), lo, hi)
     p_rec = np.asarray(part.pressure, float)
     q_rec = np.asarray(part.flow_or_derived(), float)
+    w = rise_weights(part)
 
     def run(x):
         model = m0.with_params(**dict(zip(free, np.exp(x))))
@@ -120,16 +155,18 @@ def refine_lung(entry: LungEntry, replay, actuators, *, max_nfev: int = REFINE_M
         return entry, None
     scale = (float(np.sqrt(np.mean(e0[0] ** 2))), float(np.sqrt(np.mean(e0[1] ** 2))))
 
+    def weighted(e):
+        return np.concatenate([w * e[0] / scale[0], e[1] / scale[1]])
+
     def residual(x):
         e = run(x)
-        if e is None:
-            return np.full(2 * len(p_rec), DIVERGED_RESIDUAL)
-        return np.concatenate([e[0] / scale[0], e[1] / scale[1]])
+        return np.full(2 * len(p_rec), DIVERGED_RESIDUAL) if e is None else weighted(e)
 
     # the trust-region steps only accept a lower cost, so the result is never worse than the start
     sol = least_squares(residual, x0, bounds=(lo, hi), diff_step=REFINE_DIFF_STEP, max_nfev=max_nfev)
     e1 = run(sol.x)
     model = m0.with_params(**dict(zip(free, np.exp(sol.x))))
+    rms = [float(np.sqrt(np.mean(weighted(e) ** 2))) for e in (e0, e1)]
     ev = Refinement(float(np.mean(np.abs(e0[0]))), float(np.mean(np.abs(e1[0]))), float(np.mean(np.abs(e0[1]))),
-                    float(np.mean(np.abs(e1[1]))), int(sol.nfev), free)
+                    float(np.mean(np.abs(e1[1]))), *rms, int(sol.nfev), free)
     return replace(entry, model=model, refinement=ev.to_dict()), ev
