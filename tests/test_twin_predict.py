@@ -111,15 +111,18 @@ HELD_OUT = (4, 7)
 @pytest.fixture(scope="module")
 def held_out_twin(respiraworks):
     """A twin of tests 4 and 7 whose valves never saw them: fitted on the six other tests; each lung
-    identified on its recording's first three breaths (the later ones are scored)."""
+    identified on its recording's first three breaths and refined on their closed-loop free run with
+    those valves, as ``fit_twin`` does (the later breaths are scored)."""
     from ventctl.io import read_replay
     from ventctl.twin.model import Twin, identify_lung
+    from ventctl.twin.refine import refine_lung
 
     reps = {n: read_replay(respiraworks / CONTROL / f"covent_pc_{n}.dat") for n in range(1, 9)}
     data = [ValveData.from_replay(reps[n]) for n in reps if n not in HELD_OUT]
     valves = {k: fit_valve(k, data, delays=(2,), hysteresis=False, with_stderr=False).valve for k in ("inhale", "exhale")}
-    twin = Twin(lungs=[identify_lung(reps[n]) for n in HELD_OUT], actuators=VentilatorActuators(dt=DT, **valves))
-    return twin, {n: reps[n] for n in HELD_OUT}
+    act = VentilatorActuators(dt=DT, **valves)
+    lungs = [refine_lung(identify_lung(reps[n]), reps[n], act)[0] for n in HELD_OUT]
+    return Twin(lungs=lungs, actuators=act), {n: reps[n] for n in HELD_OUT}
 
 
 @pytest.fixture(scope="module")
@@ -153,20 +156,20 @@ def test_free_run_overshoot_target(predictions, test):
     assert predictions[test].comparison["summary"]["overshoot_error_pts"] <= 5.0
 
 
-def test_free_run_rise_time_target_on_test_7(held_out_twin, predictions):
+def test_test_7_lung_keeps_its_identified_structure(held_out_twin):
     """Test 7's lung is viscoelastic + asymmetric_resistance (the second, airway-resistance step of
-    identify_lung: its outflow resistance is about a third of the inflow one); the rise is within 2
-    samples (3.5 samples with the viscoelastic lung alone)."""
+    identify_lung); the closed-loop refinement moves its parameters, not its structure."""
     twin, reps = held_out_twin
-    lung = twin.lung(reps[7].path).model
-    assert lung.effect_names == ("viscoelastic", "asymmetric_resistance") and lung.params["Rratio"] < 0.5
-    assert predictions[7].comparison["summary"]["rise_time_error_samples"] <= 2.0
+    e = twin.lung(reps[7].path)
+    assert e.model.effect_names == ("viscoelastic", "asymmetric_resistance")
+    assert set(e.refinement["free"]) == set(e.model.params) - {"P0"}
 
 
-@pytest.mark.xfail(strict=True, reason="measured 6.1 samples on test 4 (target 2; 5.6 with the 7-test fold of "
-                                       "docs/twin.md): the twin rises faster than the recording")
-def test_free_run_rise_time_target_on_test_4(predictions):
-    assert predictions[4].comparison["summary"]["rise_time_error_samples"] <= 2.0
+@pytest.mark.parametrize("test", HELD_OUT)
+def test_free_run_rise_time_target(predictions, test):
+    """Within 2 samples on both held-out tests with the refined lungs (flow-driven lungs: 6.1 samples
+    on test 4, docs/twin.md section 5)."""
+    assert predictions[test].comparison["summary"]["rise_time_error_samples"] <= 2.0
 
 
 def test_quiet_recordings_are_predicted_quiet(predictions):
