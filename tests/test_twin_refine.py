@@ -147,6 +147,34 @@ def test_refinement_holds_p0_and_keeps_the_rest_of_the_entry(refined):
     assert replace(out, model=start.model, refinement={}) == start
 
 
+def test_rise_weights_cover_each_breath_rise():
+    """The pressure residual is weighted over each breath from its onset for twice its recorded time to
+    90 % of the span, and nowhere else: on a SYNTHETIC first-order rise (tau 0.1 s: t90 = tau ln 10 =
+    0.23 s after the onset, the 10 % level 0.0105 s), the weighted samples are the 2 x t90 after each
+    onset."""
+    from ventctl.metrics import replay_metrics
+    from ventctl.twin.refine import RISE_WEIGHT, RISE_WINDOW_T90, rise_weights
+
+    shell = _shell(n_breaths=3)
+    on = np.flatnonzero(np.diff(shell.target) > 0) + 1
+    t = np.arange(len(shell)) * DT
+    p = np.full(len(shell), PEEP)
+    for a in on:                  # each breath rises exponentially to PIP and falls back at its end
+        k = np.arange(a, len(shell))
+        insp = shell.target[k] > PEEP
+        stop = k[np.argmin(insp)] if not insp.all() else len(shell)
+        p[a:stop] = PIP - (PIP - PEEP) * np.exp(-(t[a:stop] - t[a]) / 0.1)
+    rec = shell.with_(pressure=p)
+    w = rise_weights(rec)
+    t90 = np.asarray(replay_metrics(rec).t90)
+    assert t90 == pytest.approx(0.1 * np.log(10), abs=DT)
+    expect = np.ones(len(rec))
+    for a, t9 in zip(on, t90):
+        expect[a:a + int(round(RISE_WINDOW_T90 * t9 / DT))] = RISE_WEIGHT
+    np.testing.assert_array_equal(w, expect)
+    assert np.count_nonzero(w == RISE_WEIGHT) == pytest.approx(len(on) * 2 * 0.23 / DT, abs=len(on))
+
+
 def test_a_diverged_start_is_returned_unchanged(monkeypatch):
     """When the loop with the flow-driven lung diverges there is nothing to refine from: ``(entry,
     None)``, the entry itself, after one free run (the divergence is made by marking the run
