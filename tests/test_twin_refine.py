@@ -150,8 +150,7 @@ def test_refinement_holds_p0_and_keeps_the_rest_of_the_entry(refined):
 def test_rise_weights_cover_each_breath_rise():
     """The pressure residual is weighted over each breath from its onset for twice its recorded time to
     90 % of the span, and nowhere else: on a SYNTHETIC first-order rise (tau 0.1 s: t90 = tau ln 10 =
-    0.23 s after the onset, the 10 % level 0.0105 s), the weighted samples are the 2 x t90 after each
-    onset."""
+    0.23 s after the onset), the weighted samples are the 2 x t90 after each onset."""
     from ventctl.metrics import replay_metrics
     from ventctl.twin.refine import RISE_WEIGHT, RISE_WINDOW_T90, rise_weights
 
