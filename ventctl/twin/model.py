@@ -212,7 +212,7 @@ def _contradicted_leak(model: LungModel, peep: float, q_end: float, replay=None)
 def _circuit_volume(c) -> bool:
     """A viscoelastic candidate whose one objection is its tubing-sized static compliance (every
     evidence gate passed): the gas volume of the circuit between two resistances, which a twin of
-    ventilator + circuit + lung keeps (docs/twin.md section 5)."""
+    ventilator + circuit + lung keeps (docs/twin.md section 4)."""
     from ventctl.physics.effects.viscoelastic import TUBING_SHARE
 
     p = c.fit.params if c.fit is not None else {}
