@@ -143,9 +143,11 @@ def refine_lung(entry: LungEntry, replay, actuators, *, max_nfev: int = REFINE_M
     q_rec = np.asarray(part.flow_or_derived(), float)
     w = rise_weights(part)
 
+    def lung(x):
+        return m0.with_params(**dict(zip(free, np.exp(x))))
+
     def run(x):
-        model = m0.with_params(**dict(zip(free, np.exp(x))))
-        res = free_run(None, part, actuators=actuators, lung=model, controller=ctl, noise_std=0.0)
+        res = free_run(None, part, actuators=actuators, lung=lung(x), controller=ctl, noise_std=0.0)
         if not res.stable[0]:
             return None
         return res.pressure[0] - p_rec, res.flow[0] - q_rec
@@ -165,8 +167,7 @@ def refine_lung(entry: LungEntry, replay, actuators, *, max_nfev: int = REFINE_M
     # the trust-region steps only accept a lower cost, so the result is never worse than the start
     sol = least_squares(residual, x0, bounds=(lo, hi), diff_step=REFINE_DIFF_STEP, max_nfev=max_nfev)
     e1 = run(sol.x)
-    model = m0.with_params(**dict(zip(free, np.exp(sol.x))))
     rms = [float(np.sqrt(np.mean(weighted(e) ** 2))) for e in (e0, e1)]
     ev = Refinement(float(np.mean(np.abs(e0[0]))), float(np.mean(np.abs(e1[0]))), float(np.mean(np.abs(e0[1]))),
                     float(np.mean(np.abs(e1[1]))), *rms, int(sol.nfev), free)
-    return replace(entry, model=model, refinement=ev.to_dict()), ev
+    return replace(entry, model=lung(sol.x), refinement=ev.to_dict()), ev
