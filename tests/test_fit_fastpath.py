@@ -67,19 +67,24 @@ def test_sensitivities_equal_ad_of_the_rollout(chain, mode, n_sub):
     assert _rel(nonlinear.simulate(m, mode, DT, n_sub, x0, inputs, exact=False), y0) < 1e-12
 
 
-def test_sensitivities_match_finite_differences():
-    """An independent check of the derivative: central differences of the plain rollout."""
-    m = LungModel.from_chain("single_compartment+rohrer_resistance+nonlinear_elastance")
-    x0, inputs = batch(m, "flow")
-    _, jp, _ = nonlinear.simulate_with_jacobian(m, "flow", DT, 2, x0, inputs)
+@pytest.mark.parametrize("chain,mode", [("single_compartment+rohrer_resistance+nonlinear_elastance", "flow"),
+                                        ("single_compartment+orifice_leak", "flow"),
+                                        ("single_compartment+rohrer_resistance+orifice_leak", "command")])
+def test_sensitivities_match_finite_differences(chain, mode):
+    """An independent check of the derivative: central differences of the plain rollout. The orifice
+    leak's node pressure is solved by Newton iterations whose derivative is taken from the root (the
+    implicit-function derivative), not through the iterations: the differences check that too."""
+    m = LungModel.from_chain(chain, {"Go": 0.03} if "orifice" in chain else None)
+    x0, inputs = batch(m, mode)
+    _, jp, _ = nonlinear.simulate_with_jacobian(m, mode, DT, 2, x0, inputs, exact=False)
     for k, name in enumerate(m.params):
         if name == "P0":
             continue
         v = m.params[name]
         h = 1e-6 * max(abs(v), 1e-3)
         scale = m.param_vector()[k] / v if v else 1.0
-        up = nonlinear.simulate(m.with_params(**{name: v + h}), "flow", DT, 2, x0, inputs)
-        dn = nonlinear.simulate(m.with_params(**{name: v - h}), "flow", DT, 2, x0, inputs)
+        up = nonlinear.simulate(m.with_params(**{name: v + h}), mode, DT, 2, x0, inputs, exact=False)
+        dn = nonlinear.simulate(m.with_params(**{name: v - h}), mode, DT, 2, x0, inputs, exact=False)
         fd = (up - dn) / (2 * h) / scale
         assert np.allclose(jp[..., k], fd, rtol=1e-5, atol=1e-6 * np.max(np.abs(fd)) + 1e-12), name
 

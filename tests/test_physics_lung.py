@@ -5,6 +5,8 @@ import control
 import numpy as np
 import pytest
 
+from ventctl.errors import ModelError
+from ventctl.physics import effects as fx
 from ventctl.physics.lung import LungModel, SingleCompartment
 from ventctl.replay import Replay, ReplayMeta
 from ventctl.sim.openloop import (command_driven_batch, flow_driven_batch, simulate_command_driven,
@@ -134,3 +136,37 @@ def test_c2d_is_zoh_of_the_linear_part():
     w = np.array([0.5, 3.0, 20.0])
     np.testing.assert_allclose(np.asarray(d(np.exp(1j * w * 0.03))).ravel(),
                                np.asarray(ref(np.exp(1j * w * 0.03))).ravel(), rtol=1e-9)
+
+
+def test_constant_for_derivatives_keeps_the_value_and_drops_the_derivative():
+    """The SX stop-derivative of the Newton solve: the value to 2⁻⁵² (absolute below 1, relative above),
+    every derivative zero."""
+    import casadi as ca
+
+    from ventctl.physics.lung import constant_for_derivatives
+    x = ca.SX.sym("x")
+    y = constant_for_derivatives(x ** 3)
+    f = ca.Function("f", [x], [y, ca.jacobian(y, x), ca.jacobian(x * y, x)])
+    for v in (-3.7, -1e-9, 0.0, 2.5e-7, 0.61803, 12.0, 300.0):
+        val, d, d2 = (float(a) for a in f(v))
+        assert abs(val - v ** 3) <= 2.0 ** -52 * max(1.0, abs(v ** 3)) and d == 0.0
+        assert d2 == pytest.approx(v ** 3)          # d(x·c)/dx = c: only the constant's own derivative is gone
+
+
+@pytest.mark.parametrize("effect", [None, *fx.EFFECTS])
+def test_the_rest_at_p0_is_moved_by_p0_alone(effect):
+    """At rest at its own P0 every model has no volume and no branch state, whatever its other parameters:
+    the flow-driven fit's breath starts need no sensitivity to them."""
+    rng = np.random.default_rng(3)
+    for base in fx.BASES:
+        try:
+            m = LungModel(base, [effect] if effect else [])
+        except ModelError:
+            continue                                     # the effect does not apply to this base
+        s0 = m.state_at_pressure(m.P0)
+        for q in m.parameters():
+            if q.name == "P0":
+                continue
+            hi = q.upper if np.isfinite(q.upper) else q.lower + 10.0
+            v = q.lower + (hi - q.lower) * rng.uniform(0.1, 0.9)
+            assert np.array_equal(m.with_params(**{q.name: v}).state_at_pressure(m.P0), s0), (base, q.name)

@@ -464,6 +464,10 @@ class _Problem:
                            for n in c.param_names), None)
         self.exact = has_exact_path(model, self.sim_mode)
         names = list(model.params)
+        # the parameters that move the breaths' start: any, for a start at a measured pressure or sample;
+        # only P0 for a start at rest at P0 (the flow-driven offsets criterion: at its own P0 every
+        # model rests with no volume and no branch state, tests/test_physics_lung.py)
+        self.start_moves = {"P0"} if self.offsets else set(free)
         self.cols = [names.index(n) for n in free if n != self.delay]
         self.scale = np.array([self.info[n].scale for n in free if n != self.delay])
         self._kept: dict = {}
@@ -510,12 +514,15 @@ class _Problem:
         # (with offsets the start basis spans this term, but its ridge does not remove all of it)
         dx = []
         for n in (f for f in self.free if f != self.delay):
+            if n not in self.start_moves:
+                dx.append(np.zeros_like(x0))
+                continue
             v = float(theta[self.free.index(n)])
             h = 1e-6 * max(abs(v), 1e-3)
             h = -h if v + h > self.info[n].upper else h
             dx.append((self._x0(m.with_params(**{n: v + h})) - x0) / h)
         if dx:
-            J = J + np.einsum("btx,bxk->btk", jx, np.stack(dx, axis=-1))
+            J = J + jx @ np.stack(dx, axis=-1)
         if self.delay in self.free:
             k = self.free.index(self.delay)
             y, J, jd = _delay(y, J, float(theta[k]), self.dt)
@@ -541,9 +548,9 @@ class _Problem:
         breath's offset and initial state are estimated, not assumed at rest (ridge ``START_RIDGE``: a
         state whose response is the offset's, as the single compartment's volume, adds nothing)."""
         a3 = (a[..., None] if a.ndim == 2 else a) * self.valid[..., None]
-        G = np.einsum("btk,btl->bkl", A, A) + START_RIDGE * np.eye(A.shape[2])
-        coef = np.linalg.solve(G, np.einsum("btk,btm->bkm", A, a3))
-        out = a3 - np.einsum("btk,bkm->btm", A, coef)
+        At = A.transpose(0, 2, 1)          # batched matrix products (BLAS), not einsum's loops
+        coef = np.linalg.solve(At @ A + START_RIDGE * np.eye(A.shape[2]), At @ a3)
+        out = a3 - A @ coef
         return out[..., 0] if a.ndim == 2 else out
 
     def start_parameters(self) -> int:

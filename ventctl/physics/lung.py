@@ -49,6 +49,19 @@ N_NEWTON = 8
 RK4_RHO_H = 0.25
 
 
+#: :func:`constant_for_derivatives` splits a value into two parts of this many bits each
+_SPLIT_BITS = 26
+
+
+def constant_for_derivatives(v):
+    """``v`` (a CasADi SX expression) with every derivative zero, its value kept to 2⁻⁵² (absolute below 1,
+    relative above; for |v| < 2²⁶): two floors, whose derivatives CasADi takes as zero (CasADi's own
+    ``no_grad`` is for MX graphs only)."""
+    k = float(2 ** _SPLIT_BITS)
+    hi = ca.floor(v * k) / k
+    return hi + ca.floor((v - hi) * (k * k)) / (k * k)
+
+
 # ============================================================================ symbolic assembly
 @dataclass(frozen=True)
 class Equations:
@@ -169,11 +182,18 @@ def equations(base_name: str, effect_names: tuple[str, ...]) -> Equations:
         c1, c2 = coefficients(r)              # the airway flow has the sign of r
         a, b = G * c2, 1.0 + G * c1
         qaw = 2.0 * r / (b + ca.sqrt(b * b + 4.0 * a * ca.fabs(r)))
-        for _ in range(0 if shunt_affine else N_NEWTON):
-            pq = p_still + drop(qaw)
-            res = qaw - q + shunt(pq, pvec)
-            c1, c2 = coefficients(qaw)
-            qaw = qaw - res / (1.0 + dshunt(pq, pvec) * (c1 + 2.0 * c2 * ca.fabs(qaw)))
+        def newton(qa):
+            pq = p_still + drop(qa)
+            res = qa - q + shunt(pq, pvec)
+            c1, c2 = coefficients(qa)
+            return qa - res / (1.0 + dshunt(pq, pvec) * (c1 + 2.0 * c2 * ca.fabs(qa)))
+        if not shunt_affine:
+            for _ in range(N_NEWTON):
+                qaw = newton(qaw)
+            # the iterations carry the value; one more step from that value, held constant, carries the
+            # derivative: at the root it is the implicit-function derivative -(∂r/∂θ)/(∂r/∂q_aw), and
+            # the sensitivities do not differentiate the N_NEWTON iterations
+            qaw = newton(constant_for_derivatives(qaw))
         pout = p_still + drop(qaw)
         dx = ca.substitute(dxt_s, qs, qaw)
     else:

@@ -21,7 +21,7 @@ def orifice_flow(P, go, p_lam=LAMINAR_BELOW_CMH2O):
     """Orifice flow (L/s) at gauge pressure P (cmH2O): ``go·P/(P² + p_lam²)^¼`` — ``go·√P`` for
     ``P ≫ p_lam``, odd in P, linear near 0 (CasADi or numpy)."""
     if isinstance(P, (ca.SX, ca.MX, ca.DM)):
-        return go * P / (P * P + p_lam * p_lam) ** 0.25
+        return go * P / ca.sqrt(ca.sqrt(P * P + p_lam * p_lam))     # two roots: cheaper than a power
     P = np.asarray(P, dtype=float)
     return go * P / (P * P + p_lam * p_lam) ** 0.25
 
