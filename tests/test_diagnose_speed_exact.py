@@ -9,7 +9,7 @@ import pytest
 from ventctl.identify import nonlinear
 from ventctl.physics import effects as fx
 from ventctl.physics.lung import LungModel, flow_slope
-from ventctl.sim.exact import lti_response, matrix_powers, zoh
+from ventctl.sim.exact import lti_response, output_powers, zoh
 
 DT = 0.01
 AFFINE = ["single_compartment+leak", "single_compartment+circuit_compliance", "single_compartment+viscoelastic",
@@ -81,8 +81,8 @@ def test_lti_response_equals_the_recursion():
         ref[:, k] = z @ H.T + u[:, k] @ D.T
         z = z @ F.T + u[:, k] @ G.T
     assert _rel(lti_response(F, G, H, D, z0, u), ref) < 1e-12
-    P = matrix_powers(F, 11)
-    assert np.allclose(P[10], np.linalg.matrix_power(F, 10), rtol=1e-12, atol=1e-14)
+    O = output_powers(H, F, 11)
+    assert np.allclose(O[10], H @ np.linalg.matrix_power(F, 10), rtol=1e-12, atol=1e-14)
 
 
 def test_zoh_ramp_is_the_first_order_hold():

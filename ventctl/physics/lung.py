@@ -25,7 +25,8 @@ sensor delay is a Padé approximation in continuous time and an exact sample shi
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, field
 from types import MappingProxyType
 
 import numpy as np
@@ -80,7 +81,8 @@ class Equations:
         ``jac(x, Q, Qdot, p) -> (df/dx, df/dQ, dh/dx, dh/dQ, dh/dQdot)``.
     f_cmd, h_cmd, q_cmd : casadi.Function
         Command-driven form, ``(x, Q_valve, g, PEEP, Qdot, p) -> ...``: the flow at the sensor is
-        ``Q = Q_valve - g (P - PEEP)`` (g = u_out / r_exhale, L/s/cmH2O), solved by Newton.
+        ``Q = Q_valve - g (P - PEEP)`` (g = u_out / r_exhale, L/s/cmH2O), solved by Newton (assembled
+        on first use: a flow-driven fit never needs it).
     resistance : casadi.Function
         ``resistance(p) -> (k1, k2)``: the airway pressure drop ``k1 q + k2 q|q|`` including the
         tissue's instantaneous resistance.
@@ -99,13 +101,19 @@ class Equations:
     h: ca.Function
     q_aw: ca.Function
     jac: ca.Function
-    f_cmd: ca.Function
-    h_cmd: ca.Function
-    q_cmd: ca.Function
     resistance: ca.Function
     improper: bool
     shunt: ca.Function
     drop: ca.Function
+    command_form: Callable[[], tuple] = field(repr=False, compare=False)
+
+    @functools.cached_property
+    def _command(self) -> tuple:
+        return self.command_form()
+
+    f_cmd = property(lambda self: self._command[0])
+    h_cmd = property(lambda self: self._command[1])
+    q_cmd = property(lambda self: self._command[2])
 
 
 def _components(base_name: str, effect_names: tuple[str, ...]):
@@ -213,22 +221,21 @@ def equations(base_name: str, effect_names: tuple[str, ...]) -> Equations:
     q_aw = ca.Function("q_aw", args, [qaw])
     jac = ca.Function("jacobians", args, [ca.jacobian(dx, x), ca.jacobian(dx, q), ca.jacobian(pout, x),
                                     ca.jacobian(pout, q), ca.jacobian(pout, qd)])
-    # command-driven form: Q = Qv - g (h(x, Q) - PEEP), Newton on the scalar loop (dh/dQ >= 0)
-    qv, g, peep = ca.SX.sym("Qv"), ca.SX.sym("g"), ca.SX.sym("PEEP")
-    hq = ca.Function("hq", args, [pout, ca.jacobian(pout, q)])
-    Q = qv
-    for _ in range(N_NEWTON if not circuit else 1):
-        pq, dpq = hq(x, Q, qd, pvec)
-        Q = Q - (Q - qv + g * (pq - peep)) / (1.0 + g * dpq)
-    cargs = [x, qv, g, peep, qd, pvec]
-    f_cmd = ca.Function("f_cmd", cargs, [f(x, Q, qd, pvec)])
-    h_cmd = ca.Function("h_cmd", cargs, [h(x, Q, qd, pvec)])
-    q_cmd = ca.Function("q_cmd", cargs, [Q])
+    def command_form():
+        """Q = Qv - g (h(x, Q) - PEEP), Newton on the scalar loop (dh/dQ >= 0)."""
+        qv, g, peep = ca.SX.sym("Qv"), ca.SX.sym("g"), ca.SX.sym("PEEP")
+        hq = ca.Function("hq", args, [pout, ca.jacobian(pout, q)])
+        Q = qv
+        for _ in range(N_NEWTON if not circuit else 1):
+            pq, dpq = hq(x, Q, qd, pvec)
+            Q = Q - (Q - qv + g * (pq - peep)) / (1.0 + g * dpq)
+        cargs = [x, qv, g, peep, qd, pvec]
+        return (ca.Function("f_cmd", cargs, [f(x, Q, qd, pvec)]), ca.Function("h_cmd", cargs, [h(x, Q, qd, pvec)]),
+                ca.Function("q_cmd", cargs, [Q]))
     resistance = ca.Function("resistance", [pvec], [kk, k2 + 0.0 * P0])
     drop_f = ca.Function("drop", [qs, pvec], [drop(qs)], ["q", "p"], ["dP"])
     improper = (not circuit) and bool(inerts)
-    return Equations(names, state_names, f, h, q_aw, jac, f_cmd, h_cmd, q_cmd, resistance, improper, shunt,
-                     drop_f)
+    return Equations(names, state_names, f, h, q_aw, jac, resistance, improper, shunt, drop_f, command_form)
 
 
 # ============================================================================ the model

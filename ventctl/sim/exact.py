@@ -4,10 +4,10 @@ ramping to the next: a first-order hold, :func:`zoh` with ``ramp``).
 :func:`zoh` is the zero-order-hold discretisation (``e^{A dt}`` and ``∫ e^{A s} ds B`` from one matrix
 exponential of the block matrix ``[[A, B], [0, 0]] dt``, the same numbers as
 ``control.c2d(sys, dt, method="zoh")``, without importing python-control). :func:`lti_response` runs the
-discrete system ``z⁺ = F z + G u``, ``y = H z + D u`` over a batch of rows at once: the powers
-``F^k`` by repeated doubling (a few batched matrix products instead of a loop over the samples) and the
-forced part as a convolution of the Markov parameters with the input (FFT, numpy's). Both are exact up
-to rounding; the fit's exact path (:mod:`ventctl.identify.nonlinear`) and the exact backend of
+discrete system ``z⁺ = F z + G u``, ``y = H z + D u`` over a batch of rows at once: the products
+``H F^k`` by repeated doubling (a few batched matrix products instead of a loop over the samples) and
+the forced part as a convolution of the Markov parameters with the input (FFT, numpy's). Both are exact
+up to rounding; the fit's exact path (:mod:`ventctl.identify.nonlinear`) and the exact backend of
 :class:`ventctl.sim.plant.SampledPlant` use them.
 """
 
@@ -42,18 +42,19 @@ def zoh(A: np.ndarray, B: np.ndarray, dt: float, ramp: tuple = ()) -> tuple[np.n
     return E[:n, :n], E[:n, n:]
 
 
-def matrix_powers(F: np.ndarray, n: int) -> np.ndarray:
-    """``F^k`` for ``k = 0 .. n-1``, shape (n, nz, nz), by doubling (``ceil(log2 n)`` batched products)."""
-    nz = F.shape[0]
-    P = np.empty((n, nz, nz))
-    P[0] = np.eye(nz)
-    m = 1
+def output_powers(H: np.ndarray, F: np.ndarray, n: int) -> np.ndarray:
+    """``H F^k`` for ``k = 0 .. n-1``, shape (n, ny, nz), by doubling (``ceil(log2 n)`` batched products
+    of ``ny`` rows, and the squares ``F^(2^j)``)."""
+    O = np.empty((n,) + H.shape)
+    O[0] = H
+    Fm, m = F, 1                                # Fm = F^m
     while m < n:
         k = min(m, n - m)
-        Fm = P[m - 1] @ F                       # F^m
-        P[m:m + k] = P[:k] @ Fm
+        O[m:m + k] = O[:k] @ Fm
         m += k
-    return P
+        if m < n:
+            Fm = Fm @ Fm
+    return O
 
 
 def lti_response(F: np.ndarray, G: np.ndarray, H: np.ndarray, D: np.ndarray, z0: np.ndarray,
@@ -75,7 +76,7 @@ def lti_response(F: np.ndarray, G: np.ndarray, H: np.ndarray, D: np.ndarray, z0:
         ``y[k] = H F^k z0 + Σ_{j<k} H F^(k-1-j) G u[j] + D u[k]``.
     """
     nb, nt, nu = u.shape
-    O = H @ matrix_powers(F, nt)                       # (nt, ny, nz): H F^k
+    O = output_powers(H, F, nt)                        # (nt, ny, nz): H F^k
     ut = np.ascontiguousarray(u.transpose(1, 2, 0))    # (nt, nu, nb): time first, rows last
     y = O @ z0.T + D @ ut                              # (nt, ny, nb)
     if nt > 1:
