@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import os
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -66,6 +67,7 @@ from ventctl.sim.openloop import (R_EXHALE_DEFAULT, batch_breaths, exhalation_co
 scipy_optimize = lazy_module("scipy.optimize")
 scipy_linalg = lazy_module("scipy.linalg")
 threadpoolctl = lazy_module("threadpoolctl")
+numpy_config, scipy_config = lazy_module("numpy.__config__"), lazy_module("scipy.__config__")
 
 #: fewest breaths a fit accepts
 MIN_BREATHS = 2
@@ -586,8 +588,14 @@ def _delay(y, J, delay, dt):
 # ================================================================================ the fit
 @functools.lru_cache(maxsize=1)
 def _blas_controller():
-    """threadpoolctl's controller of the BLAS libraries numpy and scipy loaded (None without it)."""
+    """threadpoolctl's controller of the BLAS libraries numpy and scipy loaded (None without it, or when
+    both are OpenBLAS started at ``FIT_BLAS_THREADS`` threads by ``OPENBLAS_NUM_THREADS``, as the CLI
+    starts them: nothing to limit, and the controller's scan of the loaded libraries is 12 ms)."""
     scipy_linalg.expm                       # scipy's own OpenBLAS is loaded before the controller looks
+    if os.environ.get("OPENBLAS_NUM_THREADS") == str(FIT_BLAS_THREADS) and all(
+            "openblas" in str(m.CONFIG.get("Build Dependencies", {}).get("blas", {}).get("name", "")).lower()
+            for m in (numpy_config, scipy_config)):
+        return None
     try:
         return threadpoolctl.ThreadpoolController()
     except ImportError:
