@@ -100,3 +100,25 @@ def test_bad_options_are_refused_before_any_heavy_library_loads(argv):
     code, heavy, _ = _imports(*argv)
     assert code == 2
     assert not heavy & {"control", "casadi", "matplotlib", "osqp"}, heavy
+
+
+def test_the_cli_freezes_the_collector_at_exit_and_its_output_is_whole():
+    """``main`` registers one exit handler that moves what lives until exit to the collector's permanent
+    generation (the interpreter's final collections skip it); the command's output is complete and the
+    handlers registered before it still run."""
+    probe = ("import atexit, gc, sys\n"
+             "atexit.register(lambda: print('FROZEN', gc.get_freeze_count() > 0))\n"
+             "from ventctl.cli import main\n"
+             "for argv in (['--help'], sys.argv[1:]):\n"
+             "    try:\n"
+             "        main(argv)\n"
+             "    except SystemExit as e:\n"
+             "        assert e.code == 0, e.code\n")
+    p = subprocess.run([sys.executable, "-c", probe, "diagnose", str(ROOT / "data" / "synthetic" / "synth_R20_C20.csv"),
+                        "--json"], capture_output=True, text=True, timeout=300, cwd=ROOT,
+                       env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert p.returncode == 0, p.stderr
+    lines = p.stdout.splitlines()
+    assert lines[-1] == "FROZEN True"
+    import json
+    assert json.loads(lines[-2])["recommended"]

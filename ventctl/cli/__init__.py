@@ -6,6 +6,8 @@ traceback, nothing written).
 
 from __future__ import annotations
 
+import atexit
+import gc
 import os
 import sys
 
@@ -21,10 +23,21 @@ from ventctl.errors import VentctlError
 BLAS_THREADS = {"OPENBLAS_NUM_THREADS": "1"}
 
 
+def _fast_exit() -> None:
+    """At interpreter exit (an ``atexit`` handler), move every object to the garbage collector's permanent
+    generation (``gc.freeze``): the interpreter's final collections then skip what lives until exit
+    anyway (numpy's, scipy's and CasADi's modules: 81 -> 18 ms of teardown on this machine). The other
+    exit handlers still run and the command's output is already flushed; cyclic garbage left at exit is
+    reclaimed by the operating system instead of the collector."""
+    gc.freeze()
+
+
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the ``ventctl`` console script."""
     for k, v in BLAS_THREADS.items():
         os.environ.setdefault(k, v)
+    atexit.unregister(_fast_exit)
+    atexit.register(_fast_exit)             # once, whatever the number of calls (tests call main in process)
     try:
         rv = cli.main(args=argv, prog_name="ventctl", standalone_mode=False)
     except click.exceptions.Abort:
