@@ -145,7 +145,7 @@ def diagnose_processes(path: str, peers: list[str], rounds: int = ROUNDS) -> dic
             runs[n].append(_process(argv, env))
     out = {n: {**_summary(r), "peak_mb": _peak_mb(argvs[n], env)} for n, r in runs.items()}
     with tempfile.TemporaryDirectory() as cache:
-        from ventctl.sim.rk4 import COMPILE_CACHE_ENV
+        from ventctl.casadi_store import COMPILE_CACHE_ENV
 
         cold = _process(argvs["ventctl"], {**env, COMPILE_CACHE_ENV: cache})
         out["ventctl"]["cold_compile"] = {"wall_s": cold["wall"], "cpu_s": cold["cpu"],
@@ -210,21 +210,30 @@ def _share_ratio(v: float, b: float) -> float:
     return float("inf") if v > 0 else 1.0
 
 
-def diagnosis_results(quick: bool) -> list[Result]:
-    """The diagnosis figures beside each peer (see the module docstring)."""
+def process_results(quick: bool) -> dict | None:
+    """:func:`diagnose_processes` on the bench recording (None for a quick run). :func:`run` times the
+    processes before any work of its own: after its grid searches every process of this machine ran
+    about 8 % slower (ventctl 0.897 -> 0.969 s, the floor 0.584 -> 0.629 s, both peers alike)."""
+    if quick:
+        return None
+    from ventctl.io import write_replay
+
+    peers = [p for p in diagnose_peers.PEERS if diagnose_peers.missing(p) is None]
+    with tempfile.TemporaryDirectory() as tmp:
+        path = str(Path(tmp) / "diagnose_20s_100Hz.csv")
+        write_replay(recording(), path)
+        return diagnose_processes(path, peers)
+
+
+def diagnosis_results(quick: bool, proc: dict | None = None) -> list[Result]:
+    """The diagnosis figures beside each peer (see the module docstring); ``proc``: the process timings
+    (:func:`process_results`, measured here when not given)."""
     r = recording()
     peers = [p for p in diagnose_peers.PEERS if diagnose_peers.missing(p) is None]
     notes = {p: diagnose_peers.missing(p) for p in diagnose_peers.PEERS if p not in peers}
     load0 = os.getloadavg()
     out = []
-    proc = None
-    if not quick:
-        from ventctl.io import write_replay
-
-        with tempfile.TemporaryDirectory() as tmp:
-            path = str(Path(tmp) / "diagnose_20s_100Hz.csv")
-            write_replay(r, path)
-            proc = diagnose_processes(path, peers)
+    proc = process_results(quick) if proc is None else proc
     inproc = diagnose_in_process(r, peers, repeats=1 if quick else REPEATS)
     mem = {} if quick else {"ventctl": peak_memory_mb(lambda: diagnose("single_compartment", r)),
                             **{p: peak_memory_mb(lambda p=p: diagnose_peers.recommend(p, r)) for p in peers}}
@@ -270,6 +279,7 @@ def diagnosis_results(quick: bool) -> list[Result]:
 
 
 def run(quick: bool = False) -> list[Result]:
+    proc = process_results(quick)
     r = recording()
     reps = 3 if quick else 7
     t_lin = timed(lambda: fit("single_compartment+rohrer_resistance", r), repeats=reps)
@@ -291,7 +301,7 @@ def run(quick: bool = False) -> list[Result]:
                       "fit_C": sc.params["C"], "grid_R": g_R, "grid_C": g_C,
                       "thesis_criterion_fit_mae": thesis_mae(sc.model, r), "thesis_criterion_grid_best_mae": th_mae,
                       "thesis_criterion_grid_R": th_R, "thesis_criterion_grid_C": th_C}),
-    ] + diagnosis_results(quick)
+    ] + diagnosis_results(quick, proc)
 
 
 def main() -> int:

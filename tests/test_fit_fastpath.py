@@ -5,6 +5,7 @@ compiled functions is used and falls back safely."""
 import numpy as np
 import pytest
 
+from ventctl import casadi_store
 from ventctl.identify import nonlinear
 from ventctl.identify.fit import fit
 from ventctl.physics.lung import LungModel, flow_slope
@@ -92,7 +93,7 @@ def test_sensitivities_match_finite_differences(chain, mode):
 @pytest.fixture
 def fresh_compile(tmp_path, monkeypatch):
     """An empty compile cache and no function built yet in this process."""
-    monkeypatch.setenv(rk4.COMPILE_CACHE_ENV, str(tmp_path))
+    monkeypatch.setenv(casadi_store.COMPILE_CACHE_ENV, str(tmp_path))
 
     def clear():
         for f in (nonlinear._step, nonlinear.rollout, rk4._compiler):
@@ -116,7 +117,7 @@ def test_compiled_fit_equals_the_vm_fit(fresh_compile, monkeypatch):
     nonlinear.rollout.cache_clear()
     warm = fit(model, r)
     assert [p.stat().st_mtime_ns for p in sorted(fresh_compile.glob("*.so"))] == stamps
-    monkeypatch.setenv(rk4.COMPILE_ENV, "0")
+    monkeypatch.setenv(casadi_store.COMPILE_ENV, "0")
     nonlinear._step.cache_clear()
     nonlinear.rollout.cache_clear()
     vm = fit(model, r)

@@ -25,12 +25,14 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import sys
 from pathlib import Path
 
 import numpy as np
 
+from ventctl.casadi_store import source_key, stored
 from ventctl.lazy import lazy_module
-from ventctl.physics.lung import equations
+from ventctl.physics.lung import equations, structure_sources
 from ventctl.sim.exact import lti_response, zoh
 from ventctl.sim.rk4 import compiled_by_key, rk4_step
 
@@ -166,6 +168,12 @@ def rollout(base: str, effects: tuple, mode: str, dt: float, n_sub: int, nb: int
 
 @functools.lru_cache(maxsize=256)
 def affine_system(base: str, effects: tuple) -> ca.Function | None:
+    """:func:`assemble_affine_system`, cached in process and in :mod:`ventctl.casadi_store`."""
+    key = "\0".join([source_key(sys.modules[__name__], *structure_sources(base, effects)), base, *effects])
+    return stored("affine", key, lambda: {"F": assemble_affine_system(base, effects)})["F"]
+
+
+def assemble_affine_system(base: str, effects: tuple) -> ca.Function | None:
     """The continuous forward-sensitivity system of a flow-driven structure, or None when its equations
     are not affine in the state and the flow.
 

@@ -25,8 +25,8 @@ sensor delay is a Padé approximation in continuous time and an exact sample shi
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
-from dataclasses import dataclass, field
+import sys
+from dataclasses import dataclass
 from types import MappingProxyType
 
 import numpy as np
@@ -93,6 +93,8 @@ class Equations:
     drop : casadi.Function
         ``drop(q, p) -> ΔP``: the airway pressure drop (cmH2O) at airway flow q (L/s), in both directions
         (``resistance``'s for inflow, times the outflow ratio for q < 0).
+    circuit : bool
+        The sensor sits on a circuit compliance (the pressure is a state).
     """
 
     param_names: tuple
@@ -105,11 +107,11 @@ class Equations:
     improper: bool
     shunt: ca.Function
     drop: ca.Function
-    command_form: Callable[[], tuple] = field(repr=False, compare=False)
+    circuit: bool
 
     @functools.cached_property
     def _command(self) -> tuple:
-        return self.command_form()
+        return _command_form(self.f, self.h, self.circuit)
 
     f_cmd = property(lambda self: self._command[0])
     h_cmd = property(lambda self: self._command[1])
@@ -129,9 +131,31 @@ def _port(comps, port: str, *args):
     return [v for v in (getattr(c, port)(*args) for c in comps) if v is not None]
 
 
+def structure_sources(base_name: str, effect_names: tuple[str, ...]) -> tuple:
+    """The code a structure's equations are built from: this module, the components' framework and
+    units, and each component's own module (a user's effect included)."""
+    base, effs, _ = _components(base_name, effect_names)
+    return (sys.modules[__name__], fx.Component, compliance_to_internal, base, *effs)
+
+
 @functools.lru_cache(maxsize=256)
 def equations(base_name: str, effect_names: tuple[str, ...]) -> Equations:
-    """Assemble the CasADi equations of a structure (cached: parameters are symbolic inputs).
+    """The CasADi equations of a structure (:func:`assemble_equations`), cached in process and in
+    :mod:`ventctl.casadi_store` (a fresh process loads them instead of assembling them again)."""
+    from ventctl.casadi_store import source_key, stored
+
+    key = "\0".join([source_key(*structure_sources(base_name, effect_names)), base_name, *effect_names])
+    fields = Equations.__dataclass_fields__
+
+    def build():
+        eq = assemble_equations(base_name, effect_names)
+        return {n: getattr(eq, n) for n in fields}
+    d = stored("equations", key, build)
+    return Equations(**{n: d[n] if isinstance(d[n], (bool, ca.Function)) else tuple(d[n]) for n in fields})
+
+
+def assemble_equations(base_name: str, effect_names: tuple[str, ...]) -> Equations:
+    """Assemble the CasADi equations of a structure (parameters are symbolic inputs).
 
     The components fill the ports of the one topology (:mod:`ventctl.physics.effects`): the airway
     resistance of the last component that gives one (an effect replaces the base's), the recoil
@@ -221,21 +245,26 @@ def equations(base_name: str, effect_names: tuple[str, ...]) -> Equations:
     q_aw = ca.Function("q_aw", args, [qaw])
     jac = ca.Function("jacobians", args, [ca.jacobian(dx, x), ca.jacobian(dx, q), ca.jacobian(pout, x),
                                     ca.jacobian(pout, q), ca.jacobian(pout, qd)])
-    def command_form():
-        """Q = Qv - g (h(x, Q) - PEEP), Newton on the scalar loop (dh/dQ >= 0)."""
-        qv, g, peep = ca.SX.sym("Qv"), ca.SX.sym("g"), ca.SX.sym("PEEP")
-        hq = ca.Function("hq", args, [pout, ca.jacobian(pout, q)])
-        Q = qv
-        for _ in range(N_NEWTON if not circuit else 1):
-            pq, dpq = hq(x, Q, qd, pvec)
-            Q = Q - (Q - qv + g * (pq - peep)) / (1.0 + g * dpq)
-        cargs = [x, qv, g, peep, qd, pvec]
-        return (ca.Function("f_cmd", cargs, [f(x, Q, qd, pvec)]), ca.Function("h_cmd", cargs, [h(x, Q, qd, pvec)]),
-                ca.Function("q_cmd", cargs, [Q]))
     resistance = ca.Function("resistance", [pvec], [kk, k2 + 0.0 * P0])
     drop_f = ca.Function("drop", [qs, pvec], [drop(qs)], ["q", "p"], ["dP"])
     improper = (not circuit) and bool(inerts)
-    return Equations(names, state_names, f, h, q_aw, jac, resistance, improper, shunt, drop_f, command_form)
+    return Equations(names, state_names, f, h, q_aw, jac, resistance, improper, shunt, drop_f, circuit)
+
+
+def _command_form(f: ca.Function, h: ca.Function, circuit: bool) -> tuple:
+    """``(f_cmd, h_cmd, q_cmd)`` of :class:`Equations`: the flow at the sensor ``Q = Qv - g (h(x, Q) -
+    PEEP)`` by Newton on the scalar loop (dh/dQ >= 0; exact after one step with a circuit compliance)."""
+    x, q, qd, pvec = h.sx_in()
+    pout = h(x, q, qd, pvec)
+    hq = ca.Function("hq", [x, q, qd, pvec], [pout, ca.jacobian(pout, q)])
+    qv, g, peep = ca.SX.sym("Qv"), ca.SX.sym("g"), ca.SX.sym("PEEP")
+    Q = qv
+    for _ in range(N_NEWTON if not circuit else 1):
+        pq, dpq = hq(x, Q, qd, pvec)
+        Q = Q - (Q - qv + g * (pq - peep)) / (1.0 + g * dpq)
+    cargs = [x, qv, g, peep, qd, pvec]
+    return (ca.Function("f_cmd", cargs, [f(x, Q, qd, pvec)]), ca.Function("h_cmd", cargs, [h(x, Q, qd, pvec)]),
+            ca.Function("q_cmd", cargs, [Q]))
 
 
 # ============================================================================ the model

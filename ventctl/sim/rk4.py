@@ -25,8 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ventctl.physics.lung import equations
+from ventctl.casadi_store import cache_dir, enabled
 from ventctl.lazy import lazy_module
+from ventctl.physics.lung import equations
 
 ca = lazy_module("casadi")
 
@@ -35,10 +36,6 @@ MAP_THREADS = max(1, min(8, os.cpu_count() or 1))
 #: the step's modes: the flow at the sensor held (``flow``: measured; ``command``: solved from the
 #: valve flow and the exhalation limb at the sample), or the limb acting at every stage
 MODES = ("flow", "command", "command_continuous")
-#: environment variable: ``0`` turns compilation off (:func:`compiled` returns the CasADi VM function)
-COMPILE_ENV = "VENTCTL_COMPILE"
-#: environment variable: directory of the compiled-function cache (default ``$XDG_CACHE_HOME/ventctl/casadi``)
-COMPILE_CACHE_ENV = "VENTCTL_CASADI_CACHE"
 #: C compiler (``$CC`` or gcc) and its flags for :func:`compiled`
 COMPILER_FLAGS = ("-O2", "-shared", "-fPIC")
 #: generated sources larger than this (bytes) run on the CasADi VM: the compiler would cost more than it saves
@@ -129,16 +126,6 @@ def rollout(lung, mode: str, dt: float, n_sub: int, x0: np.ndarray, inputs: list
     return np.asarray(y).reshape(nb, nt)
 
 
-def compile_cache_dir() -> Path:
-    """Directory of the compiled CasADi functions (``$VENTCTL_CASADI_CACHE``, else
-    ``$XDG_CACHE_HOME/ventctl/casadi``, else ``~/.cache/ventctl/casadi``)."""
-    env = os.environ.get(COMPILE_CACHE_ENV)
-    if env:
-        return Path(env)
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    return Path(base) / "ventctl" / "casadi"
-
-
 @functools.lru_cache(maxsize=1)
 def _compiler() -> str | None:
     return shutil.which(os.environ.get("CC", "gcc"))
@@ -149,19 +136,19 @@ def compiled(fn: ca.Function) -> ca.Function:
     compilation is off (``VENTCTL_COMPILE=0``), no compiler is found, the source is too large
     (``COMPILE_MAX_SOURCE``) or the compiler or the cache fails.
 
-    The shared library is cached in :func:`compile_cache_dir` under a hash of the generated source,
-    the CasADi version and the compiler flags; it is written under a temporary name and renamed, so
-    concurrent processes never load a half-written file. The function computes the same expressions
+    The shared library is cached in :func:`ventctl.casadi_store.cache_dir` under a hash of the generated
+    source, the CasADi version and the compiler flags; it is written under a temporary name and renamed,
+    so concurrent processes never load a half-written file. The function computes the same expressions
     (the generated code evaluates the same graph; results agree to rounding).
     """
     cc = _compiler()
-    if os.environ.get(COMPILE_ENV, "1") == "0" or cc is None:
+    if not enabled() or cc is None:
         return fn
     src = _source(fn)
     if src is None:
         return fn
     key = _key(src, cc)
-    return _load_or_compile(fn, compile_cache_dir() / f"{fn.name()}_{key}.so", src, cc)
+    return _load_or_compile(fn, cache_dir() / f"{fn.name()}_{key}.so", src, cc)
 
 
 def compiled_by_key(name: str, key: str, build) -> ca.Function:
@@ -173,9 +160,9 @@ def compiled_by_key(name: str, key: str, build) -> ca.Function:
     its flags are added here.
     """
     cc = _compiler()
-    if os.environ.get(COMPILE_ENV, "1") == "0" or cc is None:
+    if not enabled() or cc is None:
         return build()
-    lib = compile_cache_dir() / f"{name}_{_key(key, cc)}.so"
+    lib = cache_dir() / f"{name}_{_key(key, cc)}.so"
     if lib.exists():
         try:
             return ca.external(name, str(lib))

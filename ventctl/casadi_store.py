@@ -1,0 +1,81 @@
+"""The on-disk store of ventctl's CasADi functions, so that a fresh process loads what an earlier one
+built instead of building it again: the compiled libraries of :mod:`ventctl.sim.rk4` and the serialised
+symbolic functions of a model structure (its equations, :func:`ventctl.physics.lung.equations`, and the
+fit's affine sensitivity system, :func:`ventctl.identify.nonlinear.affine_system`).
+
+Each entry is keyed by what it is built from (for the symbolic functions: the source files of the code
+that builds them, every component's module included, and the CasADi version): a change to any of it
+builds anew. ``VENTCTL_COMPILE=0`` turns the store off (everything built in process);
+``VENTCTL_CASADI_CACHE`` sets its directory. A missing, unreadable or corrupted entry is built again;
+a store that cannot be written is skipped.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import os
+import sys
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+
+from ventctl.lazy import lazy_module
+
+ca = lazy_module("casadi")
+
+#: environment variable: ``0`` turns the store off (nothing compiled, loaded or written)
+COMPILE_ENV = "VENTCTL_COMPILE"
+#: environment variable: directory of the store (default ``$XDG_CACHE_HOME/ventctl/casadi``)
+COMPILE_CACHE_ENV = "VENTCTL_CASADI_CACHE"
+
+
+def enabled() -> bool:
+    """False when ``VENTCTL_COMPILE=0``."""
+    return os.environ.get(COMPILE_ENV, "1") != "0"
+
+
+def cache_dir() -> Path:
+    """Directory of the store (``$VENTCTL_CASADI_CACHE``, else ``$XDG_CACHE_HOME/ventctl/casadi``, else
+    ``~/.cache/ventctl/casadi``)."""
+    env = os.environ.get(COMPILE_CACHE_ENV)
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "ventctl" / "casadi"
+
+
+@functools.lru_cache(maxsize=None)
+def _file_digest(path: str) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def source_key(*objects) -> str:
+    """A key of the source files that define ``objects`` (modules, classes or functions) and of the CasADi
+    version: what a stored function built by that code depends on."""
+    files = sorted({sys.modules[o.__name__ if isinstance(o, type(sys)) else o.__module__].__file__ for o in objects})
+    return hashlib.sha256("\0".join([ca.__version__, *map(_file_digest, files)]).encode()).hexdigest()
+
+
+def stored(kind: str, key: str, build: Callable[[], dict]) -> dict:
+    """``build()`` (a dict of names to CasADi functions, None or JSON values), or the entry of ``kind``
+    and ``key`` that an earlier call stored: loaded without calling ``build``."""
+    if not enabled():
+        return build()
+    path = cache_dir() / f"{kind}_{hashlib.sha256(key.encode()).hexdigest()[:20]}.json"
+    try:
+        data = json.loads(path.read_text())
+        return {k: ca.Function.deserialize(v["casadi"]) if isinstance(v, dict) else v for k, v in data.items()}
+    except (OSError, ValueError, KeyError, TypeError, RuntimeError):
+        pass
+    out = build()
+    text = json.dumps({k: {"casadi": v.serialize()} if isinstance(v, ca.Function) else v for k, v in out.items()})
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile("w", dir=path.parent, suffix=".tmp", delete=False) as f:
+            f.write(text)
+        os.replace(f.name, path)          # whole or absent: concurrent processes never read half a file
+    except OSError:
+        pass
+    return out
