@@ -26,7 +26,6 @@ from __future__ import annotations
 import functools
 import hashlib
 import sys
-from pathlib import Path
 
 import numpy as np
 
@@ -134,21 +133,14 @@ def _fold(kernel: ca.Function, mode: str, n_sub: int, h: float, z, u: list, p, e
 @functools.lru_cache(maxsize=256)
 def _step(base: str, effects: tuple, mode: str, dt: float, n_sub: int, sens: bool) -> ca.Function:
     """The compiled :func:`sample_step` of one structure, mode, period and sub-steps, found in the compile
-    cache by what it is built from: the serialised model steps of :func:`rk4_step` it composes and this
-    module's source (:func:`ventctl.sim.rk4.compiled_by_key`; a fresh process loads the library without
-    tracing the sensitivities)."""
+    cache by what it is built from: the sources of this module, of the RK4 step it composes and of the
+    structure's equations (:func:`ventctl.sim.rk4.compiled_by_key`; a fresh process loads the library
+    without building the step or tracing its sensitivities)."""
     dt, n_sub, sens = float(dt), int(n_sub), bool(sens)
-    head = rk4_step(base, effects, mode, dt, 0, with_flow=mode == "command")
-    sub = rk4_step(base, effects, "command_continuous" if mode == "command_continuous" else "flow", dt / n_sub, 1)
-    key = "\0".join([head.serialize(), sub.serialize(), _module_source(), repr((mode, dt, n_sub, sens))])
+    key = "\0".join([source_key(sys.modules[__name__], rk4_step, *structure_sources(base, effects)),
+                     repr((base, effects, mode, dt, n_sub, sens))])
     return compiled_by_key(_unique_name("sens" if sens else "step", base, effects, mode, dt, n_sub), key,
                            lambda: sample_step(base, effects, mode, dt, n_sub, sens))
-
-
-@functools.lru_cache(maxsize=1)
-def _module_source() -> str:
-    """This module's source: part of the compile-cache key of the steps it composes."""
-    return Path(__file__).read_text()
 
 
 @functools.lru_cache(maxsize=128)
