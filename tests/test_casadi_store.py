@@ -101,3 +101,15 @@ def test_the_key_follows_the_source_of_a_users_effect(tmp_path):
         assert casadi_store.source_key(lung, mod.Thing) == casadi_store.source_key(mod.Thing, lung)
     finally:
         del sys.modules["my_effect_module"]
+
+
+def test_code_without_a_source_file_is_built_not_stored(store):
+    """A component defined by ``exec`` (a documentation example, a notebook cell) has no source file to
+    key it by: what it builds is built in process every time, never stored."""
+    ns = {}
+    exec("class Thing:\n    pass\n", ns)
+    assert casadi_store.source_key(ns["Thing"], lung) is None
+    calls = []
+    for _ in range(2):
+        casadi_store.stored("t", None, lambda: calls.append(1) or {"flag": True})
+    assert len(calls) == 2 and not list(store.glob("t_*.json"))

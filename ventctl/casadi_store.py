@@ -51,17 +51,30 @@ def _file_digest(path: str) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
-def source_key(*objects) -> str:
-    """A key of the source files that define ``objects`` (modules, classes or functions) and of the CasADi
-    version: what a stored function built by that code depends on."""
-    files = sorted({sys.modules[o.__name__ if isinstance(o, type(sys)) else o.__module__].__file__ for o in objects})
-    return hashlib.sha256("\0".join([ca.__version__, *map(_file_digest, files)]).encode()).hexdigest()
+def source_key(*objects, detail: str = "") -> str | None:
+    """A key of the source files that define ``objects`` (modules, classes or functions), of the CasADi
+    version and of ``detail`` (what else the stored function depends on, e.g. the structure's names).
+    None when one of them has no source file (defined interactively or by ``exec``): what it builds is
+    not stored."""
+    files = set()
+    for o in objects:
+        module = o if isinstance(o, type(sys)) else sys.modules.get(getattr(o, "__module__", None) or "")
+        path = getattr(module, "__file__", None)
+        if not path:
+            return None
+        files.add(path)
+    try:
+        digests = [_file_digest(f) for f in sorted(files)]
+    except OSError:
+        return None
+    return hashlib.sha256("\0".join([ca.__version__, *digests, detail]).encode()).hexdigest()
 
 
-def stored(kind: str, key: str, build: Callable[[], dict]) -> dict:
+def stored(kind: str, key: str | None, build: Callable[[], dict]) -> dict:
     """``build()`` (a dict of names to CasADi functions, None or JSON values), or the entry of ``kind``
-    and ``key`` that an earlier call stored: loaded without calling ``build``."""
-    if not enabled():
+    and ``key`` that an earlier call stored: loaded without calling ``build`` (``key`` None: built,
+    not stored)."""
+    if not enabled() or key is None:
         return build()
     path = cache_dir() / f"{kind}_{hashlib.sha256(key.encode()).hexdigest()[:20]}.json"
     try:

@@ -33,7 +33,7 @@ from ventctl.casadi_store import source_key, stored
 from ventctl.lazy import lazy_module
 from ventctl.physics.lung import equations, structure_sources
 from ventctl.sim.exact import lti_response, zoh
-from ventctl.sim.rk4 import compiled_by_key, rk4_step
+from ventctl.sim.rk4 import compiled, compiled_by_key, rk4_step
 
 ca = lazy_module("casadi")
 
@@ -137,10 +137,12 @@ def _step(base: str, effects: tuple, mode: str, dt: float, n_sub: int, sens: boo
     structure's equations (:func:`ventctl.sim.rk4.compiled_by_key`; a fresh process loads the library
     without building the step or tracing its sensitivities)."""
     dt, n_sub, sens = float(dt), int(n_sub), bool(sens)
-    key = "\0".join([source_key(sys.modules[__name__], rk4_step, *structure_sources(base, effects)),
-                     repr((base, effects, mode, dt, n_sub, sens))])
-    return compiled_by_key(_unique_name("sens" if sens else "step", base, effects, mode, dt, n_sub), key,
-                           lambda: sample_step(base, effects, mode, dt, n_sub, sens))
+    key = source_key(sys.modules[__name__], rk4_step, *structure_sources(base, effects),
+                     detail=repr((base, effects, mode, dt, n_sub, sens)))
+    build = functools.partial(sample_step, base, effects, mode, dt, n_sub, sens)
+    if key is None:                 # a component without a source file: found by its generated source
+        return compiled(build())
+    return compiled_by_key(_unique_name("sens" if sens else "step", base, effects, mode, dt, n_sub), key, build)
 
 
 @functools.lru_cache(maxsize=128)
@@ -161,7 +163,7 @@ def rollout(base: str, effects: tuple, mode: str, dt: float, n_sub: int, nb: int
 @functools.lru_cache(maxsize=256)
 def affine_system(base: str, effects: tuple) -> ca.Function | None:
     """:func:`assemble_affine_system`, cached in process and in :mod:`ventctl.casadi_store`."""
-    key = "\0".join([source_key(sys.modules[__name__], *structure_sources(base, effects)), base, *effects])
+    key = source_key(sys.modules[__name__], *structure_sources(base, effects), detail=repr((base, effects)))
     return stored("affine", key, lambda: {"F": assemble_affine_system(base, effects)})["F"]
 
 

@@ -144,7 +144,7 @@ def equations(base_name: str, effect_names: tuple[str, ...]) -> Equations:
     :mod:`ventctl.casadi_store` (a fresh process loads them instead of assembling them again)."""
     from ventctl.casadi_store import source_key, stored
 
-    key = "\0".join([source_key(*structure_sources(base_name, effect_names)), base_name, *effect_names])
+    key = source_key(*structure_sources(base_name, effect_names), detail=repr((base_name, effect_names)))
     fields = Equations.__dataclass_fields__
 
     def build():
