@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 
 from bench import diagnose_peers
-from bench.common import Result, peak_memory_mb, timed
+from bench.common import Result, byte_compile, peak_memory_mb, timed
 from ventctl.identify.diagnose import chain_effects, diagnose, diagnose_chain
 from ventctl.identify.fit import fit
 from ventctl.physics.lung import SingleCompartment
@@ -130,10 +130,7 @@ def diagnose_processes(path: str, peers: list[str], rounds: int = ROUNDS) -> dic
     (after one warm-up each), the import floor, and one ventctl run with an empty compile cache
 (``out["ventctl"]["cold_compile"]``)."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    # ventctl's and the bench's bytecode, as an installed package has it (pip compiles on install; the
-    # peers' libraries have theirs): with PYTHONDONTWRITEBYTECODE set, every process would otherwise
-    # compile both from source (about 50 ms on this machine)
-    subprocess.run([sys.executable, "-m", "compileall", "-q", "ventctl", "bench"], cwd=ROOT, check=True)
+    byte_compile(ROOT)
     argvs = {"ventctl": [sys.executable, "-c", _CLI, "diagnose", path, "--json"],
              **{p: [sys.executable, "-m", "bench.diagnose_peers", p, path] for p in peers},
              "floor": [sys.executable, "-c", FLOOR_IMPORTS]}

@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-from bench.common import Result
+from bench.common import Result, byte_compile
 
 ROOT = Path(__file__).resolve().parent.parent
 #: rounds of the interleaved contenders (a fresh process each)
@@ -63,6 +63,7 @@ def measure(trees: tuple[Path, ...] = (ROOT,), rounds: int = ROUNDS) -> dict[str
     ``name [tree]`` when there are several): ``{name: {"times", "min", "median", "peak_mb"}}``."""
     cs = {}
     for tree in trees:
+        byte_compile(tree)
         env = {**os.environ, "PYTHONPATH": str(tree)}
         for name, argv in contenders().items():
             # other trees (e.g. before this work): only the start-up figures, not the refusals

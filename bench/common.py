@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import statistics
+import subprocess
+import sys
 import time
 import tracemalloc
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 #: repeats of every timed call (the median is reported)
 REPEATS = 5
@@ -32,6 +35,14 @@ class Result:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def byte_compile(tree: Path) -> None:
+    """Compile ``tree``'s ventctl and bench packages to bytecode, as an installed package has it (pip
+    compiles on install, and the peers' libraries have theirs): with ``PYTHONDONTWRITEBYTECODE`` set,
+    as on this machine, every timed process would otherwise compile them from source (about 50 ms)."""
+    subprocess.run([sys.executable, "-m", "compileall", "-q", *(d for d in ("ventctl", "bench") if (tree / d).is_dir())],
+                   cwd=tree, check=True)
 
 
 def timed(fn, repeats: int = REPEATS, warmup: int = 1) -> float:

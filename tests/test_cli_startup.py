@@ -122,3 +122,15 @@ def test_the_cli_freezes_the_collector_at_exit_and_its_output_is_whole():
     assert lines[-1] == "FROZEN True"
     import json
     assert json.loads(lines[-2])["recommended"]
+
+
+def test_the_cli_sets_openblas_threads_only_before_numpy_loads(monkeypatch, capsys):
+    """OpenBLAS reads OPENBLAS_NUM_THREADS when numpy loads: set later, it would change nothing and tell
+    the fit (which skips its own thread limit when the variable says one thread) something untrue."""
+    from ventctl.cli import main
+    assert "numpy" in sys.modules
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    with pytest.raises(SystemExit):
+        main(["--help"])
+    capsys.readouterr()
+    assert "OPENBLAS_NUM_THREADS" not in os.environ

@@ -34,8 +34,9 @@ def _fast_exit() -> None:
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the ``ventctl`` console script."""
-    for k, v in BLAS_THREADS.items():
-        os.environ.setdefault(k, v)
+    if "numpy" not in sys.modules:          # read when numpy loads: later it would only mislead
+        for k, v in BLAS_THREADS.items():
+            os.environ.setdefault(k, v)
     atexit.unregister(_fast_exit)
     atexit.register(_fast_exit)             # once, whatever the number of calls (tests call main in process)
     try:

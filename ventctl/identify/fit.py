@@ -589,8 +589,9 @@ def _delay(y, J, delay, dt):
 @functools.lru_cache(maxsize=1)
 def _blas_controller():
     """threadpoolctl's controller of the BLAS libraries numpy and scipy loaded (None without it, or when
-    both are OpenBLAS started at ``FIT_BLAS_THREADS`` threads by ``OPENBLAS_NUM_THREADS``, as the CLI
-    starts them: nothing to limit, and the controller's scan of the loaded libraries is 12 ms)."""
+    both are OpenBLAS and ``OPENBLAS_NUM_THREADS`` is ``FIT_BLAS_THREADS``, as the CLI sets it before
+    numpy loads: nothing to limit, and the controller's scan of the loaded libraries is 12 ms; set after
+    numpy loaded, the variable has no effect and BLAS keeps its threads)."""
     scipy_linalg.expm                       # scipy's own OpenBLAS is loaded before the controller looks
     if os.environ.get("OPENBLAS_NUM_THREADS") == str(FIT_BLAS_THREADS) and all(
             "openblas" in str(m.CONFIG.get("Build Dependencies", {}).get("blas", {}).get("name", "")).lower()
