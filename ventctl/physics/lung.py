@@ -31,6 +31,7 @@ from types import MappingProxyType
 
 import numpy as np
 
+from ventctl.casadi_store import source_key, stored
 from ventctl.errors import ModelError
 from ventctl.lazy import lazy_module
 from ventctl.replay import FLOW_SAMPLINGS
@@ -142,8 +143,6 @@ def structure_sources(base_name: str, effect_names: tuple[str, ...]) -> tuple:
 def equations(base_name: str, effect_names: tuple[str, ...]) -> Equations:
     """The CasADi equations of a structure (:func:`assemble_equations`), cached in process and in
     :mod:`ventctl.casadi_store` (a fresh process loads them instead of assembling them again)."""
-    from ventctl.casadi_store import source_key, stored
-
     key = source_key(*structure_sources(base_name, effect_names), detail=repr((base_name, effect_names)))
     fields = Equations.__dataclass_fields__
 
