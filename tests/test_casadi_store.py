@@ -113,3 +113,11 @@ def test_code_without_a_source_file_is_built_not_stored(store):
     for _ in range(2):
         casadi_store.stored("t", None, lambda: calls.append(1) or {"flag": True})
     assert len(calls) == 2 and not list(store.glob("t_*.json"))
+
+
+def test_a_store_that_cannot_be_written_is_skipped(tmp_path, monkeypatch):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")
+    monkeypatch.setenv(casadi_store.COMPILE_CACHE_ENV, str(blocker / "store"))   # below a file: no directory
+    out = casadi_store.stored("t", "key", lambda: {"flag": True})
+    assert out == {"flag": True} and list(tmp_path.iterdir()) == [blocker]

@@ -84,11 +84,14 @@ def stored(kind: str, key: str | None, build: Callable[[], dict]) -> dict:
         pass
     out = build()
     text = json.dumps({k: {"casadi": v.serialize()} if isinstance(v, ca.Function) else v for k, v in out.items()})
+    tmp = None
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         with tempfile.NamedTemporaryFile("w", dir=path.parent, suffix=".tmp", delete=False) as f:
+            tmp = f.name
             f.write(text)
-        os.replace(f.name, path)          # whole or absent: concurrent processes never read half a file
+        os.replace(tmp, path)             # whole or absent: concurrent processes never read half a file
     except OSError:
-        pass
+        if tmp is not None and os.path.exists(tmp):
+            os.unlink(tmp)
     return out
