@@ -39,15 +39,16 @@ def test_thesis_fit_recovers_r_and_c_on_reference_null(R, C, null_r20c20):
 
 def test_thesis_fit_minimises_the_free_run_from_the_first_sample(null_r20c20):
     """The fit's own prediction is the open-loop simulator's free run (same start state, no offsets):
-    its MAE is mae_thesis; an offsets fit reports the same free run's MAE."""
+    its MAE is mae_thesis; an offsets fit reports the same free run's MAE (each with the exhalation
+    onsets' join it estimated)."""
     r = null_r20c20.replay
     th = fit("single_compartment", r, criterion="thesis")
-    free_run = simulate_flow_driven(th.model, r)
+    free_run = simulate_flow_driven(th.model, r, onset_weight=th.onset_weight)
     assert np.max(np.abs(th.prediction - free_run.pressure)) < 1e-3  # cmH2O (RK4 vs exact zoh)
     assert th.mae == pytest.approx(th.mae_thesis, rel=1e-3)
-    assert th.n_params == len(th.free)  # no per-breath offsets
+    assert th.n_params == len(th.free) + 1  # no per-breath offsets; the onset weight
     off = fit("single_compartment", r)
-    assert off.mae_thesis == pytest.approx(thesis_mae(off.model, r))
+    assert off.mae_thesis == pytest.approx(thesis_mae(off.model, r, onset_weight=off.onset_weight))
     # a nonlinear chain nests the single compartment: no worse on the criterion it minimises
     ch = fit("single_compartment+rohrer_resistance", r, criterion="thesis")
     assert ch.mae == pytest.approx(ch.mae_thesis, rel=1e-3)

@@ -20,32 +20,26 @@ from ventctl.testing.suite import FLOOR_RATIO_TARGET, RECOVERY_TARGET_PCT, measu
 
 TARGETS = target_cases()
 
-#: misses measured today (flow joined linearly between samples, each breath's start estimated): worst
-#: parameter error of the true model's fit
+#: misses measured today (flow joined linearly between samples, the exhalation onsets' join estimated
+#: with the model, each breath's start estimated): worst parameter error of the true model's fit
 RECOVERY_MISSES = {
-    "nonlinear_elastance E2=60 R20C20 dt33": "C -21.3 %",
-    "inertance I=0.03 R10C20 dt5": "I -21.0 %",
-    "inertance I=0.03 R10C20 dt10": "I -42.0 %",
-    "inertance I=0.03 R10C20 dt33": "I -83.9 %",
-    "circuit_compliance Ct=3 R50C10 dt33": "Ct -27.2 %",
-    "sensor_delay delay=0.005 R20C20 dt10": "delay -43.5 %",
-    "sensor_delay delay=0.005 R20C20 dt33": "delay -84.9 %",
+    "inertance I=0.03 R10C20 dt5": "I -22.5 %",
+    "inertance I=0.03 R10C20 dt10": "I -43.9 %",
+    "inertance I=0.03 R10C20 dt33": "I -91.1 %",
+    "sensor_delay delay=0.005 R20C20 dt10": "delay -43.9 %",
+    "sensor_delay delay=0.005 R20C20 dt33": "delay -85.2 %",
 }
-#: true model's MAE / noise floor (inertance at dt 5 and 10 ms now reaches it: one flow-derivative convention)
+#: true model's MAE / noise floor
 TRUE_FLOOR_MISSES = {
-    "rohrer_resistance K2=15 R20C20 dt33": "1.25x",
-    "nonlinear_elastance E2=60 R20C20 dt33": "1.54x",
-    "inertance I=0.03 R10C20 dt33": "1.96x",
-    "circuit_compliance Ct=3 R50C10 dt10": "1.21x",
-    "circuit_compliance Ct=3 R50C10 dt33": "3.72x",
-    "sensor_delay delay=0.005 R20C20 dt10": "1.23x",
-    "sensor_delay delay=0.005 R20C20 dt33": "1.20x",
+    "inertance I=0.03 R10C20 dt33": "1.32x",
+    "circuit_compliance Ct=3 R50C10 dt10": "1.12x",
+    "circuit_compliance Ct=3 R50C10 dt33": "1.99x",
+    "sensor_delay delay=0.005 R20C20 dt10": "1.24x",
 }
 #: single compartment's MAE / noise floor on null recordings
 NULL_FLOOR_MISSES = {
-    "null R5C10 dt10": "1.12x",
-    "null R5C10 dt33": "3.55x",
-    "null R20C20 dt33": "1.45x",
+    "null R5C10 dt33": "1.42x",
+    "null R20C20 dt33": "1.12x",
 }
 
 

@@ -57,6 +57,10 @@ class ReplayMeta:
 #: simulators, which :mod:`ventctl.synth` writes as ``# flow_sampling: held``)
 FLOW_SAMPLING_KEY = "flow_sampling"
 FLOW_SAMPLINGS = ("linear", "held")
+#: an exhalation onset (:meth:`Replay.exhale_onsets`) is one interval that carries at least this share
+#: of the flow's swing out of the lung, over ``ONSET_SPAN`` samples on either side
+ONSET_SHARE = 0.5
+ONSET_SPAN = 3
 
 
 @dataclass(frozen=True)
@@ -196,6 +200,51 @@ class Replay:
             if hi - lo > 1e-9:
                 return self.target > 0.5 * (lo + hi)
         return self.pressure > 0.5 * (np.min(self.pressure) + np.max(self.pressure))
+
+    def exhale_onsets(self) -> np.ndarray:
+        """Index ``k`` of the sample interval ``[t_k, t_k+1]`` in which an exhalation's flow swings out
+        of the lung within one sample period.
+
+        The exhalation valve opens between two samples; when the flow swings from its inspiratory to
+        its expiratory value within a fraction of the period, the linear join misses part of that
+        interval's volume (:meth:`flow_join`). Of the interval that starts at the first expiratory
+        sample (:meth:`inspiration` switching off) and its two neighbours, the one where the flow falls
+        most, kept when that one interval carries at least ``ONSET_SHARE`` of the whole swing (from the
+        highest of the ``ONSET_SPAN`` samples up to its start to the lowest of the ``ONSET_SPAN`` after
+        it): a swing spread over several samples is what the samples themselves show. Empty without
+        flow or volume.
+        """
+        if self.mode != "flow" or len(self) < 3:
+            return np.zeros(0, dtype=int)
+        exp = ~self.inspiration()
+        first = np.flatnonzero(exp[1:] & ~exp[:-1]) + 1
+        if not len(first):
+            return first
+        q = self.flow_or_derived()
+        dq = np.diff(q)
+        n = len(dq)
+        cand = np.clip(first[:, None] + np.arange(-1, 2), 0, n - 1)
+        k = cand[np.arange(len(first)), np.argmin(dq[cand], axis=1)]
+        before = q[np.clip(k[:, None] + np.arange(1 - ONSET_SPAN, 1), 0, n)].max(axis=1)
+        after = q[np.clip(k[:, None] + np.arange(1, ONSET_SPAN + 1), 0, n)].min(axis=1)
+        swing = before - after
+        return k[(swing > 0) & (-dq[k] >= ONSET_SHARE * swing)]
+
+    def flow_join(self, onset_weight: float | None = None) -> np.ndarray:
+        """Per sample interval, the weight of its end sample in the flow's mean over it (the interval
+        ``[t_k, t_k+1]`` carries ``(1 - w_k) Q_k + w_k Q_k+1``; the last sample has no interval, 0).
+
+        :attr:`flow_sampling` ``"linear"``: 0.5 (the samples joined linearly), except on the exhalation
+        onsets (:meth:`exhale_onsets`), which take ``onset_weight`` when it is given (0 to 1: the
+        fraction of the interval the flow spends at its expiratory value; the fit estimates it,
+        :attr:`ventctl.identify.fit.FitResult.onset_weight`). ``"held"``: 0 (each sample held over its
+        period, ``onset_weight`` ignored).
+        """
+        w = np.full(len(self), 0.5 if self.flow_sampling == "linear" else 0.0)
+        if onset_weight is not None and self.flow_sampling == "linear":
+            w[self.exhale_onsets()] = onset_weight
+        w[-1:] = 0.0
+        return w
 
     def peep(self) -> float:
         """PEEP, cmH2O: the label, else the lowest target, else the 5th percentile of pressure."""

@@ -90,6 +90,11 @@ MAX_SUBSTEPS = 256
 #: ridge of each breath's start estimate (offset and initial state, columns of unit norm): a state whose
 #: response is the offset's adds nothing instead of a singular system
 START_RIDGE = 1e-8
+#: the exhalation onsets' join (:attr:`FitResult.onset_weight`): its stage-1 column, its bounds (the
+#: flow's mean over the onset interval lies between its two samples) and the step of its derivative
+ONSET = "onset_weight"
+ONSET_BOUNDS = (0.0, 1.0)
+ONSET_STEP = 1e-3
 #: a start direction counts as a parameter (in the BIC) when its singular value exceeds this share of
 #: the largest of its breath
 START_RANK_TOL = 1e-3
@@ -148,6 +153,13 @@ class FitResult:
         What the fit minimised: ``"offsets"`` or ``"thesis"`` (see :func:`fit`).
     source : tuple
         ``(replay, valve, r_exhale)`` the model was fitted to (what :attr:`mae_thesis` simulates).
+    onset_weight : float
+        The measured flow's join over each exhalation onset, estimated with the model
+        (:meth:`Replay.flow_join`: the fraction of the onset interval the flow spends at its expiratory
+        value, 0 to 1; 0.5 is the linear join of every other interval). The exhalation valve opens
+        between two samples and the flow swings within a fraction of the period, which the samples do
+        not show (``docs/models.md``). NaN when not estimated (command-driven, a held flow, no onset);
+        counted in ``n_params``.
     """
 
     model: object
@@ -170,6 +182,7 @@ class FitResult:
     free: tuple = ()
     criterion: str = "offsets"
     source: tuple | None = field(default=None, repr=False, compare=False)
+    onset_weight: float = float("nan")
 
     @functools.cached_property
     def mae_thesis(self) -> float:
@@ -181,7 +194,8 @@ class FitResult:
             return float("nan")
         replay, valve, r_exhale = self.source
         try:
-            return thesis_mae(self.model, replay, self.mode, valve, r_exhale)
+            return thesis_mae(self.model, replay, self.mode, valve, r_exhale,
+                              None if np.isnan(self.onset_weight) else self.onset_weight)
         except ModelError:
             return float("nan")
 
@@ -192,7 +206,7 @@ class FitResult:
                 "mae": self.mae, "rmse": self.rmse, "mae_inspiration": self.mae_inspiration,
                 "mae_thesis": _finite(self.mae_thesis), "criterion": self.criterion,
                 "stderr": {k: _finite(v) for k, v in self.stderr.items()}, "aic": self.aic, "bic": self.bic,
-                "warnings": list(self.warnings)}
+                "onset_weight": _finite(self.onset_weight), "warnings": list(self.warnings)}
 
 
 def _finite(x):
@@ -212,14 +226,30 @@ def breath_volume(replay: Replay, flow: np.ndarray | None = None) -> np.ndarray:
     return _breath_integral(replay, q)
 
 
-def _breath_integral(replay: Replay, x: np.ndarray, breaths: tuple | None = None) -> np.ndarray:
+def _breath_integral(replay: Replay, x: np.ndarray, breaths: tuple | None = None,
+                     end_weight: np.ndarray | None = None) -> np.ndarray:
     """Integral (signal × s) of a sampled signal since the start of each breath, by the replay's
-    :attr:`~ventctl.replay.Replay.flow_sampling` (trapezoid when linear, rectangle when held).
-    ``breaths``: the replay's ``(breath_starts(), breath_index())``, when already at hand."""
-    step = 0.5 * (x[:-1] + x[1:]) if replay.flow_sampling == "linear" else x[:-1]
-    inc = np.concatenate([[0.0], step * replay.dt])
+    :attr:`~ventctl.replay.Replay.flow_sampling` (trapezoid when linear, rectangle when held), or by
+    ``end_weight`` (:meth:`Replay.flow_join`) when given. ``breaths``: the replay's
+    ``(breath_starts(), breath_index())``, when already at hand."""
+    w = replay.flow_join() if end_weight is None else end_weight
+    inc = np.concatenate([[0.0], (x[:-1] + w[:-1] * np.diff(x)) * replay.dt])
     v = np.cumsum(inc)
     starts, bidx = breaths or (replay.breath_starts(), replay.breath_index())
+    return v - v[starts][bidx]
+
+
+def _onset_volume(replay: Replay, q: np.ndarray, breaths: tuple) -> np.ndarray | None:
+    """Volume (L) per unit of onset weight: from each exhalation onset ``k`` on (:meth:`Replay.exhale_onsets`),
+    ``dt (Q_k+1 - Q_k)``, within each breath; what :attr:`FitResult.onset_weight` above 0.5 adds to the
+    linear join's volume, per 1. None when the flow is held or the record has no onset."""
+    k = replay.exhale_onsets()
+    if replay.flow_sampling != "linear" or not len(k):
+        return None
+    inc = np.zeros(len(q))
+    inc[k + 1] = (q[k + 1] - q[k]) * replay.dt
+    v = np.cumsum(inc)
+    starts, bidx = breaths
     return v - v[starts][bidx]
 
 
@@ -239,12 +269,13 @@ def score(replay: Replay, prediction: np.ndarray, n_params: int) -> dict:
 
 
 def thesis_mae(model: LungModel, replay: Replay, mode: str = "flow", valve=None,
-               r_exhale: float = R_EXHALE_DEFAULT) -> float:
+               r_exhale: float = R_EXHALE_DEFAULT, onset_weight: float | None = None) -> float:
     """MAE (cmH2O) of the thesis's open-loop test: ``model`` free-run over every breath from its first
-    measured sample (:func:`ventctl.sim.openloop.simulate_flow_driven`, or
-    :func:`~ventctl.sim.openloop.simulate_command_driven` for ``mode="command"``)."""
+    measured sample (:func:`ventctl.sim.openloop.simulate_flow_driven`, with the exhalation onsets'
+    join ``onset_weight``, or :func:`~ventctl.sim.openloop.simulate_command_driven` for
+    ``mode="command"``)."""
     if mode == "flow":
-        return float(simulate_flow_driven(model, replay).mae)
+        return float(simulate_flow_driven(model, replay, onset_weight=onset_weight).mae)
     return float(simulate_command_driven(model, replay, valve or TanhValve(), r_exhale).mae)
 
 
@@ -298,15 +329,19 @@ class _Linear:
     rss: float
     n_coef: int
     R: float              # coefficient of the flow column (R, or K1 with a Rohrer resistance), cmH2O/(L/s)
+    onset_weight: float | None = None   # the exhalation onsets' join (FitResult.onset_weight), when estimated
 
 
 class _Signals(dict):
     """The signals :meth:`Component.regressors` read (``Q``, ``V``, ``Qdot``, ``P``, ``intP``,
-    ``integral``), each computed on first use; the flow's are shared by the shifts of a delay scan."""
+    ``integral``), each computed on first use; the flow's are shared by the shifts of a delay scan.
+    ``onset``: the measured flow's volume per unit of onset weight (:func:`_onset_volume`; None for a
+    flow estimated from the valve command, held like the command)."""
 
-    def __init__(self, replay: Replay, q: np.ndarray):
+    def __init__(self, replay: Replay, q: np.ndarray, measured_flow: bool = True):
         super().__init__(Q=q)
         self.replay, self.breaths = replay, (replay.breath_starts(), replay.breath_index())
+        self.onset = _onset_volume(replay, q, self.breaths) if measured_flow else None
         self.shift(0)
 
     def integral(self, x):
@@ -329,14 +364,15 @@ class _Signals(dict):
 
 
 def _linear_stage(replay: Replay, q: np.ndarray, model: LungModel, shift: int = 0,
-                  sig: _Signals | None = None) -> _Linear:
+                  sig: _Signals | None = None, measured_flow: bool = True) -> _Linear:
     """Equation-error fit of the regression base (the single compartment) plus the components of
-    ``model`` that have a regression form (:meth:`Component.regressors`).
+    ``model`` that have a regression form (:meth:`Component.regressors`), and, for a measured flow,
+    the exhalation onsets' join (a column ``E (w - 0.5)`` times :func:`_onset_volume`).
 
     ``shift`` (samples): fit the pressure ``shift`` samples later (a sensor delay); ``sig``: the
     signals of ``replay`` and ``q`` when already at hand (a delay scan)."""
     what = _name(replay)
-    sig = (sig or _Signals(replay, q)).shift(shift)
+    sig = (sig or _Signals(replay, q, measured_flow)).shift(shift)
     bidx = sig.breaths[1]
     counts = np.bincount(bidx).astype(float)
     p = sig["P"]
@@ -355,6 +391,8 @@ def _linear_stage(replay: Replay, q: np.ndarray, model: LungModel, shift: int = 
             if c is reg_base and n in replaced:
                 continue
             cols[n], bounds[n] = col, cb.get(n, (-np.inf, np.inf))
+    if sig.onset is not None:
+        cols[ONSET], bounds[ONSET] = sig.onset, (-np.inf, np.inf)
     names = list(cols)
     X = np.column_stack([cols[n] for n in names])
     Xw, yw = _within(X, bidx, counts), _within(p, bidx, counts)
@@ -373,13 +411,16 @@ def _linear_stage(replay: Replay, q: np.ndarray, model: LungModel, shift: int = 
         err.update(e)
     res = yw - Xw @ lf.coef
     r_flow = float(sum(coef[n] for n in names if cols[n] is q))
-    return _Linear(out, err, offsets, fitted + offsets[bidx], lf.condition, float(res @ res), len(names), r_flow)
+    onset = 0.5 + coef[ONSET] / coef["E"] if ONSET in coef and coef.get("E", 0) > 0 else None
+    return _Linear(out, err, offsets, fitted + offsets[bidx], lf.condition, float(res @ res), len(names), r_flow,
+                   onset)
 
 
-def _delay_scan(replay: Replay, q: np.ndarray, model: LungModel, max_s: float) -> tuple[float, _Linear]:
+def _delay_scan(replay: Replay, q: np.ndarray, model: LungModel, max_s: float,
+                measured_flow: bool = True) -> tuple[float, _Linear]:
     """Whole-sample sensor delay (s, up to ``max_s``) that minimises stage 1's residual, and that fit."""
     best = None
-    sig = _Signals(replay, q)
+    sig = _Signals(replay, q, measured_flow)
     for k in range(0, int(round(max_s / replay.dt)) + 1):
         lin = _linear_stage(replay, q, model, shift=k, sig=sig)
         if best is None or lin.rss < best[1].rss:
@@ -435,6 +476,14 @@ class _Problem:
             q = replay.flow_or_derived()[self.idx]
             qd = flow_derivative(q, dt, axis=1) if eqs.improper else np.zeros_like(q)
             self.inputs = [q, qd, flow_slope(q, dt, replay.flow_sampling, axis=1)]
+            # the exhalation onsets' join, estimated with the model (the last entry of theta)
+            onset = np.zeros(len(replay), dtype=bool)
+            onset[replay.exhale_onsets()] = replay.flow_sampling == "linear"
+            onset = onset[self.idx] & self.valid
+            onset[:, :-1] &= self.valid[:, 1:]      # an interval within the breath
+            onset[:, -1] = False
+            if onset.any():
+                self.onset, self.slope = onset, flow_slope(q, dt, "linear", axis=1)
             self.sim_mode = "flow"
             self.g_sub = 0.0
             q_first = q[:, 0]
@@ -475,8 +524,23 @@ class _Problem:
         self._kept: dict = {}
         self._basis = None    # the start basis of the last evaluation (the offsets criterion)
 
+    #: onset intervals of the batch (nb, nt) and the linear join's slope; None: no onset weight
+    onset = slope = None
+
+    @property
+    def n_theta(self) -> int:
+        """Entries of theta: the free parameters, then the onset weight when estimated."""
+        return len(self.free) + (self.onset is not None)
+
     def model_at(self, theta) -> LungModel:
         return self.model.with_params(**dict(zip(self.free, map(float, theta))))
+
+    def _inputs(self, theta, dw: float = 0.0) -> list:
+        """The simulation's inputs, the onset intervals' slope set by theta's onset weight (+ ``dw``)."""
+        if self.onset is None:
+            return self.inputs
+        w = float(theta[len(self.free)]) + dw
+        return self.inputs[:2] + [np.where(self.onset, 2.0 * w * self.slope, self.slope)]
 
     def _x0(self, m: LungModel) -> np.ndarray:
         nb = self.idx.shape[0]
@@ -505,12 +569,13 @@ class _Problem:
         x0 = self._x0(m)
         # from the current parameters, at every evaluation (the exact path has no sub-steps)
         n_sub = 1 if self.exact else substeps(m, self.dt, self.g_sub)
+        inputs = self._inputs(theta)
         if not jac:
-            y = simulate(m, self.sim_mode, self.dt, n_sub, x0, self.inputs)
+            y = simulate(m, self.sim_mode, self.dt, n_sub, x0, inputs)
             y = _shift(y, m.delay, self.dt)
             r = y - self.meas
             return y, r[self.valid], None
-        y, jp, jx = simulate_with_jacobian(m, self.sim_mode, self.dt, n_sub, x0, self.inputs)
+        y, jp, jx = simulate_with_jacobian(m, self.sim_mode, self.dt, n_sub, x0, inputs)
         J = jp[:, :, self.cols] * self.scale
         # initial states that depend on the parameters (rest at the measured start pressure): chain rule
         # (with offsets the start basis spans this term, but its ridge does not remove all of it)
@@ -525,6 +590,11 @@ class _Problem:
             dx.append((self._x0(m.with_params(**{n: v + h})) - x0) / h)
         if dx:
             J = J + jx @ np.stack(dx, axis=-1)
+        if self.onset is not None:
+            # the onset weight's column: a forward difference (exact where the model is linear in its flow)
+            h = ONSET_STEP if theta[len(self.free)] + ONSET_STEP <= ONSET_BOUNDS[1] else -ONSET_STEP
+            yh = simulate(m, self.sim_mode, self.dt, n_sub, x0, self._inputs(theta, h))
+            J = np.concatenate([J, ((yh - y) / h)[..., None]], axis=-1)
         if self.delay in self.free:
             k = self.free.index(self.delay)
             y, J, jd = _delay(y, J, float(theta[k]), self.dt)
@@ -667,9 +737,9 @@ def fit(model, replay: Replay, *, mode: str | None = None, free=None, valve=None
         q = flow_sequence(valve, replay.u_in, replay.dt) - u_out * (replay.pressure - replay.peep()) / r_exhale
     scan = [c.delay_scan_max_s for c in _components(model) if c.delay_scan_max_s is not None]
     if scan:
-        delay0, lin = _delay_scan(replay, q, model, max(scan))
+        delay0, lin = _delay_scan(replay, q, model, max(scan), measured_flow=mode == "flow")
     else:
-        delay0, lin = 0.0, _linear_stage(replay, q, model)
+        delay0, lin = 0.0, _linear_stage(replay, q, model, measured_flow=mode == "flow")
     c_par = fx.PARAMS["C"]
     if lin.params["C"] <= c_par.lower * 1.0001 or lin.params["C"] >= c_par.upper * 0.9999:
         raise FitError(f"{_name(replay)}: the data do not determine the compliance (fit on its bound "
@@ -683,7 +753,8 @@ def fit(model, replay: Replay, *, mode: str | None = None, free=None, valve=None
     if unknown:
         raise ModelError(f"fit of {model.name}: unknown parameter(s) {', '.join(unknown)}; valid: {', '.join(all_names)}")
     linear_only = (mode == "flow" and criterion == "offsets" and all(c.exact_regression for c in _components(model))
-                   and set(free) >= set(all_names) - {"P0"})
+                   and set(free) >= set(all_names) - {"P0"}
+                   and (lin.onset_weight is None or ONSET_BOUNDS[0] <= lin.onset_weight <= ONSET_BOUNDS[1]))
     if linear_only:
         params = {n: float(lin.params[n]) for n in all_names}
         fitted = model.with_params(**params)
@@ -693,7 +764,7 @@ def fit(model, replay: Replay, *, mode: str | None = None, free=None, valve=None
         return FitResult(model=fitted, params=params, stderr=stderr, mode=mode, prediction=lin.prediction,
                          n_params=n_params, condition=lin.condition, warnings=warnings, stage="linear",
                          nfev=0, free=free, source=(replay, valve, r_exhale),
-                         **score(replay, lin.prediction, n_params))
+                         onset_weight=_onset_result(lin.onset_weight), **score(replay, lin.prediction, n_params))
     data = fit_data(replay, q, shift_s=delay0, R=lin.R, C=lin.params["C"])
     return _nonlinear(model, replay, mode, free, lin, data, valve, r_exhale, max_nfev, start, criterion)
 
@@ -711,9 +782,10 @@ def _nonlinear(model, replay, mode, free, lin, data, valve, r_exhale, max_nfev, 
     m0 = model.with_params(**start)
     prob = _Problem(m0, replay, mode, free, valve, r_exhale, criterion)
     info = prob.info
-    x0 = np.array([start[n] for n in free])
-    lb = np.array([info[n].lower for n in free])
-    ub = np.array([info[n].upper for n in free])
+    w0 = [] if prob.onset is None else [0.5 if lin.onset_weight is None else lin.onset_weight]
+    x0 = np.array([start[n] for n in free] + w0)
+    lb = np.array([info[n].lower for n in free] + [ONSET_BOUNDS[0]] * len(w0))
+    ub = np.array([info[n].upper for n in free] + [ONSET_BOUNDS[1]] * len(w0))
     # keep the start strictly inside the bounds (trust-region reflective needs an interior point)
     span = ub - lb
     x0 = np.clip(x0, lb + 1e-6 * np.where(np.isfinite(span), span, 1.0), ub - 1e-6 * np.where(np.isfinite(span), span, 1.0))
@@ -739,7 +811,7 @@ def _nonlinear(model, replay, mode, free, lin, data, valve, r_exhale, max_nfev, 
     prediction[prob.idx[prob.valid]] = pred_b[prob.valid]
     n_offsets = prob.start_parameters() if prob.offsets else 0
     n = r.size
-    k = len(free)
+    k = prob.n_theta
     sigma2 = float(r @ r) / max(n - k - n_offsets, 1)
     scale = np.linalg.norm(J, axis=0)
     scale[scale == 0] = 1.0
@@ -755,7 +827,7 @@ def _nonlinear(model, replay, mode, free, lin, data, valve, r_exhale, max_nfev, 
     if prob.offsets and "P0" not in free:
         params["P0"] = p0
     stderr = {n: np.nan for n in params}
-    stderr.update(dict(zip(free, map(float, se))))
+    stderr.update(dict(zip(free, map(float, se))))        # the onset weight's, last, is not a parameter
     if "P0" not in free:
         stderr["P0"] = lin.stderr.get("P0", np.nan)
     fitted = fitted.with_params(P0=float(np.clip(params["P0"], fx.PARAMS["P0"].lower, fx.PARAMS["P0"].upper)))
@@ -767,7 +839,13 @@ def _nonlinear(model, replay, mode, free, lin, data, valve, r_exhale, max_nfev, 
     return FitResult(model=fitted, params=params, stderr=stderr, mode=mode, prediction=prediction,
                      n_params=n_params, condition=cond, warnings=warnings, stage="nonlinear",
                      nfev=int(res.nfev), free=tuple(free), criterion=criterion,
-                     source=(replay, valve, r_exhale), **score(replay, prediction, n_params))
+                     source=(replay, valve, r_exhale),
+                     onset_weight=float(theta[len(free)]) if prob.onset is not None else float("nan"),
+                     **score(replay, prediction, n_params))
+
+
+def _onset_result(w: float | None) -> float:
+    return float("nan") if w is None else float(w)
 
 
 def _warnings(model: LungModel, params: dict, stderr: dict, free) -> list[str]:

@@ -653,21 +653,27 @@ def flow_derivative(q, dt: float, axis: int = -1) -> np.ndarray:
     return np.concatenate([first, d], axis=axis)
 
 
-def flow_slope(q, dt: float, sampling: str = "held", axis: int = -1) -> np.ndarray:
+def flow_slope(q, dt: float, sampling: str = "held", axis: int = -1, end_weight=None) -> np.ndarray:
     """Slope (L/s²) of the flow within each sample period, as the flow-driven RK4 and exact steps take it.
 
     ``sampling="linear"`` (instantaneous samples of a continuous flow, :attr:`Replay.flow_sampling`):
     the forward difference ``(Q_k+1 - Q_k)/dt``, the flow joined linearly between samples (a
     first-order hold; the last sample's slope is 0: nothing after it is simulated). ``"held"``: zero,
     the flow constant over the period (the zero-order hold of ventctl's synthetic data).
+
+    ``end_weight`` (same shape as ``q``, :meth:`Replay.flow_join`), when given, replaces ``sampling``:
+    the weight ``w_k`` of each interval's end sample in the flow's mean over it. The slope is then
+    ``2 w_k (Q_k+1 - Q_k)/dt``, a ramp from ``Q_k`` that carries the interval's volume
+    ``dt ((1 - w_k) Q_k + w_k Q_k+1)`` (0.5: the linear join; 0: held).
     """
     q = np.asarray(q, dtype=float)
     if sampling not in FLOW_SAMPLINGS:
         raise ValueError(f"sampling must be one of {', '.join(FLOW_SAMPLINGS)}, not {sampling!r}")
-    if sampling == "held" or q.shape[axis] < 2:
+    if end_weight is None and sampling == "held" or q.shape[axis] < 2:
         return np.zeros_like(q)
     d = np.diff(q, axis=axis) / dt
-    return np.concatenate([d, np.zeros_like(np.take(d, [0], axis=axis))], axis=axis)
+    d = np.concatenate([d, np.zeros_like(np.take(d, [0], axis=axis))], axis=axis)
+    return d if end_weight is None else 2.0 * np.asarray(end_weight, dtype=float) * d
 
 
 def SingleCompartment(R: float, C: float, P0: float = 0.0) -> LungModel:

@@ -141,11 +141,13 @@ def _method(method: str) -> str:
 
 def flow_driven_batch(lung: LungModel, q: np.ndarray, p_start: np.ndarray, dt: float,
                       method: str = "auto", n_sub: int | None = None, x0: np.ndarray | None = None,
-                      sampling: str = "held", q_before: np.ndarray | None = None) -> np.ndarray:
+                      sampling: str = "held", q_before: np.ndarray | None = None,
+                      end_weight: np.ndarray | None = None) -> np.ndarray:
     """Measured pressure (cmH2O) of a lung driven by flows ``q`` (n_batch, n_steps, L/s): each held over
     its sample period (``sampling="held"``, the shared sampled-data convention, :mod:`ventctl.sim.plant`)
     or joined linearly to the next sample (``"linear"``: a sensor's instantaneous samples,
-    :func:`ventctl.physics.lung.flow_slope`).
+    :func:`ventctl.physics.lung.flow_slope`); ``end_weight`` (same shape as ``q``,
+    :meth:`Replay.flow_join`), when given, sets each interval's join instead.
 
     Each row starts in the state that reads ``p_start`` (cmH2O, one per row) at its first flow sample
     (:meth:`LungModel.state_at_output`; at rest when that flow is the rest flow); a circuit node passes
@@ -164,7 +166,8 @@ def flow_driven_batch(lung: LungModel, q: np.ndarray, p_start: np.ndarray, dt: f
     if x0 is None:
         x0 = lung.state_at_output(np.asarray(p_start, dtype=float) * np.ones(nb), q[:, 0], q_before)
     x0 = np.broadcast_to(np.asarray(x0, dtype=float), (nb, len(lung.state_names)))
-    qs = flow_slope(q, dt, sampling, axis=1) if sampling != "held" else None
+    qs = flow_slope(q, dt, sampling, axis=1, end_weight=end_weight) \
+        if (sampling != "held" or end_weight is not None) else None
     y = plant.run(plant.from_lung_states(x0), q, qdot=qdot, q_slope=qs)
     return shift_delay(y, lung.delay, dt)
 
@@ -223,7 +226,8 @@ def flow_before_start(q: np.ndarray, starts: np.ndarray, sampling: str) -> np.nd
     return np.where(starts > 0, np.asarray(q, dtype=float)[np.maximum(starts - 1, 0)], np.nan)
 
 
-def simulate_flow_driven(lung, replay: Replay, reset: str = "breath", method: str = "auto") -> OpenLoopResult:
+def simulate_flow_driven(lung, replay: Replay, reset: str = "breath", method: str = "auto",
+                         onset_weight: float | None = None) -> OpenLoopResult:
     """Predict pressure from the measured flow (flow-driven open-loop test), any :class:`LungModel`.
 
     The flow between samples follows the replay's :attr:`~ventctl.replay.Replay.flow_sampling` (joined
@@ -231,12 +235,15 @@ def simulate_flow_driven(lung, replay: Replay, reset: str = "breath", method: st
     discretisation for linear models, RK4 for nonlinear ones. Each breath (``reset="breath"``) starts at
     its measured initial pressure, a circuit node passing on the flow before it
     (:func:`flow_driven_batch`, :func:`flow_before_start`). ``method``: ``"auto"``, ``"exact"`` or ``"rk4"``.
+    ``onset_weight``: the flow's join over each exhalation onset (:meth:`Replay.flow_join`; default:
+    linear like every interval), e.g. a fit's :attr:`~ventctl.identify.fit.FitResult.onset_weight`.
     """
     q = replay.flow_or_derived()
     idx, valid = batch_breaths(replay, reset)
     y = flow_driven_batch(lung, q[idx], replay.pressure[idx[:, 0]], replay.dt, method,
                           sampling=replay.flow_sampling,
-                          q_before=flow_before_start(q, idx[:, 0], replay.flow_sampling))
+                          q_before=flow_before_start(q, idx[:, 0], replay.flow_sampling),
+                          end_weight=None if onset_weight is None else replay.flow_join(onset_weight)[idx])
     return _score(replay, y, idx, valid, "flow", {"flow": q})
 
 
