@@ -12,6 +12,7 @@ whose noise-free truth gives the volume that really passed over each onset inter
 import numpy as np
 import pytest
 
+from ventctl.identify.diagnose import diagnose
 from ventctl.identify.fit import fit, thesis_mae
 from ventctl.physics.lung import flow_slope
 from ventctl.sim.openloop import simulate_flow_driven
@@ -100,3 +101,17 @@ def test_nonlinear_and_linear_stages_agree_on_the_onset_weight():
     non = fit("single_compartment", rec.replay, criterion="thesis")
     assert non.stage == "nonlinear"
     assert non.onset_weight == pytest.approx(lin.onset_weight, abs=0.05)
+
+
+def test_diagnosis_compares_its_candidates_under_the_linear_join():
+    # a nuisance each candidate spent its own way let physical effects buy their gain from the sampling
+    # (docs/validation.md): diagnose fits baseline and candidates with onset=False
+    rec = _reference(5, 10, 0.033)
+    d = diagnose("single_compartment", rec.replay, effects=["leak", "viscoelastic"])
+    assert np.isnan(d.baseline.onset_weight)
+    assert all(np.isnan(c.fit.onset_weight) for c in d.candidates if c.fit is not None)
+    linear = fit("single_compartment", rec.replay, onset=False)
+    assert d.baseline.mae == pytest.approx(linear.mae)
+    # the linear join there biases the resistance (R5/C10 at dt 33 ms: +23 %), the estimated join does not
+    assert linear.params["R"] > 1.15 * 5
+    assert fit("single_compartment", rec.replay).params["R"] == pytest.approx(5, rel=0.05)

@@ -4,7 +4,7 @@ physical effect it is missing.
 JSON contracts (stable; scripts depend on them):
 
 - ``fit``: ``{"model", "mode", "params": {name: value}, "mae", "rmse", "mae_inspiration", "mae_thesis",
-  "criterion"}`` (+ stderr, aic, bic, warnings);
+  "criterion"}`` (+ stderr, aic, bic, onset_weight (null when not estimated), warnings);
 - ``diagnose``: ``{"baseline": {"model", "mae", "mae_thesis"}, "noise_floor", "candidates": [{"effect", "mae",
   "improvement", "params", "plausible", "evidence"}, ...], "recommended": name | "none", "ambiguous_with":
   [names], "artefacts": [{"kind", "evidence", "size"}]}`` (+ ``added``: the before/after of each
@@ -14,6 +14,7 @@ JSON contracts (stable; scripts depend on them):
 from __future__ import annotations
 
 import json
+import math
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -59,8 +60,12 @@ def _console() -> tuple[Console, bool]:
 @click.argument("file", type=click.Path(dir_okay=False))
 @click.option("--model", "model", default="single_compartment", show_default=True, help=MODEL_HELP)
 @criterion_option
+@click.option("--onset/--no-onset", default=True, show_default=True,
+              help="Estimate the measured flow's join over each exhalation onset where the flow swings within "
+                   "one sample (reported as onset_weight), or join it linearly there too. `ventctl diagnose` "
+                   "compares its candidates joined linearly.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout and nothing else.")
-def fit_cmd(file: str, model: str, criterion: str, as_json: bool) -> None:
+def fit_cmd(file: str, model: str, criterion: str, onset: bool, as_json: bool) -> None:
     """Fit a lung model to a recording (flow-driven when it carries flow, else command-driven).
 
     Units: R cmH2O/(L/s), C mL/cmH2O, P0 cmH2O, errors cmH2O."""
@@ -68,7 +73,7 @@ def fit_cmd(file: str, model: str, criterion: str, as_json: bool) -> None:
 
     lung = resolve_model(model)
     replay = read_replay(file)
-    res = fit(lung, replay, criterion=criterion)
+    res = fit(lung, replay, criterion=criterion, onset=onset)
     if as_json:
         click.echo(json.dumps(res.to_dict(), allow_nan=False))
         return
@@ -82,6 +87,9 @@ def fit_cmd(file: str, model: str, criterion: str, as_json: bool) -> None:
     for k, v in res.params.items():
         t.add_row(k, f"{v:.4g}", f"{res.stderr.get(k, float('nan')):.2g}", units[k])
     console.print(t)
+    if not math.isnan(res.onset_weight):
+        console.print(f"exhalation onset: the flow spends {res.onset_weight:.2f} of the onset interval at its "
+                      f"expiratory value (0.50: joined linearly)")
     console.print(f"MAE {res.mae:.3f}  RMSE {res.rmse:.3f}  MAE inspiration {res.mae_inspiration:.3f}  "
                   f"MAE thesis (free run from each breath's first sample) {res.mae_thesis:.3f} cmH2O  "
                   f"AIC {res.aic:.1f}  BIC {res.bic:.1f}")

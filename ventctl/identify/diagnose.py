@@ -35,6 +35,14 @@ the recommendation is the plausible, parsimonious one and ``ambiguous_with`` lis
 evidence and the experiment that would separate them. Components that airway-opening data cannot
 tell apart at all (``equivalent_to``) are the same answer (:func:`same_answer`).
 
+**One join for every candidate**: the candidates are fitted with the measured flow joined linearly
+at the exhalation onsets too (``fit(..., onset=False)``), not each with its own estimated onset weight
+(:attr:`ventctl.identify.fit.FitResult.onset_weight`): a nuisance that every candidate spends its own
+way lets a physical effect buy its gain from the sampling. Measured on the 64-case reference suite
+(``docs/validation.md``): with the weight estimated per candidate the right first recommendation fell
+from 95.3 to 89.1 % and the chain from 92.2 to 87.5 % (a circuit compliance with its own onset weight
+mimicked a 5 ms delay; a nonlinear elastance earned on the R5/C10 null at dt 33 ms).
+
 **Search, not greed**: :func:`diagnose_chain` adds effects until none earns, trying the two best first
 effects and keeping the recommendation's chain unless the other's final model earns its place over it
 by the same gates. **Measurement artefacts** (clipping, drift, flow offset;
@@ -442,10 +450,13 @@ def diagnose(base, replay, *, mode: str | None = None, effects=None, progress=No
     progress : callable, optional
         Called with each candidate's name once it is fitted (for progress bars).
     **fit_kw
-        Passed to :func:`ventctl.identify.fit.fit` (``valve``, ``r_exhale``, ...).
+        Passed to :func:`ventctl.identify.fit.fit` (``valve``, ``r_exhale``, ...). ``onset`` defaults
+        to False: the candidates are compared under the linear join at the exhalation onsets (see the
+        module docstring).
     """
     model = as_model(base)
     replay = replay if isinstance(replay, Replay) else combine_replays(replay)
+    fit_kw.setdefault("onset", False)
     baseline = fit(model, replay, mode=mode, **fit_kw)
     names = candidate_effects(model) if effects is None else [e for e in effects if e in candidate_effects(model)]
     fits = _fit_candidates(model, replay, baseline, names, progress, fit_kw)

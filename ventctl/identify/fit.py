@@ -335,13 +335,13 @@ class _Linear:
 class _Signals(dict):
     """The signals :meth:`Component.regressors` read (``Q``, ``V``, ``Qdot``, ``P``, ``intP``,
     ``integral``), each computed on first use; the flow's are shared by the shifts of a delay scan.
-    ``onset``: the measured flow's volume per unit of onset weight (:func:`_onset_volume`; None for a
-    flow estimated from the valve command, held like the command)."""
+    ``onset``: the measured flow's volume per unit of onset weight (:func:`_onset_volume`), when the
+    onsets' join is estimated (None for a flow estimated from the valve command, held like the command)."""
 
-    def __init__(self, replay: Replay, q: np.ndarray, measured_flow: bool = True):
+    def __init__(self, replay: Replay, q: np.ndarray, onset: bool = True):
         super().__init__(Q=q)
         self.replay, self.breaths = replay, (replay.breath_starts(), replay.breath_index())
-        self.onset = _onset_volume(replay, q, self.breaths) if measured_flow else None
+        self.onset = _onset_volume(replay, q, self.breaths) if onset else None
         self.shift(0)
 
     def integral(self, x):
@@ -364,15 +364,15 @@ class _Signals(dict):
 
 
 def _linear_stage(replay: Replay, q: np.ndarray, model: LungModel, shift: int = 0,
-                  sig: _Signals | None = None, measured_flow: bool = True) -> _Linear:
+                  sig: _Signals | None = None, onset: bool = True) -> _Linear:
     """Equation-error fit of the regression base (the single compartment) plus the components of
-    ``model`` that have a regression form (:meth:`Component.regressors`), and, for a measured flow,
-    the exhalation onsets' join (a column ``E (w - 0.5)`` times :func:`_onset_volume`).
+    ``model`` that have a regression form (:meth:`Component.regressors`), and, with ``onset`` (a
+    measured flow), the exhalation onsets' join (a column ``E (w - 0.5)`` times :func:`_onset_volume`).
 
     ``shift`` (samples): fit the pressure ``shift`` samples later (a sensor delay); ``sig``: the
     signals of ``replay`` and ``q`` when already at hand (a delay scan)."""
     what = _name(replay)
-    sig = (sig or _Signals(replay, q, measured_flow)).shift(shift)
+    sig = (sig or _Signals(replay, q, onset)).shift(shift)
     bidx = sig.breaths[1]
     counts = np.bincount(bidx).astype(float)
     p = sig["P"]
@@ -417,10 +417,10 @@ def _linear_stage(replay: Replay, q: np.ndarray, model: LungModel, shift: int = 
 
 
 def _delay_scan(replay: Replay, q: np.ndarray, model: LungModel, max_s: float,
-                measured_flow: bool = True) -> tuple[float, _Linear]:
+                onset: bool = True) -> tuple[float, _Linear]:
     """Whole-sample sensor delay (s, up to ``max_s``) that minimises stage 1's residual, and that fit."""
     best = None
-    sig = _Signals(replay, q, measured_flow)
+    sig = _Signals(replay, q, onset)
     for k in range(0, int(round(max_s / replay.dt)) + 1):
         lin = _linear_stage(replay, q, model, shift=k, sig=sig)
         if best is None or lin.rss < best[1].rss:
@@ -459,7 +459,7 @@ class _Problem:
     """Residuals and Jacobian of one output-error fit (cached per parameter vector)."""
 
     def __init__(self, model: LungModel, replay: Replay, mode: str, free: tuple, valve, r_exhale: float,
-                 criterion: str = "offsets"):
+                 criterion: str = "offsets", onset: bool = True):
         self.model, self.replay, self.mode, self.free = model, replay, mode, free
         # per-breath offsets (demeaned residuals) only for the flow-driven offsets criterion
         self.offsets = mode == "flow" and criterion == "offsets"
@@ -476,14 +476,14 @@ class _Problem:
             q = replay.flow_or_derived()[self.idx]
             qd = flow_derivative(q, dt, axis=1) if eqs.improper else np.zeros_like(q)
             self.inputs = [q, qd, flow_slope(q, dt, replay.flow_sampling, axis=1)]
-            # the exhalation onsets' join, estimated with the model (the last entry of theta)
-            onset = np.zeros(len(replay), dtype=bool)
-            onset[replay.exhale_onsets()] = replay.flow_sampling == "linear"
-            onset = onset[self.idx] & self.valid
-            onset[:, :-1] &= self.valid[:, 1:]      # an interval within the breath
-            onset[:, -1] = False
-            if onset.any():
-                self.onset, self.slope = onset, flow_slope(q, dt, "linear", axis=1)
+            if onset:   # the exhalation onsets' join, estimated with the model (the last entry of theta)
+                mask = np.zeros(len(replay), dtype=bool)
+                mask[replay.exhale_onsets()] = replay.flow_sampling == "linear"
+                mask = mask[self.idx] & self.valid
+                mask[:, :-1] &= self.valid[:, 1:]      # an interval within the breath
+                mask[:, -1] = False
+                if mask.any():
+                    self.onset, self.slope = mask, flow_slope(q, dt, "linear", axis=1)
             self.sim_mode = "flow"
             self.g_sub = 0.0
             q_first = q[:, 0]
@@ -686,7 +686,7 @@ def _few_blas_threads(fn):
 @_few_blas_threads
 def fit(model, replay: Replay, *, mode: str | None = None, free=None, valve=None,
         r_exhale: float = R_EXHALE_DEFAULT, max_nfev: int = MAX_NFEV, start: dict | None = None,
-        criterion: str = "offsets") -> FitResult:
+        criterion: str = "offsets", onset: bool = True) -> FitResult:
     """Fit ``model``'s parameters to ``replay``.
 
     Parameters
@@ -713,6 +713,11 @@ def fit(model, replay: Replay, *, mode: str | None = None, free=None, valve=None
         rest (flow-driven: at P0, each breath with its own pressure offset). ``"thesis"``: the free run
         of every breath from its first measured sample, no offsets (the thesis's open-loop test; the
         nonlinear stage always runs, with the robust ``THESIS_LOSS``).
+    onset : bool
+        Flow-driven: estimate the measured flow's join over each exhalation onset with the model
+        (:attr:`FitResult.onset_weight`; where the recording has such onsets, :meth:`Replay.exhale_onsets`).
+        False: the linear join there too (what :func:`ventctl.identify.diagnose.diagnose` compares
+        its candidates under).
 
     Raises
     ------
@@ -737,9 +742,9 @@ def fit(model, replay: Replay, *, mode: str | None = None, free=None, valve=None
         q = flow_sequence(valve, replay.u_in, replay.dt) - u_out * (replay.pressure - replay.peep()) / r_exhale
     scan = [c.delay_scan_max_s for c in _components(model) if c.delay_scan_max_s is not None]
     if scan:
-        delay0, lin = _delay_scan(replay, q, model, max(scan), measured_flow=mode == "flow")
+        delay0, lin = _delay_scan(replay, q, model, max(scan), onset=onset and mode == "flow")
     else:
-        delay0, lin = 0.0, _linear_stage(replay, q, model, measured_flow=mode == "flow")
+        delay0, lin = 0.0, _linear_stage(replay, q, model, onset=onset and mode == "flow")
     c_par = fx.PARAMS["C"]
     if lin.params["C"] <= c_par.lower * 1.0001 or lin.params["C"] >= c_par.upper * 0.9999:
         raise FitError(f"{_name(replay)}: the data do not determine the compliance (fit on its bound "
@@ -766,11 +771,11 @@ def fit(model, replay: Replay, *, mode: str | None = None, free=None, valve=None
                          nfev=0, free=free, source=(replay, valve, r_exhale),
                          onset_weight=_onset_result(lin.onset_weight), **score(replay, lin.prediction, n_params))
     data = fit_data(replay, q, shift_s=delay0, R=lin.R, C=lin.params["C"])
-    return _nonlinear(model, replay, mode, free, lin, data, valve, r_exhale, max_nfev, start, criterion)
+    return _nonlinear(model, replay, mode, free, lin, data, valve, r_exhale, max_nfev, start, criterion, onset)
 
 
 def _nonlinear(model, replay, mode, free, lin, data, valve, r_exhale, max_nfev, override=None,
-               criterion="offsets") -> FitResult:
+               criterion="offsets", onset=True) -> FitResult:
     start = _start_values(model, lin, data)
     info0 = {q.name: q for q in model.parameters()}
     for n, v in (override or {}).items():
@@ -780,7 +785,7 @@ def _nonlinear(model, replay, mode, free, lin, data, valve, r_exhale, max_nfev, 
         # the absolute pressure (leak) or volume (recoil) matters: the limb holds the lung at PEEP
         start["P0"] = replay.peep()
     m0 = model.with_params(**start)
-    prob = _Problem(m0, replay, mode, free, valve, r_exhale, criterion)
+    prob = _Problem(m0, replay, mode, free, valve, r_exhale, criterion, onset)
     info = prob.info
     w0 = [] if prob.onset is None else [0.5 if lin.onset_weight is None else lin.onset_weight]
     x0 = np.array([start[n] for n in free] + w0)
