@@ -4,9 +4,11 @@ noise-free truth (SYNTHETIC recordings; docs/validation.md, issue 12's targets).
 For each null recording (single compartment, no effect) the alveolar volume the reference integrated
 at its fine step is compared, at the sample instants, with the integral of its sampled net flow under
 several joins between samples: linear (ventctl's ``flow_sampling="linear"``), a cubic spline, Akima and
-PCHIP, and the reference's own valve law (each interval the response of a first-order lag of time
-constant tau to a command held over the interval, matched to both samples). Each breath is integrated
-from its own first sample; the error is shown as pressure through the elastance, cmH2O.
+PCHIP, the reference's own valve law (each interval the response of a first-order lag of time
+constant tau to a command held over the interval, matched to both samples), and the linear join with
+the exhalation onsets weighted as the fit estimates them (``Replay.flow_join``, at the reference's own
+median onset weight, measured from its fine-step volume). Each breath is integrated from its own first
+sample; the error is shown as pressure through the elastance, cmH2O.
 
     python scripts/between_samples.py
 """
@@ -47,5 +49,9 @@ for R, C, dt in CASES:
         joins[name] = F(t) - F(t[0])
     for tau in LAGS_S:
         joins[f"lag {tau * 1e3:.0f} ms"] = lag_hold_volume(q, dt, tau)
+    k = rec.replay.exhale_onsets()
+    w = float(np.median((np.diff(V)[k] / dt - q[k]) / (q[k + 1] - q[k])))
+    ew = rec.replay.flow_join(w)
+    joins[f"onset w {w:.2f}"] = np.concatenate([[0.0], np.cumsum(dt * (q[:-1] + ew[:-1] * np.diff(q)))])
     row = ", ".join(f"{k} {per_breath_error(v + V[0], V, bid, C):.4f}" for k, v in joins.items())
     print(f"R{R:g}/C{C:g} dt {dt * 1e3:.0f} ms: {row} cmH2O")
