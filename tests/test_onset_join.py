@@ -115,3 +115,18 @@ def test_diagnosis_compares_its_candidates_under_the_linear_join():
     # the linear join there biases the resistance (R5/C10 at dt 33 ms: +23 %), the estimated join does not
     assert linear.params["R"] > 1.15 * 5
     assert fit("single_compartment", rec.replay).params["R"] == pytest.approx(5, rel=0.05)
+
+
+@pytest.mark.parametrize("seed", [1, 3])
+def test_a_fit_started_at_Ct_1_reaches_the_reference_Ct_of_0_03(seed):
+    # issue 12's Done-when on data ventctl did not make: the node lag R Ct = 1.5 ms is 0.15 of a sample,
+    # and the exhalation onset's volume, missed by the linear join, pulled Ct to 0.001-0.004 (5 seeds)
+    from ventctl.physics.lung import LungModel
+
+    rec = simulate(Config(lung=Lung(R=50, C=20, Ct=0.03), sensors=Sensors(pressure_noise=0.002),
+                          protocol=Protocol(dt=0.01, duration=15.0), seed=seed))
+    start = LungModel.from_chain("single_compartment+circuit_compliance", {"R": 40.0, "C": 25.0, "Ct": 1.0, "P0": 5.0})
+    res = fit(start, rec.replay)
+    assert res.params["Ct"] == pytest.approx(0.03, rel=0.10), res.params
+    assert res.params["R"] == pytest.approx(50.0, rel=0.02)
+    assert fit(start, rec.replay, onset=False).params["Ct"] < 0.015      # joined linearly: far off
