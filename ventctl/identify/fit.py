@@ -226,13 +226,12 @@ def breath_volume(replay: Replay, flow: np.ndarray | None = None) -> np.ndarray:
     return _breath_integral(replay, q)
 
 
-def _breath_integral(replay: Replay, x: np.ndarray, breaths: tuple | None = None,
-                     end_weight: np.ndarray | None = None) -> np.ndarray:
+def _breath_integral(replay: Replay, x: np.ndarray, breaths: tuple | None = None) -> np.ndarray:
     """Integral (signal × s) of a sampled signal since the start of each breath, by the replay's
-    :attr:`~ventctl.replay.Replay.flow_sampling` (trapezoid when linear, rectangle when held), or by
-    ``end_weight`` (:meth:`Replay.flow_join`) when given. ``breaths``: the replay's
-    ``(breath_starts(), breath_index())``, when already at hand."""
-    w = replay.flow_join() if end_weight is None else end_weight
+    :attr:`~ventctl.replay.Replay.flow_sampling` (trapezoid when linear, rectangle when held:
+    :meth:`Replay.flow_join`). ``breaths``: the replay's ``(breath_starts(), breath_index())``, when
+    already at hand."""
+    w = replay.flow_join()
     inc = np.concatenate([[0.0], (x[:-1] + w[:-1] * np.diff(x)) * replay.dt])
     v = np.cumsum(inc)
     starts, bidx = breaths or (replay.breath_starts(), replay.breath_index())
@@ -476,9 +475,10 @@ class _Problem:
             q = replay.flow_or_derived()[self.idx]
             qd = flow_derivative(q, dt, axis=1) if eqs.improper else np.zeros_like(q)
             self.inputs = [q, qd, flow_slope(q, dt, replay.flow_sampling, axis=1)]
-            if onset:   # the exhalation onsets' join, estimated with the model (the last entry of theta)
+            if onset and replay.flow_sampling == "linear":
+                # the exhalation onsets' join, estimated with the model (the last entry of theta)
                 mask = np.zeros(len(replay), dtype=bool)
-                mask[replay.exhale_onsets()] = replay.flow_sampling == "linear"
+                mask[replay.exhale_onsets()] = True
                 mask = mask[self.idx] & self.valid
                 mask[:, :-1] &= self.valid[:, 1:]      # an interval within the breath
                 mask[:, -1] = False
@@ -769,7 +769,8 @@ def fit(model, replay: Replay, *, mode: str | None = None, free=None, valve=None
         return FitResult(model=fitted, params=params, stderr=stderr, mode=mode, prediction=lin.prediction,
                          n_params=n_params, condition=lin.condition, warnings=warnings, stage="linear",
                          nfev=0, free=free, source=(replay, valve, r_exhale),
-                         onset_weight=_onset_result(lin.onset_weight), **score(replay, lin.prediction, n_params))
+                         onset_weight=float("nan") if lin.onset_weight is None else lin.onset_weight,
+                         **score(replay, lin.prediction, n_params))
     data = fit_data(replay, q, shift_s=delay0, R=lin.R, C=lin.params["C"])
     return _nonlinear(model, replay, mode, free, lin, data, valve, r_exhale, max_nfev, start, criterion, onset)
 
@@ -847,10 +848,6 @@ def _nonlinear(model, replay, mode, free, lin, data, valve, r_exhale, max_nfev, 
                      source=(replay, valve, r_exhale),
                      onset_weight=float(theta[len(free)]) if prob.onset is not None else float("nan"),
                      **score(replay, prediction, n_params))
-
-
-def _onset_result(w: float | None) -> float:
-    return float("nan") if w is None else float(w)
 
 
 def _warnings(model: LungModel, params: dict, stderr: dict, free) -> list[str]:

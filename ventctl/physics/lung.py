@@ -669,7 +669,7 @@ def flow_slope(q, dt: float, sampling: str = "held", axis: int = -1, end_weight=
     q = np.asarray(q, dtype=float)
     if sampling not in FLOW_SAMPLINGS:
         raise ValueError(f"sampling must be one of {', '.join(FLOW_SAMPLINGS)}, not {sampling!r}")
-    if end_weight is None and sampling == "held" or q.shape[axis] < 2:
+    if (end_weight is None and sampling == "held") or q.shape[axis] < 2:
         return np.zeros_like(q)
     d = np.diff(q, axis=axis) / dt
     d = np.concatenate([d, np.zeros_like(np.take(d, [0], axis=axis))], axis=axis)
