@@ -11,10 +11,13 @@ whose noise-free truth gives the volume that really passed over each onset inter
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from ventctl.identify.diagnose import diagnose
 from ventctl.identify.fit import fit, thesis_mae
 from ventctl.physics.lung import flow_slope
+from ventctl.replay import Replay, ReplayMeta
 from ventctl.sim.openloop import simulate_flow_driven
 from ventctl.synth import SynthConfig, synthesize
 from ventctl.testing.reference import Config, Lung, Protocol, Sensors, simulate
@@ -130,3 +133,22 @@ def test_a_fit_started_at_Ct_1_reaches_the_reference_Ct_of_0_03(seed):
     assert res.params["Ct"] == pytest.approx(0.03, rel=0.10), res.params
     assert res.params["R"] == pytest.approx(50.0, rel=0.02)
     assert fit(start, rec.replay, onset=False).params["Ct"] < 0.015      # joined linearly: far off
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(-2.0, 2.0), min_size=3, max_size=80), st.lists(st.booleans(), min_size=3, max_size=80),
+       st.floats(0.0, 1.0))
+def test_onsets_and_joins_are_valid_on_any_record(flow, expiring, w):
+    n = min(len(flow), len(expiring))
+    q = np.asarray(flow[:n])
+    u_out = np.asarray(expiring[:n], dtype=float)
+    r = Replay(time=np.arange(n) * 0.01, pressure=np.zeros(n), meta=ReplayMeta(dt=0.01), flow=q, u_out=u_out)
+    k = r.exhale_onsets()
+    assert np.all(np.diff(k) >= 0) and np.all((0 <= k) & (k < n - 1))
+    assert np.all(np.diff(q)[k] < 0)                     # the flow falls over every onset interval
+    j = r.flow_join(w)
+    assert j.shape == (n,) and j[-1] == 0.0
+    assert set(np.unique(j[:-1])) <= {0.5, w}
+    # the weighted integral lies between the two samples' rectangles, interval by interval
+    inc = q[:-1] + j[:-1] * np.diff(q)
+    assert np.all(inc >= np.minimum(q[:-1], q[1:]) - 1e-12) and np.all(inc <= np.maximum(q[:-1], q[1:]) + 1e-12)
