@@ -21,11 +21,11 @@ from ventctl.testing.suite import FLOOR_RATIO_TARGET, RECOVERY_TARGET_PCT, measu
 TARGETS = target_cases()
 
 #: misses measured today (flow joined linearly between samples, the exhalation onsets' join estimated
-#: with the model, each breath's start estimated): worst parameter error of the true model's fit
+#: with the model, the flow's slope at the samples read with the recording's valve lag, each breath's
+#: start estimated): worst parameter error of the true model's fit
 RECOVERY_MISSES = {
-    "inertance I=0.03 R10C20 dt5": "I -22.5 %",
-    "inertance I=0.03 R10C20 dt10": "I -43.9 %",
-    "inertance I=0.03 R10C20 dt33": "I -91.1 %",
+    "inertance I=0.03 R10C20 dt10": "I -20.1 %",
+    "inertance I=0.03 R10C20 dt33": "I -67.9 %",
     "sensor_delay delay=0.005 R20C20 dt10": "delay -43.9 %",
     "sensor_delay delay=0.005 R20C20 dt33": "delay -85.2 %",
 }

@@ -61,6 +61,15 @@ FLOW_SAMPLINGS = ("linear", "held")
 #: of the flow's swing out of the lung, over ``ONSET_SPAN`` samples on either side
 ONSET_SHARE = 0.5
 ONSET_SPAN = 3
+#: the valve lag (:meth:`Replay.valve_lag`) is read from inspiratory samples this long after the breath's
+#: start (the exhalation valve's closing transient left behind), s, with the command above this, %
+VALVE_LAG_SKIP_S = 0.06
+VALVE_LAG_MIN_COMMAND = 10.0
+#: and only when the first-order regression explains at least this share of the flow's variance there
+#: and pins its pole: standard error below this share of its distance to 0 and to 1 (a command held
+#: over the breath, as in volume control, leaves the pole to the noise)
+VALVE_LAG_MIN_R2 = 0.9
+VALVE_LAG_MAX_SE_SHARE = 0.1
 
 
 @dataclass(frozen=True)
@@ -229,6 +238,38 @@ class Replay:
         after = q[np.clip(k[:, None] + np.arange(1, ONSET_SPAN + 1), 0, n)].min(axis=1)
         swing = before - after
         return k[(swing > 0) & (-dq[k] >= ONSET_SHARE * swing)]
+
+    def valve_lag(self) -> float | None:
+        """Time constant (s) of the measured flow's first-order response to the valve command within
+        each sample period, from the recording itself: the regression ``Q_k+1 = a Q_k + b u_k + c`` over
+        inspiratory samples (from ``VALVE_LAG_SKIP_S`` after the breath's start, command above
+        ``VALVE_LAG_MIN_COMMAND`` %), ``-dt / ln a``. The slope of such a flow at a sample is not its
+        backward difference (:func:`ventctl.physics.lung.flow_derivative` takes the lag).
+
+        None without a command or a measured flow, for a held flow (ventctl's own synthetic data), or
+        when the regression does not hold or does not pin the lag (``a`` outside (0, 1), less than
+        ``VALVE_LAG_MIN_R2`` of the flow's variance explained, or a standard error of ``a`` above
+        ``VALVE_LAG_MAX_SE_SHARE`` of its distance to 0 or 1).
+        """
+        if self.u_in is None or self.flow is None or self.flow_sampling != "linear" or len(self) < 10:
+            return None
+        q, u = self.flow, self.u_in
+        starts = self.breath_starts()
+        age = (np.arange(len(q)) - starts[np.searchsorted(starts, np.arange(len(q)), side="right") - 1]) * self.dt
+        ins = self.inspiration()
+        k = np.flatnonzero(ins[:-1] & ins[1:] & (age[:-1] >= VALVE_LAG_SKIP_S) & (u[:-1] > VALVE_LAG_MIN_COMMAND))
+        if len(k) < 10:
+            return None
+        X = np.column_stack([q[k], u[k], np.ones(len(k))])
+        coef, *_ = np.linalg.lstsq(X, q[k + 1], rcond=None)
+        res = q[k + 1] - X @ coef
+        a = float(coef[0])
+        if not 0.0 < a < 1.0 or res @ res > (1.0 - VALVE_LAG_MIN_R2) * np.sum((q[k + 1] - q[k + 1].mean()) ** 2):
+            return None
+        se = np.sqrt(res @ res / (len(k) - 3) * np.linalg.pinv(X.T @ X)[0, 0])
+        if se > VALVE_LAG_MAX_SE_SHARE * min(a, 1.0 - a):
+            return None
+        return -self.dt / np.log(a)
 
     def flow_join(self, onset_weight: float | None = None) -> np.ndarray:
         """Per sample interval, the weight of its end sample in the flow's mean over it (the interval

@@ -289,8 +289,8 @@ def signatures(replay: Replay, baseline: FitResult) -> dict[str, float]:
     counts = np.bincount(bidx).astype(float)
     q = flow_signal(replay)
     v = breath_volume(replay, q)
-    sig = {"Q": q, "V": v, "P": replay.pressure, "Qdot": flow_derivative(q, dt), "prediction": baseline.prediction,
-           "dt": dt, "breath_index": bidx, "breath_starts": replay.breath_starts()}
+    sig = {"Q": q, "V": v, "P": replay.pressure, "Qdot": flow_derivative(q, dt, lag=replay.valve_lag()),
+           "prediction": baseline.prediction, "dt": dt, "breath_index": bidx, "breath_starts": replay.breath_starts()}
 
     def within(x):
         return x - (np.bincount(bidx, weights=x) / counts)[bidx]

@@ -335,12 +335,14 @@ class _Signals(dict):
     """The signals :meth:`Component.regressors` read (``Q``, ``V``, ``Qdot``, ``P``, ``intP``,
     ``integral``), each computed on first use; the flow's are shared by the shifts of a delay scan.
     ``onset``: the measured flow's volume per unit of onset weight (:func:`_onset_volume`), when the
-    onsets' join is estimated (None for a flow estimated from the valve command, held like the command)."""
+    onsets' join is estimated (None for a flow estimated from the valve command, held like the command);
+    ``lag``: the measured flow's valve lag (:meth:`Replay.valve_lag`) that ``Qdot`` reads its slope with."""
 
-    def __init__(self, replay: Replay, q: np.ndarray, onset: bool = True):
+    def __init__(self, replay: Replay, q: np.ndarray, onset: bool = True, measured: bool = True):
         super().__init__(Q=q)
         self.replay, self.breaths = replay, (replay.breath_starts(), replay.breath_index())
         self.onset = _onset_volume(replay, q, self.breaths) if onset else None
+        self.lag = replay.valve_lag() if measured else None
         self.shift(0)
 
     def integral(self, x):
@@ -354,7 +356,7 @@ class _Signals(dict):
         return self
 
     def __missing__(self, key):
-        make = {"V": lambda: self.integral(self["Q"]), "Qdot": lambda: flow_derivative(self["Q"], self.replay.dt),
+        make = {"V": lambda: self.integral(self["Q"]), "Qdot": lambda: flow_derivative(self["Q"], self.replay.dt, lag=self.lag),
                 "intP": lambda: self.integral(self["P"]), "integral": lambda: self.integral}
         if key not in make:
             raise KeyError(key)
@@ -363,7 +365,7 @@ class _Signals(dict):
 
 
 def _linear_stage(replay: Replay, q: np.ndarray, model: LungModel, shift: int = 0,
-                  sig: _Signals | None = None, onset: bool = True) -> _Linear:
+                  sig: _Signals | None = None, onset: bool = True, measured: bool = True) -> _Linear:
     """Equation-error fit of the regression base (the single compartment) plus the components of
     ``model`` that have a regression form (:meth:`Component.regressors`), and, with ``onset`` (a
     measured flow), the exhalation onsets' join (a column ``E (w - 0.5)`` times :func:`_onset_volume`).
@@ -371,7 +373,7 @@ def _linear_stage(replay: Replay, q: np.ndarray, model: LungModel, shift: int = 
     ``shift`` (samples): fit the pressure ``shift`` samples later (a sensor delay); ``sig``: the
     signals of ``replay`` and ``q`` when already at hand (a delay scan)."""
     what = _name(replay)
-    sig = (sig or _Signals(replay, q, onset)).shift(shift)
+    sig = (sig or _Signals(replay, q, onset, measured)).shift(shift)
     bidx = sig.breaths[1]
     counts = np.bincount(bidx).astype(float)
     p = sig["P"]
@@ -416,10 +418,10 @@ def _linear_stage(replay: Replay, q: np.ndarray, model: LungModel, shift: int = 
 
 
 def _delay_scan(replay: Replay, q: np.ndarray, model: LungModel, max_s: float,
-                onset: bool = True) -> tuple[float, _Linear]:
+                onset: bool = True, measured: bool = True) -> tuple[float, _Linear]:
     """Whole-sample sensor delay (s, up to ``max_s``) that minimises stage 1's residual, and that fit."""
     best = None
-    sig = _Signals(replay, q, onset)
+    sig = _Signals(replay, q, onset, measured)
     for k in range(0, int(round(max_s / replay.dt)) + 1):
         lin = _linear_stage(replay, q, model, shift=k, sig=sig)
         if best is None or lin.rss < best[1].rss:
@@ -473,7 +475,7 @@ class _Problem:
         eqs = model.equations
         if mode == "flow":
             q = replay.flow_or_derived()[self.idx]
-            qd = flow_derivative(q, dt, axis=1) if eqs.improper else np.zeros_like(q)
+            qd = flow_derivative(q, dt, axis=1, lag=replay.valve_lag()) if eqs.improper else np.zeros_like(q)
             self.inputs = [q, qd, flow_slope(q, dt, replay.flow_sampling, axis=1)]
             if onset and replay.flow_sampling == "linear":
                 # the exhalation onsets' join, estimated with the model (the last entry of theta)
@@ -742,9 +744,9 @@ def fit(model, replay: Replay, *, mode: str | None = None, free=None, valve=None
         q = flow_sequence(valve, replay.u_in, replay.dt) - u_out * (replay.pressure - replay.peep()) / r_exhale
     scan = [c.delay_scan_max_s for c in _components(model) if c.delay_scan_max_s is not None]
     if scan:
-        delay0, lin = _delay_scan(replay, q, model, max(scan), onset=onset and mode == "flow")
+        delay0, lin = _delay_scan(replay, q, model, max(scan), onset=onset and mode == "flow", measured=mode == "flow")
     else:
-        delay0, lin = 0.0, _linear_stage(replay, q, model, onset=onset and mode == "flow")
+        delay0, lin = 0.0, _linear_stage(replay, q, model, onset=onset and mode == "flow", measured=mode == "flow")
     c_par = fx.PARAMS["C"]
     if lin.params["C"] <= c_par.lower * 1.0001 or lin.params["C"] >= c_par.upper * 0.9999:
         raise FitError(f"{_name(replay)}: the data do not determine the compliance (fit on its bound "

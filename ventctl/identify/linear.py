@@ -78,6 +78,9 @@ def linear_fit(X: np.ndarray, y: np.ndarray, names: list[str], lower=None, upper
     else:
         cs = optimize.lsq_linear(Xs, y, bounds=(lo, hi), method="bvls").x
     coef = cs / scale
+    if lower is not None or upper is not None:
+        # on a bound, unscaling can leave the coefficient an ulp outside it
+        coef = np.clip(coef, -np.inf if lower is None else lower, np.inf if upper is None else upper)
     res = y - X @ coef
     sigma2 = float(res @ res) / (n - m)
     cov = np.linalg.inv(Xs.T @ Xs) * sigma2

@@ -164,7 +164,7 @@ def residual_views(replay: Replay, result, max_lag_s: float = MAX_LAG_S) -> Resi
     ph = binned(t_in, r, edges)
     q = flow_signal(replay)
     v = breath_volume(replay, q)
-    dq = flow_derivative(q, dt)
+    dq = flow_derivative(q, dt, lag=replay.valve_lag())
     lag = max(1, int(round(max_lag_s / dt)))
     lags, acf = correlation(r, r, lag)
     _, ccf = correlation(r, q, lag)

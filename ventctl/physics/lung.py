@@ -638,19 +638,28 @@ def delay_tf(delay: float, dt: float) -> control.TransferFunction:
     return control.tf([1.0 - f, f], [1.0] + [0.0] * (n + 1), dt)
 
 
-def flow_derivative(q, dt: float, axis: int = -1) -> np.ndarray:
+def flow_derivative(q, dt: float, axis: int = -1, lag: float | None = None) -> np.ndarray:
     """dQ/dt (L/s²) of sampled flows ``q`` (L/s) along ``axis``: the one derivative convention of ventctl.
 
     The backward difference ``(Q_k - Q_k-1)/dt``, the only one a causal (closed-loop) simulation can
     use, so that the fit, the open-loop and the closed-loop simulators and the regressors agree. The
     first sample takes the slope of the first interval (the record says nothing about what came before).
+
+    ``lag`` (s, :meth:`Replay.valve_lag`): the flow follows a first-order lag of that time constant
+    within each sample period (a valve answering a held command), so its slope at the sample, where the
+    pressure is read, is the backward difference times ``x e^-x / (1 - e^-x)``, ``x = dt / lag`` (1 for a
+    lag long against dt, 0 for a flow that steps at the start of each period and then holds).
     """
     q = np.asarray(q, dtype=float)
     if q.shape[axis] < 2:
         return np.zeros_like(q)
     d = np.diff(q, axis=axis) / dt
     first = np.take(d, [0], axis=axis)
-    return np.concatenate([first, d], axis=axis)
+    d = np.concatenate([first, d], axis=axis)
+    if lag is None or lag <= 0:
+        return d
+    x = dt / lag
+    return d * (x * np.exp(-x) / -np.expm1(-x))
 
 
 def flow_slope(q, dt: float, sampling: str = "held", axis: int = -1, end_weight=None) -> np.ndarray:
