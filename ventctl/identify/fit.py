@@ -356,7 +356,8 @@ class _Signals(dict):
         return self
 
     def __missing__(self, key):
-        make = {"V": lambda: self.integral(self["Q"]), "Qdot": lambda: flow_derivative(self["Q"], self.replay.dt, lag=self.lag),
+        make = {"V": lambda: self.integral(self["Q"]),
+                "Qdot": lambda: flow_derivative(self["Q"], self.replay.dt, lag=self.lag),
                 "intP": lambda: self.integral(self["P"]), "integral": lambda: self.integral}
         if key not in make:
             raise KeyError(key)
