@@ -254,8 +254,7 @@ class Replay:
         if self.u_in is None or self.flow is None or self.flow_sampling != "linear" or len(self) < 10:
             return None
         q, u = self.flow, self.u_in
-        starts = self.breath_starts()
-        age = (np.arange(len(q)) - starts[np.searchsorted(starts, np.arange(len(q)), side="right") - 1]) * self.dt
+        age = (np.arange(len(q)) - self.breath_starts()[self.breath_index()]) * self.dt
         ins = self.inspiration()
         k = np.flatnonzero(ins[:-1] & ins[1:] & (age[:-1] >= VALVE_LAG_SKIP_S) & (u[:-1] > VALVE_LAG_MIN_COMMAND))
         if len(k) < 10:

@@ -233,8 +233,13 @@ def _breath_integral(replay: Replay, x: np.ndarray, breaths: tuple | None = None
     already at hand."""
     w = replay.flow_join()
     inc = np.concatenate([[0.0], (x[:-1] + w[:-1] * np.diff(x)) * replay.dt])
-    v = np.cumsum(inc)
-    starts, bidx = breaths or (replay.breath_starts(), replay.breath_index())
+    return _since_breath_start(np.cumsum(inc), breaths or (replay.breath_starts(), replay.breath_index()))
+
+
+def _since_breath_start(v: np.ndarray, breaths: tuple) -> np.ndarray:
+    """A cumulative sum ``v`` less its value at each breath's first sample (``breaths``: the replay's
+    ``(breath_starts(), breath_index())``)."""
+    starts, bidx = breaths
     return v - v[starts][bidx]
 
 
@@ -247,9 +252,7 @@ def _onset_volume(replay: Replay, q: np.ndarray, breaths: tuple) -> np.ndarray |
         return None
     inc = np.zeros(len(q))
     inc[k + 1] = (q[k + 1] - q[k]) * replay.dt
-    v = np.cumsum(inc)
-    starts, bidx = breaths
-    return v - v[starts][bidx]
+    return _since_breath_start(np.cumsum(inc), breaths)
 
 
 def _within(x: np.ndarray, bidx: np.ndarray, counts: np.ndarray) -> np.ndarray:
