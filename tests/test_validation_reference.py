@@ -24,7 +24,6 @@ TARGETS = target_cases()
 #: with the model, the flow's slope at the samples read with the recording's valve lag, each breath's
 #: start estimated): worst parameter error of the true model's fit
 RECOVERY_MISSES = {
-    "inertance I=0.03 R10C20 dt10": "I -20.1 %",
     "inertance I=0.03 R10C20 dt33": "I -67.9 %",
     "sensor_delay delay=0.005 R20C20 dt10": "delay -43.9 %",
     "sensor_delay delay=0.005 R20C20 dt33": "delay -85.2 %",

@@ -70,6 +70,41 @@ VALVE_LAG_MIN_COMMAND = 10.0
 #: over the breath, as in volume control, leaves the pole to the noise)
 VALVE_LAG_MIN_R2 = 0.9
 VALVE_LAG_MAX_SE_SHARE = 0.1
+#: the exhale limb (:meth:`Replay.exhale_limb`): range of its time constant searched, s, and the share
+#: of the expiratory flow's sample-to-sample change its model must explain
+EXHALE_LIMB_TAU_RANGE_S = (1e-3, 1.0)
+EXHALE_LIMB_MIN_R2 = 0.9
+#: and the largest relative standard error of its time constant (from the residual's curvature in
+#: ``log tau``): a lag short against the sample period leaves it to the noise
+EXHALE_LIMB_MAX_TAU_SE = 0.05
+
+
+@dataclass(frozen=True)
+class ExhaleLimb:
+    """The measured flow's first-order response to the airway pressure while the exhalation valve is
+    open (:meth:`Replay.exhale_limb`): ``tau dQ/dt = offset - conductance P - Q``.
+
+    Attributes
+    ----------
+    tau : float
+        Time constant of the exhalation valve and limb, s.
+    conductance : float
+        Outflow per unit of airway pressure at steady state, (L/s)/cmH2O (1 / the limb's resistance).
+    offset : float
+        Steady-state flow at zero pressure, L/s (the PEEP valve's setting times the conductance, and any
+        bias flow).
+    r2 : float
+        Share of the expiratory flow's sample-to-sample change the model explains.
+    """
+
+    tau: float
+    conductance: float
+    offset: float
+    r2: float
+
+    def slope(self, pressure, flow) -> np.ndarray:
+        """dQ/dt, L/s², at airway pressures ``pressure`` (cmH2O) and flows ``flow`` (L/s)."""
+        return (self.offset - self.conductance * np.asarray(pressure) - np.asarray(flow)) / self.tau
 
 
 @dataclass(frozen=True)
@@ -269,6 +304,63 @@ class Replay:
         if se > VALVE_LAG_MAX_SE_SHARE * min(a, 1.0 - a):
             return None
         return -self.dt / np.log(a)
+
+    def exhale_limb(self) -> ExhaleLimb | None:
+        """The measured flow's first-order response to the airway pressure while the exhalation valve
+        is open, from the recording itself (:class:`ExhaleLimb`).
+
+        With the valve open, the flow out of the lung follows its pressure through the exhale limb with
+        the valve's lag, ``tau dQ/dt = offset - conductance P - Q``: right after the exhalation onset the
+        flow turns within a sample period, so its slope at a sample is not its backward difference
+        (:func:`ventctl.physics.lung.flow_rate`). Estimated over expiratory intervals from the second
+        sample after each expiration's first one on, the pressure joined linearly between samples: for
+        each ``tau`` the step response is exact and the rest is linear least squares; ``tau`` minimises
+        the residual (:func:`scipy.optimize.minimize_scalar` over ``EXHALE_LIMB_TAU_RANGE_S``).
+
+        None without a measured flow, for a held flow (ventctl's own synthetic data), with fewer than 10
+        such intervals, or when the model does not hold or does not pin its lag: ``tau`` at an end of its
+        range, a conductance that is not positive, less than ``EXHALE_LIMB_MIN_R2`` of the flow's change
+        explained, or a relative standard error of ``tau`` above ``EXHALE_LIMB_MAX_TAU_SE`` (a lag
+        short against the sample period: the expiratory samples then show the lung, not the valve).
+        """
+        if self.flow is None or self.flow_sampling != "linear" or len(self) < 10:
+            return None
+        q, p = self.flow, self.pressure
+        exp = ~self.inspiration()
+        i = np.arange(len(q))
+        first = np.zeros(len(q), dtype=bool)
+        first[1:] = exp[1:] & ~exp[:-1]
+        last = np.maximum.accumulate(np.where(first, i, -1))     # the latest expiration's first sample
+        k = np.flatnonzero(exp[:-1] & exp[1:] & (last[:-1] >= 0) & (i[:-1] - last[:-1] >= 2))
+        if len(k) < 10:
+            return None
+        dq = q[k + 1] - q[k]
+        lo, hi = np.log(EXHALE_LIMB_TAU_RANGE_S)
+
+        def solve(log_tau):
+            x = self.dt / np.exp(log_tau)
+            phi = np.exp(-x)
+            g1 = 1.0 - (1.0 - phi) / x          # weight of the interval's end pressure (linear join)
+            g0 = (1.0 - phi) - g1
+            X = np.column_stack([-(g0 * p[k] + g1 * p[k + 1]), np.full(len(k), 1.0 - phi)])
+            y = q[k + 1] - phi * q[k]
+            coef, *_ = np.linalg.lstsq(X, y, rcond=None)
+            res = y - X @ coef
+            return float(res @ res), coef
+
+        import scipy.optimize   # here, not at import: the CLI starts without scipy
+        opt = scipy.optimize.minimize_scalar(lambda lt: solve(lt)[0], bounds=(lo, hi), method="bounded",
+                                             options={"xatol": 1e-4})
+        sse, (g, c) = solve(opt.x)
+        r2 = 1.0 - sse / float(np.sum((dq - dq.mean()) ** 2))
+        edge = 1e-3 * (hi - lo)
+        if not (lo + edge < opt.x < hi - edge) or g <= 0 or r2 < EXHALE_LIMB_MIN_R2:
+            return None
+        h = 0.05                                # step in log tau of the curvature's central difference
+        curv = (solve(opt.x + h)[0] - 2.0 * sse + solve(opt.x - h)[0]) / h ** 2
+        if not curv > 0 or 2.0 * sse / (len(k) - 3) / curv > EXHALE_LIMB_MAX_TAU_SE ** 2:
+            return None
+        return ExhaleLimb(tau=float(np.exp(opt.x)), conductance=float(g), offset=float(c), r2=float(r2))
 
     def flow_join(self, onset_weight: float | None = None) -> np.ndarray:
         """Per sample interval, the weight of its end sample in the flow's mean over it (the interval

@@ -64,7 +64,7 @@ from ventctl.identify.fit import FitResult, as_model, breath_volume, fit, fit_da
 from ventctl.identify.residuals import artefacts as find_artefacts
 from ventctl.identify.residuals import effective_samples, flow_signal, noise_floor
 from ventctl.physics import effects as fx
-from ventctl.physics.lung import LungModel, flow_derivative
+from ventctl.physics.lung import LungModel, flow_rate
 from ventctl.replay import Replay
 from ventctl.units import ML_PER_L
 
@@ -289,7 +289,7 @@ def signatures(replay: Replay, baseline: FitResult) -> dict[str, float]:
     counts = np.bincount(bidx).astype(float)
     q = flow_signal(replay)
     v = breath_volume(replay, q)
-    sig = {"Q": q, "V": v, "P": replay.pressure, "Qdot": flow_derivative(q, dt, lag=replay.valve_lag()),
+    sig = {"Q": q, "V": v, "P": replay.pressure, "Qdot": flow_rate(replay, q),
            "prediction": baseline.prediction, "dt": dt, "breath_index": bidx, "breath_starts": replay.breath_starts()}
 
     def within(x):

@@ -57,7 +57,7 @@ from ventctl.identify.nonlinear import has_exact_path, simulate, simulate_with_j
 from ventctl.lazy import lazy_module
 from ventctl.metrics import prediction_errors
 from ventctl.physics import effects as fx
-from ventctl.physics.lung import LungModel, flow_derivative, flow_slope
+from ventctl.physics.lung import LungModel, flow_derivative, flow_slope, flow_rate
 from ventctl.physics.valve import TanhValve, flow_sequence
 from ventctl.replay import Replay
 from ventctl.sim.delay import delay_indices, shift_delay
@@ -339,13 +339,14 @@ class _Signals(dict):
     ``integral``), each computed on first use; the flow's are shared by the shifts of a delay scan.
     ``onset``: the measured flow's volume per unit of onset weight (:func:`_onset_volume`), when the
     onsets' join is estimated (None for a flow estimated from the valve command, held like the command);
-    ``lag``: the measured flow's valve lag (:meth:`Replay.valve_lag`) that ``Qdot`` reads its slope with."""
+    ``measured``: ``Q`` is the replay's measured flow, whose ``Qdot`` is read with the recording's valve
+    dynamics (:func:`ventctl.physics.lung.flow_rate`)."""
 
     def __init__(self, replay: Replay, q: np.ndarray, onset: bool = True, measured: bool = True):
         super().__init__(Q=q)
         self.replay, self.breaths = replay, (replay.breath_starts(), replay.breath_index())
         self.onset = _onset_volume(replay, q, self.breaths) if onset else None
-        self.lag = replay.valve_lag() if measured else None
+        self.measured = measured
         self.shift(0)
 
     def integral(self, x):
@@ -360,7 +361,8 @@ class _Signals(dict):
 
     def __missing__(self, key):
         make = {"V": lambda: self.integral(self["Q"]),
-                "Qdot": lambda: flow_derivative(self["Q"], self.replay.dt, lag=self.lag),
+                "Qdot": lambda: (flow_rate(self.replay) if self.measured
+                                 else flow_derivative(self["Q"], self.replay.dt)),
                 "intP": lambda: self.integral(self["P"]), "integral": lambda: self.integral}
         if key not in make:
             raise KeyError(key)
@@ -479,7 +481,7 @@ class _Problem:
         eqs = model.equations
         if mode == "flow":
             q = replay.flow_or_derived()[self.idx]
-            qd = flow_derivative(q, dt, axis=1, lag=replay.valve_lag()) if eqs.improper else np.zeros_like(q)
+            qd = flow_rate(replay)[self.idx] if eqs.improper else np.zeros_like(q)
             self.inputs = [q, qd, flow_slope(q, dt, replay.flow_sampling, axis=1)]
             if onset and replay.flow_sampling == "linear":
                 # the exhalation onsets' join, estimated with the model (the last entry of theta)

@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from ventctl.identify.fit import breath_volume
-from ventctl.physics.lung import flow_derivative
+from ventctl.physics.lung import flow_rate
 from ventctl.physics.valve import TanhValve, flow_sequence
 from ventctl.replay import Replay
 from ventctl.sim.openloop import R_EXHALE_DEFAULT
@@ -164,7 +164,7 @@ def residual_views(replay: Replay, result, max_lag_s: float = MAX_LAG_S) -> Resi
     ph = binned(t_in, r, edges)
     q = flow_signal(replay)
     v = breath_volume(replay, q)
-    dq = flow_derivative(q, dt, lag=replay.valve_lag())
+    dq = flow_rate(replay, q)
     lag = max(1, int(round(max_lag_s / dt)))
     lags, acf = correlation(r, r, lag)
     _, ccf = correlation(r, q, lag)

@@ -662,6 +662,31 @@ def flow_derivative(q, dt: float, axis: int = -1, lag: float | None = None) -> n
     return d * (x * np.exp(-x) / -np.expm1(-x))
 
 
+def flow_rate(replay, q=None) -> np.ndarray:
+    """dQ/dt (L/s²) of a replay's flow at its samples, where the pressure is read: the slope an
+    inertance sees (:func:`flow_derivative`). A measured flow's is read with the recording's own valve
+    dynamics (below); without a measured flow (command-driven replays), the backward difference of
+    ``q`` (L/s, the flow estimated from the command).
+
+    In inspiration, the backward difference with the valve lag (:meth:`Replay.valve_lag`); from the
+    first expiratory interval on, while the exhalation valve is open over the interval before the
+    sample, the exhale limb's response to the sampled pressure (:meth:`Replay.exhale_limb`): right after
+    the onset the flow turns within a sample period, and its slope there is not its backward difference.
+    Each falls back to the plain backward difference where the recording does not pin it down (and
+    so does a flow derived from a measured volume).
+    """
+    if replay.mode != "flow":
+        return flow_derivative(q, replay.dt)
+    q = replay.flow_or_derived()
+    d = flow_derivative(q, replay.dt, lag=replay.valve_lag())
+    limb = replay.exhale_limb()
+    if limb is not None:
+        exp = ~replay.inspiration()
+        k = np.flatnonzero(exp[:-1]) + 1               # the valve open over the interval before sample k
+        d[k] = limb.slope(replay.pressure[k], q[k])
+    return d
+
+
 def flow_slope(q, dt: float, sampling: str = "held", axis: int = -1, end_weight=None) -> np.ndarray:
     """Slope (L/s²) of the flow within each sample period, as the flow-driven RK4 and exact steps take it.
 

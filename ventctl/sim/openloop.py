@@ -39,7 +39,7 @@ import numpy as np
 from ventctl.errors import ModelError
 from ventctl.lazy import lazy_module
 from ventctl.metrics import prediction_errors
-from ventctl.physics.lung import LungModel, flow_derivative, flow_slope
+from ventctl.physics.lung import LungModel, flow_derivative, flow_slope, flow_rate
 from ventctl.physics.valve import TanhValve, flow_sequence
 from ventctl.replay import Replay
 from ventctl.sim.actuator import R_EXHALE_DEFAULT, FlowSource, ValveAndLimb
@@ -142,14 +142,15 @@ def _method(method: str) -> str:
 def flow_driven_batch(lung: LungModel, q: np.ndarray, p_start: np.ndarray, dt: float,
                       method: str = "auto", n_sub: int | None = None, x0: np.ndarray | None = None,
                       sampling: str = "held", q_before: np.ndarray | None = None,
-                      end_weight: np.ndarray | None = None, lag: float | None = None) -> np.ndarray:
+                      end_weight: np.ndarray | None = None, qdot: np.ndarray | None = None) -> np.ndarray:
     """Measured pressure (cmH2O) of a lung driven by flows ``q`` (n_batch, n_steps, L/s): each held over
     its sample period (``sampling="held"``, the shared sampled-data convention, :mod:`ventctl.sim.plant`)
     or joined linearly to the next sample (``"linear"``: a sensor's instantaneous samples,
     :func:`ventctl.physics.lung.flow_slope`); ``end_weight`` (same shape as ``q``,
-    :meth:`Replay.flow_join`), when given, sets each interval's join instead; ``lag`` (s,
-    :meth:`Replay.valve_lag`) the slope at the samples an inertance reads
-    (:func:`ventctl.physics.lung.flow_derivative`).
+    :meth:`Replay.flow_join`), when given, sets each interval's join instead; ``qdot`` (same
+    shape, L/s²) the slope at the samples an inertance reads (default: the backward difference of
+    ``q``, :func:`ventctl.physics.lung.flow_derivative`; a measured flow's:
+    :func:`ventctl.physics.lung.flow_rate`).
 
     Each row starts in the state that reads ``p_start`` (cmH2O, one per row) at its first flow sample
     (:meth:`LungModel.state_at_output`; at rest when that flow is the rest flow); a circuit node passes
@@ -164,7 +165,10 @@ def flow_driven_batch(lung: LungModel, q: np.ndarray, p_start: np.ndarray, dt: f
     if _method(method) == "exact" and not lung.is_linear:
         raise ModelError(f"model {lung.name} is nonlinear: method='exact' needs a linear model")
     plant = SampledPlant(lung, dt, FlowSource(), backend=method, n_sub=n_sub)
-    qdot = flow_derivative(q, dt, axis=1, lag=lag) if (plant.improper and nt > 1) else None
+    if not (plant.improper and nt > 1):
+        qdot = None
+    elif qdot is None:
+        qdot = flow_derivative(q, dt, axis=1)
     if x0 is None:
         x0 = lung.state_at_output(np.asarray(p_start, dtype=float) * np.ones(nb), q[:, 0], q_before)
     x0 = np.broadcast_to(np.asarray(x0, dtype=float), (nb, len(lung.state_names)))
@@ -246,7 +250,7 @@ def simulate_flow_driven(lung, replay: Replay, reset: str = "breath", method: st
                           sampling=replay.flow_sampling,
                           q_before=flow_before_start(q, idx[:, 0], replay.flow_sampling),
                           end_weight=None if onset_weight is None else replay.flow_join(onset_weight)[idx],
-                          lag=replay.valve_lag())
+                          qdot=flow_rate(replay)[idx])
     return _score(replay, y, idx, valid, "flow", {"flow": q})
 
 
