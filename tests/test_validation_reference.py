@@ -21,19 +21,19 @@ from ventctl.testing.suite import FLOOR_RATIO_TARGET, RECOVERY_TARGET_PCT, measu
 TARGETS = target_cases()
 
 #: misses measured today (flow joined linearly between samples, the exhalation onsets' join estimated
-#: with the model, the flow's slope at the samples read with the recording's valve lag, each breath's
-#: start estimated): worst parameter error of the true model's fit
+#: with the model, the flow's slope at the samples read with the recording's valve lag and exhale limb,
+#: a sensor delay read along the flow's curves between samples, each breath's start estimated): worst
+#: parameter error of the true model's fit
 RECOVERY_MISSES = {
     "inertance I=0.03 R10C20 dt33": "I -67.9 %",
-    "sensor_delay delay=0.005 R20C20 dt10": "delay -43.9 %",
-    "sensor_delay delay=0.005 R20C20 dt33": "delay -85.2 %",
+    "sensor_delay delay=0.005 R20C20 dt33": "delay +10.8 %",
 }
 #: true model's MAE / noise floor
 TRUE_FLOOR_MISSES = {
     "inertance I=0.03 R10C20 dt33": "1.32x",
     "circuit_compliance Ct=3 R50C10 dt10": "1.12x",
     "circuit_compliance Ct=3 R50C10 dt33": "1.99x",
-    "sensor_delay delay=0.005 R20C20 dt10": "1.24x",
+    "sensor_delay delay=0.005 R20C20 dt10": "1.11x",
 }
 #: single compartment's MAE / noise floor on null recordings
 NULL_FLOOR_MISSES = {

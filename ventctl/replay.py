@@ -70,6 +70,8 @@ VALVE_LAG_MIN_COMMAND = 10.0
 #: over the breath, as in volume control, leaves the pole to the noise)
 VALVE_LAG_MIN_R2 = 0.9
 VALVE_LAG_MAX_SE_SHARE = 0.1
+#: largest rate (per interval) of the flow's curve between two samples (:meth:`Replay.flow_shape`)
+FLOW_SHAPE_MAX_RATE = 50.0
 #: the exhale limb (:meth:`Replay.exhale_limb`): range of its time constant searched, s, and the share
 #: of the expiratory flow's sample-to-sample change its model must explain
 EXHALE_LIMB_TAU_RANGE_S = (1e-3, 1.0)
@@ -77,6 +79,23 @@ EXHALE_LIMB_MIN_R2 = 0.9
 #: and the largest relative standard error of its time constant (from the residual's curvature in
 #: ``log tau``): a lag short against the sample period leaves it to the noise
 EXHALE_LIMB_MAX_TAU_SE = 0.05
+
+
+def onset_rate(weight: float) -> float:
+    """Rate of the first-order curve (:func:`ventctl.sim.delay.progress`) whose mean over the interval
+    is ``weight`` (0-1, :meth:`Replay.flow_join`'s end-sample weight): 0 for 0.5, positive above
+    (front-loaded), negative below, within ``FLOW_SHAPE_MAX_RATE``."""
+    import scipy.optimize   # here, not at import: the CLI starts without scipy
+
+    def mean(rate):
+        return -1.0 / np.expm1(-rate) - 1.0 / rate if abs(rate) > 1e-9 else 0.5
+
+    lo, hi = mean(-FLOW_SHAPE_MAX_RATE), mean(FLOW_SHAPE_MAX_RATE)
+    w = min(max(float(weight), lo), hi)
+    if abs(w - 0.5) < 1e-12:
+        return 0.0
+    return float(scipy.optimize.brentq(lambda r: mean(r) - w, -FLOW_SHAPE_MAX_RATE, FLOW_SHAPE_MAX_RATE,
+                                       xtol=1e-10))
 
 
 @dataclass(frozen=True)
@@ -377,6 +396,30 @@ class Replay:
             w[self.exhale_onsets()] = onset_weight
         w[-1:] = 0.0
         return w
+
+    def flow_shape(self, onset_weight: float) -> np.ndarray:
+        """Per sample, the rate of the first-order curve the flow follows over the interval that ends
+        there (:func:`ventctl.sim.delay.progress`; 0: the straight line): what a sensor delay reads
+        between the samples (:func:`ventctl.sim.delay.shift_delay`).
+
+        Behind a valve that answers a command held over the period with a first-order lag
+        (:meth:`valve_lag`, time constant ``tau``), the inspiratory flow, and the pressure it drives
+        through the airway, follow ``1 - e^(-t/tau)`` within each period: rate ``dt / tau``. Over an
+        exhalation onset the flow swings out as the exhalation valve opens: the curve whose mean over
+        the interval is the ``onset_weight`` ``w`` (:meth:`flow_join`, :func:`onset_rate`). Elsewhere,
+        and for a held flow, 0. The fit reads these curves where it estimates the onsets' join, and
+        the straight line everywhere where it joins them linearly (``fit(..., onset=False)``).
+        """
+        rates = np.zeros(len(self))
+        if self.flow_sampling != "linear" or len(self) < 2:
+            return rates
+        lag = self.valve_lag()
+        if lag is not None:
+            ins = self.inspiration()
+            rates[1:][ins[:-1] & ins[1:]] = min(self.dt / lag, FLOW_SHAPE_MAX_RATE)
+        k = self.exhale_onsets()
+        rates[k[k + 1 < len(self)] + 1] = onset_rate(onset_weight)
+        return rates
 
     def peep(self) -> float:
         """PEEP, cmH2O: the label, else the lowest target, else the 5th percentile of pressure."""

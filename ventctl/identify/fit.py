@@ -59,8 +59,8 @@ from ventctl.metrics import prediction_errors
 from ventctl.physics import effects as fx
 from ventctl.physics.lung import LungModel, flow_derivative, flow_slope, flow_rate
 from ventctl.physics.valve import TanhValve, flow_sequence
-from ventctl.replay import Replay
-from ventctl.sim.delay import delay_indices, shift_delay
+from ventctl.replay import Replay, onset_rate
+from ventctl.sim.delay import delay_indices, delay_weights, shift_delay
 from ventctl.sim.openloop import (R_EXHALE_DEFAULT, batch_breaths, exhalation_convention, flow_before_start,
                                   simulate_command_driven, simulate_flow_driven)
 
@@ -95,6 +95,9 @@ START_RIDGE = 1e-8
 ONSET = "onset_weight"
 ONSET_BOUNDS = (0.0, 1.0)
 ONSET_STEP = 1e-3
+#: a fractional sensor delay's start: the whole-sample scan's delay plus these fractions of a sample,
+#: the one with the lowest residual (:func:`_nonlinear`)
+DELAY_START_FRACTIONS = (0.0, -0.5, -0.25, 0.25, 0.5)
 #: a start direction counts as a parameter (in the BIC) when its singular value exceeds this share of
 #: the largest of its breath
 START_RANK_TOL = 1e-3
@@ -492,6 +495,8 @@ class _Problem:
                 mask[:, -1] = False
                 if mask.any():
                     self.onset, self.slope = mask, flow_slope(q, dt, "linear", axis=1)
+                    # the flow's curves between samples, which a sensor delay reads (the onsets' by theta)
+                    self.rates = replay.flow_shape(0.5)[self.idx]
             self.sim_mode = "flow"
             self.g_sub = 0.0
             q_first = q[:, 0]
@@ -534,6 +539,9 @@ class _Problem:
 
     #: onset intervals of the batch (nb, nt) and the linear join's slope; None: no onset weight
     onset = slope = None
+    #: the flow's curves between samples per sample (nb, nt, Replay.flow_shape), where the onsets' join
+    #: is estimated; None: straight lines
+    rates = None
 
     @property
     def n_theta(self) -> int:
@@ -549,6 +557,15 @@ class _Problem:
             return self.inputs
         w = float(theta[len(self.free)]) + dw
         return self.inputs[:2] + [np.where(self.onset, 2.0 * w * self.slope, self.slope)]
+
+    def _rates(self, theta, dw: float = 0.0):
+        """The curves a sensor delay reads between samples (:meth:`Replay.flow_shape`), the onsets' set
+        by theta's onset weight (+ ``dw``)."""
+        if self.rates is None:
+            return None
+        r = self.rates.copy()
+        r[:, 1:][self.onset[:, :-1]] = onset_rate(float(theta[len(self.free)]) + dw)
+        return r
 
     def _x0(self, m: LungModel) -> np.ndarray:
         nb = self.idx.shape[0]
@@ -578,9 +595,10 @@ class _Problem:
         # from the current parameters, at every evaluation (the exact path has no sub-steps)
         n_sub = 1 if self.exact else substeps(m, self.dt, self.g_sub)
         inputs = self._inputs(theta)
+        rates = self._rates(theta)
         if not jac:
             y = simulate(m, self.sim_mode, self.dt, n_sub, x0, inputs)
-            y = _shift(y, m.delay, self.dt)
+            y = _shift(y, m.delay, self.dt, rates)
             r = y - self.meas
             return y, r[self.valid], None
         y, jp, jx = simulate_with_jacobian(m, self.sim_mode, self.dt, n_sub, x0, inputs)
@@ -599,20 +617,24 @@ class _Problem:
         if dx:
             J = J + jx @ np.stack(dx, axis=-1)
         if self.onset is not None:
-            # the onset weight's column: a forward difference (exact where the model is linear in its flow)
+            # the onset weight's column: a forward difference (exact where the model is linear in its
+            # flow), of the delayed pressure (the weight also sets the onsets' curve the delay reads)
             h = ONSET_STEP if theta[len(self.free)] + ONSET_STEP <= ONSET_BOUNDS[1] else -ONSET_STEP
             yh = simulate(m, self.sim_mode, self.dt, n_sub, x0, self._inputs(theta, h))
-            J = np.concatenate([J, ((yh - y) / h)[..., None]], axis=-1)
+            yh = _shift(yh, m.delay, self.dt, self._rates(theta, h))
+            J = np.concatenate([J, np.zeros_like(y)[..., None]], axis=-1)
         if self.delay in self.free:
             k = self.free.index(self.delay)
-            y, J, jd = _delay(y, J, float(theta[k]), self.dt)
+            y, J, jd = _delay(y, J, float(theta[k]), self.dt, rates)
             J = np.concatenate([J[..., :k], jd[..., None], J[..., k:]], axis=-1)
         else:
-            y = _shift(y, m.delay, self.dt)
-            J = _shift(J, m.delay, self.dt)
+            y = _shift(y, m.delay, self.dt, rates)
+            J = _shift(J, m.delay, self.dt, None if rates is None else rates[..., None])
+        if self.onset is not None:
+            J[..., -1] = (yh - y) / h
         r = y - self.meas
         if self.offsets:
-            basis = self._start_basis(_shift(jx, m.delay, self.dt))   # the start's responses, delayed alike
+            basis = self._start_basis(_shift(jx, m.delay, self.dt, None if rates is None else rates[..., None]))
             r, J = self._project(r, basis), self._project(J, basis)
             self._basis = basis
         return y, r[self.valid], J[self.valid]
@@ -650,17 +672,24 @@ class _Problem:
         return self.evaluate(theta)[2]
 
 
-def _shift(a: np.ndarray, delay: float, dt: float) -> np.ndarray:
-    """Delay along axis 1 (the delay line, :func:`ventctl.sim.delay.shift_delay`)."""
-    return shift_delay(a, delay, dt, axis=1)
+def _shift(a: np.ndarray, delay: float, dt: float, rates=None) -> np.ndarray:
+    """Delay along axis 1 (the delay line, :func:`ventctl.sim.delay.shift_delay`), along the flow's
+    curves between samples when ``rates`` (broadcastable to ``a``) are given."""
+    return shift_delay(a, delay, dt, axis=1, rates=rates)
 
 
-def _delay(y, J, delay, dt):
-    """Delayed ``y`` and ``J`` and the derivative of the delayed ``y`` with respect to the delay."""
-    i0, i1, f = delay_indices(delay, dt, y.shape[1])
-    yd = (1.0 - f) * y[:, i0] + f * y[:, i1]
-    Jd = (1.0 - f) * J[:, i0] + f * J[:, i1]
-    return yd, Jd, (y[:, i1] - y[:, i0]) / dt
+def _delay(y, J, delay, dt, rates=None):
+    """Delayed ``y`` and ``J`` (along the curves of ``rates``, (nb, nt), when given) and the derivative
+    of the delayed ``y`` with respect to the delay."""
+    if rates is None:
+        i0, i1, f = delay_indices(delay, dt, y.shape[1])
+        w, dw = np.full(y.shape, 1.0 - f), np.full(y.shape, -1.0 / dt)
+    else:
+        i0, i1, w, dw = delay_weights(delay, dt, rates, axis=1)
+    a, b = y[:, i0], y[:, i1]
+    yd = w * a + (1.0 - w) * b
+    Jd = w[..., None] * J[:, i0] + (1.0 - w[..., None]) * J[:, i1]
+    return yd, Jd, dw * (a - b)
 
 
 # ================================================================================ the fit
@@ -802,7 +831,25 @@ def _nonlinear(model, replay, mode, free, lin, data, valve, r_exhale, max_nfev, 
     ub = np.array([info[n].upper for n in free] + [ONSET_BOUNDS[1]] * len(w0))
     # keep the start strictly inside the bounds (trust-region reflective needs an interior point)
     span = ub - lb
-    x0 = np.clip(x0, lb + 1e-6 * np.where(np.isfinite(span), span, 1.0), ub - 1e-6 * np.where(np.isfinite(span), span, 1.0))
+    inner = (lb + 1e-6 * np.where(np.isfinite(span), span, 1.0), ub - 1e-6 * np.where(np.isfinite(span), span, 1.0))
+    x0 = np.clip(x0, *inner)
+    if prob.delay in free:
+        # the whole-sample scan's delay, and fractions of a sample about it (with the onset weight at
+        # stage 1's and at the linear join's): stage 1 reads whole samples only, and there the onset
+        # weight absorbs a fractional delay; read along the flow's curves, a delay just short of a
+        # sample moves the pressure little, and the weight runs to its bound first (a local minimum)
+        k = free.index(prob.delay)
+
+        def at(d, w):
+            x = x0.copy()
+            x[k] = d
+            if w0:
+                x[-1] = np.clip(w, inner[0][-1], inner[1][-1])
+            return x
+
+        delays = np.unique(np.clip(x0[k] + replay.dt * np.array(DELAY_START_FRACTIONS), inner[0][k], inner[1][k]))
+        x0 = min((at(d, w) for d in delays for w in {x0[-1], 0.5}),
+                 key=lambda x: float(np.sum(prob.fun(x) ** 2)))
     # the thesis criterion is an MAE: soft L1, quadratic only within the noise-sized residuals
     loss = dict(loss=THESIS_LOSS, f_scale=THESIS_F_SCALE * float(np.mean(np.abs(replay.pressure - lin.prediction))))\
         if prob.thesis else {}

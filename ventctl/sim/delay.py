@@ -5,6 +5,13 @@ interpolates linearly between the two neighbouring samples, ``y_d[t] = (1 - f) y
 before the start the first sample is held. One definition (:func:`delay_split`) serves the array form
 (:func:`shift_delay`, :func:`delay_indices`: open-loop replay, fit, valve dead time), the sample-by-sample
 form (:class:`DelayLine`: the closed loop) and the transfer function (:func:`ventctl.physics.lung.delay_tf`).
+
+A recording's signal need not move along a straight line between its samples: behind a valve that
+answers a held command with a first-order lag, the flow, and the pressure it drives through the airway,
+follow an exponential within the period. The array form then takes per-interval ``rates`` (the rate
+``lam`` of the curve the signal follows from the interval's start sample to its end sample,
+:func:`progress`; 0: the straight line), and reads the delayed signal along that curve
+(:meth:`ventctl.replay.Replay.flow_shape` gives a recording's).
 """
 
 from __future__ import annotations
@@ -30,11 +37,49 @@ def delay_indices(delay: float, dt: float, nt: int) -> tuple[np.ndarray, np.ndar
     return np.clip(t - n, 0, nt - 1), np.clip(t - n - 1, 0, nt - 1), f
 
 
-def shift_delay(y: np.ndarray, delay: float, dt: float, axis: int = -1) -> np.ndarray:
-    """Signals ``y`` delayed by ``delay`` s along ``axis`` (the time axis; see the module docstring)."""
+#: below this |rate| the curve between samples is the straight line (its series to first order)
+_RATE_TOL = 1e-6
+
+
+def progress(s, rate) -> np.ndarray:
+    """Fraction of the way from an interval's start sample to its end sample at the position ``s`` (0-1)
+    within it, along a first-order curve of rate ``rate`` (per interval): ``(1 - e^-rate s) / (1 - e^-rate)``
+    (the response of a first-order lag of time constant ``dt / rate``); ``s`` for rate 0, front-loaded
+    for rate > 0, back-loaded for rate < 0."""
+    s, rate = np.asarray(s, dtype=float), np.asarray(rate, dtype=float)
+    small = np.abs(rate) < _RATE_TOL
+    r = np.where(small, 1.0, rate)
+    return np.where(small, s + 0.5 * rate * s * (1.0 - s), np.expm1(-r * s) / np.expm1(-r))
+
+
+def progress_slope(s, rate) -> np.ndarray:
+    """d :func:`progress` / d ``s``."""
+    s, rate = np.asarray(s, dtype=float), np.asarray(rate, dtype=float)
+    small = np.abs(rate) < _RATE_TOL
+    r = np.where(small, 1.0, rate)
+    return np.where(small, 1.0 + 0.5 * rate * (1.0 - 2.0 * s), -r * np.exp(-r * s) / np.expm1(-r))
+
+
+def delay_weights(delay: float, dt: float, rates: np.ndarray, axis: int = -1):
+    """``(i0, i1, w, dw)``: sample indices along ``axis`` with ``y_d = w y[i0] + (1 - w) y[i1]``, the
+    weight ``w`` (shape of ``rates``) and ``dw / d delay`` (1/s). ``rates`` (any shape with the time
+    along ``axis``): per sample, the rate of the interval that ends there (:func:`progress`)."""
+    rates = np.asarray(rates, dtype=float)
+    i0, i1, f = delay_indices(delay, dt, rates.shape[axis])
+    lam = np.take(rates, i0, axis=axis)       # the interval from i1 to i0 (where i0 = i1, w is moot)
+    return i0, i1, progress(1.0 - f, lam), progress_slope(1.0 - f, lam) / -dt
+
+
+def shift_delay(y: np.ndarray, delay: float, dt: float, axis: int = -1, rates=None) -> np.ndarray:
+    """Signals ``y`` delayed by ``delay`` s along ``axis`` (the time axis; see the module docstring),
+    read along the curves of ``rates`` between samples when given (same shape as ``y``, or
+    broadcastable to it; :func:`delay_weights`)."""
     if delay <= 0.0:
         return y
     y = np.asarray(y)
+    if rates is not None:
+        i0, i1, w, _ = delay_weights(delay, dt, np.broadcast_to(rates, y.shape), axis)
+        return w * np.take(y, i0, axis=axis) + (1.0 - w) * np.take(y, i1, axis=axis)
     i0, i1, f = delay_indices(delay, dt, y.shape[axis])
     a = np.take(y, i0, axis=axis)
     return a if f == 0.0 else (1.0 - f) * a + f * np.take(y, i1, axis=axis)

@@ -142,7 +142,8 @@ def _method(method: str) -> str:
 def flow_driven_batch(lung: LungModel, q: np.ndarray, p_start: np.ndarray, dt: float,
                       method: str = "auto", n_sub: int | None = None, x0: np.ndarray | None = None,
                       sampling: str = "held", q_before: np.ndarray | None = None,
-                      end_weight: np.ndarray | None = None, qdot: np.ndarray | None = None) -> np.ndarray:
+                      end_weight: np.ndarray | None = None, qdot: np.ndarray | None = None,
+                      rates: np.ndarray | None = None) -> np.ndarray:
     """Measured pressure (cmH2O) of a lung driven by flows ``q`` (n_batch, n_steps, L/s): each held over
     its sample period (``sampling="held"``, the shared sampled-data convention, :mod:`ventctl.sim.plant`)
     or joined linearly to the next sample (``"linear"``: a sensor's instantaneous samples,
@@ -150,7 +151,8 @@ def flow_driven_batch(lung: LungModel, q: np.ndarray, p_start: np.ndarray, dt: f
     :meth:`Replay.flow_join`), when given, sets each interval's join instead; ``qdot`` (same
     shape, L/s²) the slope at the samples an inertance reads (default: the backward difference of
     ``q``, :func:`ventctl.physics.lung.flow_derivative`; a measured flow's:
-    :func:`ventctl.physics.lung.flow_rate`).
+    :func:`ventctl.physics.lung.flow_rate`); ``rates`` (same shape, :meth:`Replay.flow_shape`) the
+    flow's curves between samples that a sensor delay reads (default: straight lines).
 
     Each row starts in the state that reads ``p_start`` (cmH2O, one per row) at its first flow sample
     (:meth:`LungModel.state_at_output`; at rest when that flow is the rest flow); a circuit node passes
@@ -175,7 +177,7 @@ def flow_driven_batch(lung: LungModel, q: np.ndarray, p_start: np.ndarray, dt: f
     qs = flow_slope(q, dt, sampling, axis=1, end_weight=end_weight) \
         if (sampling != "held" or end_weight is not None) else None
     y = plant.run(plant.from_lung_states(x0), q, qdot=qdot, q_slope=qs)
-    return shift_delay(y, lung.delay, dt)
+    return shift_delay(y, lung.delay, dt, rates=rates)
 
 
 def command_driven_batch(lung: LungModel, q_valve: np.ndarray, u_out: np.ndarray, p_start: np.ndarray,
@@ -243,6 +245,9 @@ def simulate_flow_driven(lung, replay: Replay, reset: str = "breath", method: st
     (:func:`flow_driven_batch`, :func:`flow_before_start`). ``method``: ``"auto"``, ``"exact"`` or ``"rk4"``.
     ``onset_weight``: the flow's join over each exhalation onset (:meth:`Replay.flow_join`; default:
     linear like every interval), e.g. a fit's :attr:`~ventctl.identify.fit.FitResult.onset_weight`.
+    With an ``onset_weight`` a sensor delay reads the pressure between samples along the flow's curves
+    (:meth:`Replay.flow_shape`), as the fit does where it estimates that weight; without, along straight
+    lines.
     """
     q = replay.flow_or_derived()
     idx, valid = batch_breaths(replay, reset)
@@ -250,7 +255,7 @@ def simulate_flow_driven(lung, replay: Replay, reset: str = "breath", method: st
                           sampling=replay.flow_sampling,
                           q_before=flow_before_start(q, idx[:, 0], replay.flow_sampling),
                           end_weight=None if onset_weight is None else replay.flow_join(onset_weight)[idx],
-                          qdot=flow_rate(replay)[idx])
+                          qdot=flow_rate(replay)[idx], rates=None if onset_weight is None else replay.flow_shape(onset_weight)[idx])
     return _score(replay, y, idx, valid, "flow", {"flow": q})
 
 
