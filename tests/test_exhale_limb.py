@@ -65,6 +65,9 @@ def test_no_limb_without_a_measured_continuous_flow_or_when_it_does_not_hold():
     assert r.with_(flow=None).exhale_limb() is None
     # a flow unrelated to the pressure explains none of its changes
     assert r.with_(flow=np.random.default_rng(1).normal(0.0, 0.2, len(r))).exhale_limb() is None
+    # a flow that decays on its own whatever the pressure (the lung emptying): not the limb's law
+    decay = np.where(r.u_out > 0, 0.5 * np.exp(-np.arange(len(r)) % 200 * r.dt / 0.3), 0.5)
+    assert r.with_(flow=decay).exhale_limb() is None
     held = synthesize(SynthConfig(R=10, C=30, breaths=4, seed=1))       # ventctl's own SYNTHETIC data
     assert held.flow_sampling == "held" and held.exhale_limb() is None
 

@@ -79,6 +79,9 @@ EXHALE_LIMB_MIN_R2 = 0.9
 #: and the largest relative standard error of its time constant (from the residual's curvature in
 #: ``log tau``): a lag short against the sample period leaves it to the noise
 EXHALE_LIMB_MAX_TAU_SE = 0.05
+#: and the pressure must carry the flow: the conductance times the pressure's spread at least this share
+#: of the flow's spread (a flow that decays on its own, the lung emptying, is not the limb's law)
+EXHALE_LIMB_MIN_PRESSURE_SHARE = 0.5
 
 
 def onset_rate(weight: float) -> float:
@@ -338,9 +341,11 @@ class Replay:
 
         None without a measured flow, for a held flow (ventctl's own synthetic data), with fewer than 10
         such intervals, or when the model does not hold or does not pin its lag: ``tau`` at an end of its
-        range, a conductance that is not positive, less than ``EXHALE_LIMB_MIN_R2`` of the flow's change
-        explained, or a relative standard error of ``tau`` above ``EXHALE_LIMB_MAX_TAU_SE`` (a lag
-        short against the sample period: the expiratory samples then show the lung, not the valve).
+        range, a conductance that is not positive or whose pressure term carries less than
+        ``EXHALE_LIMB_MIN_PRESSURE_SHARE`` of the flow's spread, less than ``EXHALE_LIMB_MIN_R2`` of the
+        flow's change explained, or a relative standard error of ``tau`` above ``EXHALE_LIMB_MAX_TAU_SE``
+        (a lag short against the sample period: the expiratory samples then show the lung, not the
+        valve).
         """
         if self.flow is None or self.flow_sampling != "linear" or len(self) < 10:
             return None
@@ -373,7 +378,8 @@ class Replay:
         sse, (g, c) = solve(opt.x)
         r2 = 1.0 - sse / float(np.sum((dq - dq.mean()) ** 2))
         edge = 1e-3 * (hi - lo)
-        if not (lo + edge < opt.x < hi - edge) or g <= 0 or r2 < EXHALE_LIMB_MIN_R2:
+        if (not (lo + edge < opt.x < hi - edge) or g <= 0 or r2 < EXHALE_LIMB_MIN_R2
+                or g * np.std(p[k]) < EXHALE_LIMB_MIN_PRESSURE_SHARE * np.std(q[k])):
             return None
         h = 0.05                                # step in log tau of the curvature's central difference
         curv = (solve(opt.x + h)[0] - 2.0 * sse + solve(opt.x - h)[0]) / h ** 2
