@@ -13,12 +13,12 @@ import pytest
 import scipy.integrate
 from hypothesis import given, settings, strategies as st
 
-from ventctl.replay import FLOW_SHAPE_MAX_RATE, onset_rate
-from ventctl.sim.delay import delay_weights, progress, progress_slope, shift_delay
+from ventctl.sim.delay import (CURVE_MAX_RATE, curve_rate, delay_weights, mean_progress, progress, progress_slope,
+                               shift_delay)
 from ventctl.testing.suite import simulate_cases, suite_cases
 
 
-@given(st.floats(-FLOW_SHAPE_MAX_RATE, FLOW_SHAPE_MAX_RATE), st.floats(0.0, 1.0))
+@given(st.floats(-CURVE_MAX_RATE, CURVE_MAX_RATE), st.floats(0.0, 1.0))
 def test_progress_runs_from_start_to_end_monotonically(rate, s):
     assert progress(0.0, rate) == pytest.approx(0.0, abs=1e-12)
     assert progress(1.0, rate) == pytest.approx(1.0, abs=1e-12)
@@ -42,9 +42,12 @@ def test_rate_zero_is_the_straight_line_and_the_linear_delay_line():
 
 @settings(max_examples=50, deadline=None)
 @given(st.floats(0.02, 0.98))
-def test_the_onset_rate_has_the_onset_weight_as_its_mean(w):
+def test_the_curve_of_a_mean_has_that_mean(w):
     s = np.linspace(0.0, 1.0, 20001)
-    assert scipy.integrate.trapezoid(progress(s, onset_rate(w)), s) == pytest.approx(w, abs=1e-6)
+    rate = curve_rate(w)
+    assert scipy.integrate.trapezoid(progress(s, rate), s) == pytest.approx(w, abs=1e-6)
+    assert mean_progress(rate) == pytest.approx(w, abs=1e-9)
+    assert mean_progress(1e-8) == pytest.approx(0.5, abs=1e-8)
 
 
 @pytest.mark.parametrize("tau,dt,delay", [(0.015, 0.01, 0.005), (0.015, 0.033, 0.005), (0.02, 0.01, 0.023)])
@@ -87,6 +90,6 @@ def test_flow_shape_of_a_reference_recording():
     inner = np.r_[False, ins[:-1] & ins[1:]]
     np.testing.assert_allclose(rates[inner], r.dt / r.valve_lag())
     on = r.exhale_onsets() + 1
-    np.testing.assert_allclose(rates[on], onset_rate(0.66))
+    np.testing.assert_allclose(rates[on], curve_rate(0.66))
     assert not np.any(rates[~inner & ~np.isin(np.arange(len(r)), on)])
     np.testing.assert_array_equal(r.flow_shape(0.5)[on], 0.0)    # the linear join: the straight line there

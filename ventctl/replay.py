@@ -10,6 +10,8 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from ventctl.sim.delay import CURVE_MAX_RATE, curve_rate
+
 #: signal columns a replay may carry besides ``time`` and ``pressure``, with their units
 OPTIONAL_SIGNALS = {
     "flow": "L/s",
@@ -70,8 +72,6 @@ VALVE_LAG_MIN_COMMAND = 10.0
 #: over the breath, as in volume control, leaves the pole to the noise)
 VALVE_LAG_MIN_R2 = 0.9
 VALVE_LAG_MAX_SE_SHARE = 0.1
-#: largest rate (per interval) of the flow's curve between two samples (:meth:`Replay.flow_shape`)
-FLOW_SHAPE_MAX_RATE = 50.0
 #: the exhale limb (:meth:`Replay.exhale_limb`): range of its time constant searched, s, and the share
 #: of the expiratory flow's sample-to-sample change its model must explain
 EXHALE_LIMB_TAU_RANGE_S = (1e-3, 1.0)
@@ -82,23 +82,6 @@ EXHALE_LIMB_MAX_TAU_SE = 0.05
 #: and the pressure must carry the flow: the conductance times the pressure's spread at least this share
 #: of the flow's spread (a flow that decays on its own, the lung emptying, is not the limb's law)
 EXHALE_LIMB_MIN_PRESSURE_SHARE = 0.5
-
-
-def onset_rate(weight: float) -> float:
-    """Rate of the first-order curve (:func:`ventctl.sim.delay.progress`) whose mean over the interval
-    is ``weight`` (0-1, :meth:`Replay.flow_join`'s end-sample weight): 0 for 0.5, positive above
-    (front-loaded), negative below, within ``FLOW_SHAPE_MAX_RATE``."""
-    import scipy.optimize   # here, not at import: the CLI starts without scipy
-
-    def mean(rate):
-        return -1.0 / np.expm1(-rate) - 1.0 / rate if abs(rate) > 1e-9 else 0.5
-
-    lo, hi = mean(-FLOW_SHAPE_MAX_RATE), mean(FLOW_SHAPE_MAX_RATE)
-    w = min(max(float(weight), lo), hi)
-    if abs(w - 0.5) < 1e-12:
-        return 0.0
-    return float(scipy.optimize.brentq(lambda r: mean(r) - w, -FLOW_SHAPE_MAX_RATE, FLOW_SHAPE_MAX_RATE,
-                                       xtol=1e-10))
 
 
 @dataclass(frozen=True)
@@ -412,7 +395,8 @@ class Replay:
         (:meth:`valve_lag`, time constant ``tau``), the inspiratory flow, and the pressure it drives
         through the airway, follow ``1 - e^(-t/tau)`` within each period: rate ``dt / tau``. Over an
         exhalation onset the flow swings out as the exhalation valve opens: the curve whose mean over
-        the interval is the ``onset_weight`` ``w`` (:meth:`flow_join`, :func:`onset_rate`). Elsewhere,
+        the interval is the ``onset_weight`` ``w`` (:meth:`flow_join`,
+        :func:`ventctl.sim.delay.curve_rate`). Elsewhere,
         and for a held flow, 0. The fit reads these curves where it estimates the onsets' join, and
         the straight line everywhere where it joins them linearly (``fit(..., onset=False)``).
         """
@@ -422,9 +406,9 @@ class Replay:
         lag = self.valve_lag()
         if lag is not None:
             ins = self.inspiration()
-            rates[1:][ins[:-1] & ins[1:]] = min(self.dt / lag, FLOW_SHAPE_MAX_RATE)
+            rates[1:][ins[:-1] & ins[1:]] = min(self.dt / lag, CURVE_MAX_RATE)
         k = self.exhale_onsets()
-        rates[k[k + 1 < len(self)] + 1] = onset_rate(onset_weight)
+        rates[k[k + 1 < len(self)] + 1] = curve_rate(onset_weight)
         return rates
 
     def peep(self) -> float:

@@ -59,8 +59,8 @@ from ventctl.metrics import prediction_errors
 from ventctl.physics import effects as fx
 from ventctl.physics.lung import LungModel, flow_derivative, flow_slope, flow_rate
 from ventctl.physics.valve import TanhValve, flow_sequence
-from ventctl.replay import Replay, onset_rate
-from ventctl.sim.delay import delay_indices, delay_weights, shift_delay
+from ventctl.replay import Replay
+from ventctl.sim.delay import curve_rate, delay_indices, delay_weights, shift_delay
 from ventctl.sim.openloop import (R_EXHALE_DEFAULT, batch_breaths, exhalation_convention, flow_before_start,
                                   simulate_command_driven, simulate_flow_driven)
 
@@ -564,7 +564,7 @@ class _Problem:
         if self.rates is None:
             return None
         r = self.rates.copy()
-        r[:, 1:][self.onset[:, :-1]] = onset_rate(float(theta[len(self.free)]) + dw)
+        r[:, 1:][self.onset[:, :-1]] = curve_rate(float(theta[len(self.free)]) + dw)
         return r
 
     def _x0(self, m: LungModel) -> np.ndarray:

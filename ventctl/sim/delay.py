@@ -39,6 +39,8 @@ def delay_indices(delay: float, dt: float, nt: int) -> tuple[np.ndarray, np.ndar
 
 #: below this |rate| the curve between samples is the straight line (its series to first order)
 _RATE_TOL = 1e-6
+#: largest |rate| (per interval) of a curve between two samples
+CURVE_MAX_RATE = 50.0
 
 
 def progress(s, rate) -> np.ndarray:
@@ -58,6 +60,28 @@ def progress_slope(s, rate) -> np.ndarray:
     small = np.abs(rate) < _RATE_TOL
     r = np.where(small, 1.0, rate)
     return np.where(small, 1.0 + 0.5 * rate * (1.0 - 2.0 * s), -r * np.exp(-r * s) / np.expm1(-r))
+
+
+def mean_progress(rate) -> np.ndarray:
+    """Mean of :func:`progress` over the interval (the end sample's weight in the signal's mean over it,
+    :meth:`ventctl.replay.Replay.flow_join`): ``1 / (1 - e^-rate) - 1 / rate``, 0.5 for rate 0."""
+    rate = np.asarray(rate, dtype=float)
+    small = np.abs(rate) < _RATE_TOL
+    r = np.where(small, 1.0, rate)
+    return np.where(small, 0.5 + rate / 12.0, -1.0 / np.expm1(-r) - 1.0 / r)
+
+
+def curve_rate(mean: float) -> float:
+    """The rate whose curve (:func:`progress`) has the mean ``mean`` (0-1) over the interval: 0 for
+    0.5, positive above (front-loaded), negative below; within ``CURVE_MAX_RATE``."""
+    import scipy.optimize   # here, not at import: the CLI starts without scipy
+
+    lo, hi = float(mean_progress(-CURVE_MAX_RATE)), float(mean_progress(CURVE_MAX_RATE))
+    m = min(max(float(mean), lo), hi)
+    if abs(m - 0.5) < 1e-12:
+        return 0.0
+    return float(scipy.optimize.brentq(lambda r: float(mean_progress(r)) - m, -CURVE_MAX_RATE, CURVE_MAX_RATE,
+                                       xtol=1e-10))
 
 
 def delay_weights(delay: float, dt: float, rates: np.ndarray, axis: int = -1):
