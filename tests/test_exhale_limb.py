@@ -103,3 +103,35 @@ def test_the_expiratory_slope_at_the_samples_is_the_true_one():
     ins = ~exp
     ins[0] = False
     np.testing.assert_array_equal(flow_rate(r)[ins], flow_derivative(r.flow, r.dt, lag=r.valve_lag())[ins])
+
+
+def test_fit_reports_the_valve_dynamics_it_read(tmp_path, capsys):
+    """``ventctl fit`` shows and returns (JSON ``valve_lag_s``, ``exhale_limb``) what it read of the
+    recording's valves: the reference's 15 ms valve lag and 20 ms / 6 cmH2O/(L/s) exhale limb at dt 10 ms;
+    null for ventctl's own held SYNTHETIC data."""
+    import json
+
+    from ventctl.cli import main
+    from ventctl.io import write_replay
+
+    name = "inertance I=0.03 R10C20 dt10"
+    rec = simulate_cases([c for c in suite_cases() if c.name == name])[name]
+    path = tmp_path / "reference.csv"
+    write_replay(rec.replay, path)
+    held = tmp_path / "held.csv"
+    write_replay(synthesize(SynthConfig(R=10, C=30, breaths=4, seed=1)), held)
+
+    def run(argv):
+        with pytest.raises(SystemExit) as e:
+            main(argv)
+        out, err = capsys.readouterr()
+        assert e.value.code == 0, err
+        return out
+
+    d = json.loads(run(["fit", str(path), "--model", "single_compartment+inertance", "--json"]))
+    assert d["valve_lag_s"] == pytest.approx(0.015, rel=0.05)
+    assert d["exhale_limb"]["tau"] == pytest.approx(0.02, rel=0.1)
+    assert 1.0 / d["exhale_limb"]["conductance"] == pytest.approx(6.0, rel=0.03)
+    assert "exhale limb read from the recording" in run(["fit", str(path), "--model", "single_compartment+inertance"])
+    d = json.loads(run(["fit", str(held), "--json"]))
+    assert d["valve_lag_s"] is None and d["exhale_limb"] is None

@@ -4,7 +4,8 @@ physical effect it is missing.
 JSON contracts (stable; scripts depend on them):
 
 - ``fit``: ``{"model", "mode", "params": {name: value}, "mae", "rmse", "mae_inspiration", "mae_thesis",
-  "criterion"}`` (+ stderr, aic, bic, onset_weight (null when not estimated), warnings);
+  "criterion"}`` (+ stderr, aic, bic, onset_weight (null when not estimated), valve_lag_s and exhale_limb
+  (the recording's valve dynamics the fit read, null where not pinned), warnings);
 - ``diagnose``: ``{"baseline": {"model", "mae", "mae_thesis"}, "noise_floor", "candidates": [{"effect", "mae",
   "improvement", "params", "plausible", "evidence"}, ...], "recommended": name | "none", "ambiguous_with":
   [names], "artefacts": [{"kind", "evidence", "size"}]}`` (+ ``added``: the before/after of each
@@ -62,8 +63,9 @@ def _console() -> tuple[Console, bool]:
 @criterion_option
 @click.option("--onset/--no-onset", default=True, show_default=True,
               help="Estimate the measured flow's join over each exhalation onset where the flow swings within "
-                   "one sample (reported as onset_weight), or join it linearly there too. `ventctl diagnose` "
-                   "compares its candidates joined linearly.")
+                   "one sample (reported as onset_weight) and read a sensor delay along the flow's curves "
+                   "between samples, or join the samples by straight lines throughout. `ventctl diagnose` "
+                   "compares its candidates joined by straight lines.")
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object on stdout and nothing else.")
 def fit_cmd(file: str, model: str, criterion: str, onset: bool, as_json: bool) -> None:
     """Fit a lung model to a recording (flow-driven when it carries flow, else command-driven).
@@ -90,6 +92,13 @@ def fit_cmd(file: str, model: str, criterion: str, onset: bool, as_json: bool) -
     if not math.isnan(res.onset_weight):
         console.print(f"exhalation onset: the flow spends {res.onset_weight:.2f} of the onset interval at its "
                       f"expiratory value (0.50: joined linearly)")
+    vd = res.valve_dynamics
+    if vd["valve_lag_s"] is not None:
+        console.print(f"inspiratory valve lag read from the recording: {1e3 * vd['valve_lag_s']:.1f} ms")
+    if vd["exhale_limb"] is not None:
+        lb = vd["exhale_limb"]
+        console.print(f"exhale limb read from the recording: lag {1e3 * lb['tau']:.1f} ms, resistance "
+                      f"{1.0 / lb['conductance']:.2f} cmH2O/(L/s), steady flow at 0 cmH2O {lb['offset']:.3f} L/s")
     console.print(f"MAE {res.mae:.3f}  RMSE {res.rmse:.3f}  MAE inspiration {res.mae_inspiration:.3f}  "
                   f"MAE thesis (free run from each breath's first sample) {res.mae_thesis:.3f} cmH2O  "
                   f"AIC {res.aic:.1f}  BIC {res.bic:.1f}")

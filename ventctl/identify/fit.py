@@ -47,7 +47,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import os
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
@@ -202,14 +202,27 @@ class FitResult:
         except ModelError:
             return float("nan")
 
+    @functools.cached_property
+    def valve_dynamics(self) -> dict:
+        """The recording's valve dynamics as the fit reads them from its measured flow (docs/models.md):
+        ``valve_lag_s`` (s, :meth:`Replay.valve_lag`: the flow's slope in inspiration, the curve a sensor
+        delay reads there) and ``exhale_limb`` (:meth:`Replay.exhale_limb` as a dict: ``tau`` s,
+        ``conductance`` (L/s)/cmH2O, ``offset`` L/s, ``r2``; the flow's slope in expiration); each None
+        where the recording does not pin it down, and both for a command-driven fit."""
+        if self.source is None or self.mode != "flow":
+            return {"valve_lag_s": None, "exhale_limb": None}
+        replay = self.source[0]
+        limb = replay.exhale_limb()
+        return {"valve_lag_s": replay.valve_lag(), "exhale_limb": None if limb is None else asdict(limb)}
+
     def to_dict(self) -> dict:
         """The CLI's JSON form: model, mode, params, mae, rmse, mae_inspiration, mae_thesis, criterion (+
-        stderr, warnings)."""
+        stderr, warnings, onset_weight, valve_lag_s, exhale_limb)."""
         return {"model": self.model.name, "mode": self.mode, "params": {k: float(v) for k, v in self.params.items()},
                 "mae": self.mae, "rmse": self.rmse, "mae_inspiration": self.mae_inspiration,
                 "mae_thesis": _finite(self.mae_thesis), "criterion": self.criterion,
                 "stderr": {k: _finite(v) for k, v in self.stderr.items()}, "aic": self.aic, "bic": self.bic,
-                "onset_weight": _finite(self.onset_weight), "warnings": list(self.warnings)}
+                "onset_weight": _finite(self.onset_weight), **self.valve_dynamics, "warnings": list(self.warnings)}
 
 
 def _finite(x):
