@@ -10,8 +10,6 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ventctl.sim.delay import CURVE_MAX_RATE, curve_rate
-
 #: signal columns a replay may carry besides ``time`` and ``pressure``, with their units
 OPTIONAL_SIGNALS = {
     "flow": "L/s",
@@ -400,6 +398,10 @@ class Replay:
         and for a held flow, 0. The fit reads these curves where it estimates the onsets' join, and
         the straight line everywhere where it joins them linearly (``fit(..., onset=False)``).
         """
+        # here, not at import: the independent reference simulator packages its output as a Replay and
+        # imports nothing of ventctl.sim (tests/test_reference_sim.py)
+        from ventctl.sim.delay import CURVE_MAX_RATE, curve_rate
+
         rates = np.zeros(len(self))
         if self.flow_sampling != "linear" or len(self) < 2:
             return rates
