@@ -8,6 +8,7 @@ import pytest
 from ventctl.io import describe, write_replay
 from ventctl.io.respiraworks import COVENT_TESTS
 from ventctl.replay import Replay, ReplayMeta
+from ventctl.synth import SynthConfig, synthesize
 
 from _cli import run
 
@@ -86,3 +87,19 @@ def test_info_on_multi_setting_kaggle(tmp_path, capsys):
     d = json.loads(out)
     assert code == 0 and d["format"] == "kaggle" and d["breaths"] == 2
     assert d["labels"]["settings"] == "R5C10 R50C50" and d["labels"]["R"] is None
+
+
+def test_info_tells_how_the_flow_is_read_between_samples(tmp_path):
+    """A sensor's samples (the independent reference simulator, SYNTHETIC: 15 ms valve lag) are joined
+    linearly, with their exhalation onsets and the valve lag read from the recording; ventctl's own
+    synthetic data are held over each period; a command-driven replay has no flow to join."""
+    from ventctl.testing.suite import simulate_cases, suite_cases
+
+    name = "null R20C20 dt10"
+    r = simulate_cases([c for c in suite_cases() if c.name == name])[name].replay
+    b = describe(r)["between_samples"]
+    assert b["flow_sampling"] == "linear" and b["exhale_onsets"] == len(r.exhale_onsets()) > 3
+    assert b["valve_lag_s"] == pytest.approx(0.015, rel=0.05)
+    held = describe(synthesize(SynthConfig(R=20, C=20, breaths=3, seed=1)))["between_samples"]
+    assert held == {"flow_sampling": "held", "exhale_onsets": None, "valve_lag_s": None}
+    assert describe(r.with_(flow=None, volume=None))["between_samples"] is None

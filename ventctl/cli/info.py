@@ -38,6 +38,15 @@ def _print_table(d: dict) -> None:
     head.add_row("labels", labels or "-")
     if d["corr_flow_dvolume_dt"] is not None:
         head.add_row("corr(flow, dV/dt)", f"{d['corr_flow_dvolume_dt']:.4f}")
+    b = d["between_samples"]
+    if b is not None:
+        text = ("joined linearly (a sensor's samples)" if b["flow_sampling"] == "linear"
+                else "held over each period (ventctl's synthetic data)")
+        if b["exhale_onsets"] is not None:
+            text += f"; {b['exhale_onsets']} exhalation onsets within one sample"
+        if b["valve_lag_s"] is not None:
+            text += f"; inspiratory valve lag {1e3 * b['valve_lag_s']:.1f} ms"
+        head.add_row("flow between samples", text)
     con.print(head)
     cols = Table(title="columns", title_justify="left")
     for name in ("column", "min", "max"):

@@ -43,7 +43,12 @@ def describe(replay: Replay) -> dict:
     ``"derived from venturi dp"`` or None), ``labels``
     (R cmH2O/(L/s), C mL/cmH2O, PEEP and PIP cmH2O, CoVent test, RR 1/min, Ti s, Kaggle settings;
     None when unlabelled), ``ranges`` (column -> [min, max] in ventctl units; extra columns in file
-    units), ``corr_flow_dvolume_dt`` (see :func:`flow_volume_correlation`) and ``meta_extra``.
+    units), ``corr_flow_dvolume_dt`` (see :func:`flow_volume_correlation`), ``between_samples`` (how the
+    fit joins the flow's samples: ``flow_sampling`` ``"linear"`` or ``"held"``, :attr:`Replay.flow_sampling`;
+    ``exhale_onsets``, the exhalations whose flow swings within one sample, :meth:`Replay.exhale_onsets`
+    (None for a held flow, where they do not matter);
+    ``valve_lag_s``, the inspiratory valve's lag read from the command and flow, :meth:`Replay.valve_lag`,
+    None where not pinned; None without flow) and ``meta_extra``.
     """
     m = replay.meta
     labels = {k: (None if getattr(m, k) is None else float(getattr(m, k))) for k in ("R", "C", "PEEP", "PIP")}
@@ -72,5 +77,9 @@ def describe(replay: Replay) -> dict:
         "labels": labels,
         "ranges": ranges,
         "corr_flow_dvolume_dt": flow_volume_correlation(replay),
+        "between_samples": None if replay.mode != "flow" else {
+            "flow_sampling": replay.flow_sampling,
+            "exhale_onsets": int(len(replay.exhale_onsets())) if replay.flow_sampling == "linear" else None,
+            "valve_lag_s": None if (lag := replay.valve_lag()) is None else _num(lag)},
         "meta_extra": {k: v for k, v in m.extra.items() if k not in LABEL_KEYS},
     }
