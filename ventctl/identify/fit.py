@@ -60,7 +60,7 @@ from ventctl.physics import effects as fx
 from ventctl.physics.lung import LungModel, flow_derivative, flow_slope, flow_rate
 from ventctl.physics.valve import TanhValve, flow_sequence
 from ventctl.replay import Replay
-from ventctl.sim.delay import curve_rate, delay_indices, delay_weights, shift_delay
+from ventctl.sim.delay import curve_rate, delay_weights, shift_delay
 from ventctl.sim.openloop import (R_EXHALE_DEFAULT, batch_breaths, exhalation_convention, flow_before_start,
                                   simulate_command_driven, simulate_flow_driven)
 
@@ -635,7 +635,6 @@ class _Problem:
             h = ONSET_STEP if theta[len(self.free)] + ONSET_STEP <= ONSET_BOUNDS[1] else -ONSET_STEP
             yh = simulate(m, self.sim_mode, self.dt, n_sub, x0, self._inputs(theta, h))
             yh = _shift(yh, m.delay, self.dt, self._rates(theta, h))
-            J = np.concatenate([J, np.zeros_like(y)[..., None]], axis=-1)
         if self.delay in self.free:
             k = self.free.index(self.delay)
             y, J, jd = _delay(y, J, float(theta[k]), self.dt, rates)
@@ -644,7 +643,7 @@ class _Problem:
             y = _shift(y, m.delay, self.dt, rates)
             J = _shift(J, m.delay, self.dt, None if rates is None else rates[..., None])
         if self.onset is not None:
-            J[..., -1] = (yh - y) / h
+            J = np.concatenate([J, ((yh - y) / h)[..., None]], axis=-1)
         r = y - self.meas
         if self.offsets:
             basis = self._start_basis(_shift(jx, m.delay, self.dt, None if rates is None else rates[..., None]))
@@ -694,11 +693,7 @@ def _shift(a: np.ndarray, delay: float, dt: float, rates=None) -> np.ndarray:
 def _delay(y, J, delay, dt, rates=None):
     """Delayed ``y`` and ``J`` (along the curves of ``rates``, (nb, nt), when given) and the derivative
     of the delayed ``y`` with respect to the delay."""
-    if rates is None:
-        i0, i1, f = delay_indices(delay, dt, y.shape[1])
-        w, dw = np.full(y.shape, 1.0 - f), np.full(y.shape, -1.0 / dt)
-    else:
-        i0, i1, w, dw = delay_weights(delay, dt, rates, axis=1)
+    i0, i1, w, dw = delay_weights(delay, dt, np.zeros(y.shape) if rates is None else rates, axis=1)
     a, b = y[:, i0], y[:, i1]
     yd = w * a + (1.0 - w) * b
     Jd = w[..., None] * J[:, i0] + (1.0 - w[..., None]) * J[:, i1]
@@ -861,7 +856,7 @@ def _nonlinear(model, replay, mode, free, lin, data, valve, r_exhale, max_nfev, 
             return x
 
         delays = np.unique(np.clip(x0[k] + replay.dt * np.array(DELAY_START_FRACTIONS), inner[0][k], inner[1][k]))
-        x0 = min((at(d, w) for d in delays for w in {x0[-1], 0.5}),
+        x0 = min((at(d, w) for d in delays for w in ({x0[-1], 0.5} if w0 else {None})),
                  key=lambda x: float(np.sum(prob.fun(x) ** 2)))
     # the thesis criterion is an MAE: soft L1, quadratic only within the noise-sized residuals
     loss = dict(loss=THESIS_LOSS, f_scale=THESIS_F_SCALE * float(np.mean(np.abs(replay.pressure - lin.prediction))))\
